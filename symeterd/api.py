@@ -1,0 +1,421 @@
+"""FastAPI app for the cab tablet: REST + one WebSocket, serving the static dashboard in web/.
+
+The app runs inside the daemon's asyncio loop (``uvicorn.Server.serve()``, DESIGN §3), so every
+route and the WebSocket sender run on the loop thread and call the daemon's
+:class:`DashboardState` directly; those calls must be cheap and never block.
+
+Routes
+------
+``GET /``                    web/index.html
+``GET /static/...``          the rest of web/ (no build step, nothing from a CDN)
+``GET /api/status``          ``DashboardState.status()`` plus a ``level`` per sensor
+``GET /api/map``             the latest map snapshot, encoded as described in :func:`encode_map`
+``POST /api/session/start``  ``{"ok": true, "session": {...}}``
+``POST /api/session/stop``   ``{"ok": true, "session": {...}}``
+``GET /api/health``          ``{"ok": true}`` (503 when ``status()`` fails)
+``WS /ws``                   ``{"type": "status", ...}`` at ``ws_hz``; ``{"type": "map", ...}``
+                             whenever a new snapshot ``seq`` appears (at most ``map_hz``)
+
+Every error is JSON: ``{"ok": false, "error": "<one sentence>"}``. A failing state call or a
+closed socket ends that request or that socket, never the app.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import enum
+import logging
+import math
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from .geo import SiloGrid, quat_to_euler
+from .messages import Event, FixType, MapSnapshot, Pose, VolumeEstimate
+
+log = logging.getLogger(__name__)
+
+# Above this many cells the map is block-reduced before it is sent: a tablet redraws it at
+# 2 Hz over Wi-Fi, and no screen has more pixels across a silo than this anyway.
+MAP_MAX_CELLS = 120_000
+HEIGHT_NAN_U16 = 65535  # marks "never observed" in the uint16 height layer
+SENSORS = ("lidar", "imu", "gnss")
+
+
+class SessionError(Exception):
+    """Raised by ``start_session``/``stop_session`` for an operator-level refusal (already
+    running, nothing to stop, no silo...). The message is shown to the driver as is (HTTP 409)."""
+
+
+@runtime_checkable
+class DashboardState(Protocol):
+    """What the dashboard needs from the daemon. All methods are called on the asyncio loop.
+
+    ``status()`` returns a JSON-ready dict (floats may be NaN: they are sent as null)::
+
+        {"silo": {"name": str, ...},
+         "session": {"id": str|int, "started_utc": str (ISO 8601), "running": bool} | None,
+         "sensors": {"lidar": {"ok": bool, "state": str, "rate_hz": float, "detail": str},
+                     "imu":   {...same...},
+                     "gnss":  {...same..., "fix": "RTK fixed"}},      # FixType.label
+         "pose": {"u_m", "v_m", "z_m", "heading_deg", "fix"} | None,  # see pose_status()
+         "volume": {"volume_m3", "std_m3", "coverage", "unobserved_area_m2", "mass_t"} | None,
+         "queues": {"<queue name>": {"dropped": int, ...}, ...},
+         "events": [{"t_utc": str, "source": str, "severity": "info|warning|error",
+                     "message": str}, ...],                              # last 20, oldest first
+         "view3d_url": str | None}   # absolute URL, or ":PORT/" = same host as the dashboard
+
+    A sensor dict may carry ``"level": "ok"|"warn"|"error"``; without it the API derives one
+    (see :func:`sensor_level`). The helpers :func:`pose_status`, :func:`volume_status` and
+    :func:`event_status` build the sub-dicts with the conventions the dashboard expects.
+
+    ``start_session()`` / ``stop_session()`` return the new ``status()["session"]`` dict and
+    raise :class:`SessionError` to refuse with a message for the driver.
+    """
+
+    def status(self) -> dict: ...
+
+    def map_snapshot(self) -> MapSnapshot | None: ...
+
+    async def start_session(self) -> dict: ...
+
+    async def stop_session(self) -> dict: ...
+
+
+# ------------------------------------------------------------------ status helpers
+
+
+def pose_status(pose: Pose, grid: SiloGrid) -> dict:
+    """Pose in the silo frame for the dashboard.
+
+    ``u_m``/``v_m``: vehicle origin (rear-axle centre) in the silo frame; ``z_m``: site up;
+    ``heading_deg``: compass heading of the vehicle's x axis (clockwise from true north, the
+    number a driver knows). The dashboard turns it into the silo frame with the map's
+    ``axis_azimuth_deg``.
+    """
+    u, v = grid.site_to_silo(np.asarray(pose.position_m, dtype=float))
+    _, _, yaw = quat_to_euler(pose.quat_wxyz)
+    return {
+        "u_m": float(u),
+        "v_m": float(v),
+        "z_m": float(pose.position_m[2]),
+        "heading_deg": float((90.0 - math.degrees(float(yaw))) % 360.0),
+        "fix": FixType(pose.fix).label,
+    }
+
+
+def volume_status(volume: VolumeEstimate, density_kg_m3: float | None = None) -> dict:
+    """Volume card: mass_t is volume x density when a density is configured."""
+    mass_t = volume.volume_m3 * density_kg_m3 / 1000.0 if density_kg_m3 else None
+    return {
+        "volume_m3": volume.volume_m3,
+        "std_m3": volume.std_m3,
+        "coverage": volume.coverage,
+        "unobserved_area_m2": volume.unobserved_area_m2,
+        "mass_t": mass_t,
+    }
+
+
+def event_status(event: Event, t_utc: str) -> dict:
+    """One events-list row. ``t_utc`` is the wall-clock time the daemon records for the event
+    (events carry monotonic ``t_ns``, which means nothing to a person)."""
+    return {"t_utc": t_utc, "source": event.source, "severity": event.severity.value, "message": event.message}
+
+
+_WARN_STATES = {"starting", "connecting", "reconnecting", "configuring", "waiting", "degraded", "stale"}
+
+
+def sensor_level(name: str, sensor: dict) -> str:
+    """Badge colour: "ok" (green), "warn" (amber: coming up or degraded), "error" (red).
+
+    GNSS is only "ok" with an RTK fixed solution: float or single is centimetres to metres off,
+    which the driver must know before trusting the compaction map.
+    """
+    level = sensor.get("level")
+    if level in ("ok", "warn", "error"):
+        return level
+    state = str(sensor.get("state", "")).lower()
+    if not sensor.get("ok"):
+        return "warn" if state in _WARN_STATES else "error"
+    if name == "gnss":
+        fix = sensor.get("fix")
+        if fix == FixType.NONE.label:
+            return "error"
+        if fix is not None and fix != FixType.RTK_FIXED.label:
+            return "warn"
+    return "ok"
+
+
+def jsonable(obj: Any) -> Any:
+    """Deep copy into plain JSON types: numpy scalars/arrays become numbers/lists, enums their
+    value, and non-finite floats null (browsers' JSON.parse rejects NaN)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, enum.Enum):
+        return jsonable(obj.value)
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if obj is None or isinstance(obj, str):
+        return obj
+    return str(obj)
+
+
+def build_status(state: DashboardState) -> dict:
+    status = jsonable(state.status())
+    sensors = status.get("sensors") or {}
+    for name in SENSORS:
+        sensors.setdefault(name, {"ok": False, "state": "missing", "rate_hz": None, "detail": "not reported"})
+    for name, sensor in sensors.items():
+        sensor["level"] = sensor_level(name, sensor)
+    status["sensors"] = sensors
+    return status
+
+
+# ------------------------------------------------------------------ map encoding
+
+
+def _block_reduce(a: np.ndarray, k: int, fill, func) -> np.ndarray:
+    nu, nv = a.shape
+    pu, pv = -nu % k, -nv % k
+    a = np.pad(a, ((0, pu), (0, pv)), constant_values=fill)
+    b = a.reshape(a.shape[0] // k, k, a.shape[1] // k, k)
+    return func(b, axis=(1, 3))
+
+
+def encode_map(snapshot: MapSnapshot, max_cells: int = MAP_MAX_CELLS) -> dict:
+    """The map snapshot as compact JSON.
+
+    ::
+
+        {"type": "map", "seq": int, "t_ns": int, "scans": int, "points": int,
+         "geometry": {"nu", "nv", "cell_m", "u0_m", "v0_m", "length_m", "width_m",
+                      "wall_height_m", "wall_thickness_m", "back_wall", "floor_slope",
+                      "axis_azimuth_deg", "decimation"},
+         "height": {"encoding": "u16le-mm", "ref_m": float, "nan": 65535, "data": base64},
+         "passes": {"encoding": "u8", "data": base64},
+         "volume": volume_status(...), "pose": pose_status(...) | None}
+
+    Layers are row-major over ``[iu, iv]``: element ``iu * nv + iv`` is cell ``(iu, iv)``,
+    spanning ``u0_m + iu*cell_m`` .. ``+cell_m`` along the silo and ``v0_m + iv*cell_m`` ..
+    ``+cell_m`` to the left. Height = ``ref_m + value / 1000`` metres (site z, floor at the
+    datum is 0); ``65535`` = never observed. Passes are clipped to 255.
+
+    A grid with more than ``max_cells`` cells is block-reduced by an integer ``decimation``
+    factor (``nu``, ``nv``, ``cell_m`` describe the reduced grid): mean height of the observed
+    cells in a block, and the *fewest* passes in it, so an under-packed patch is never hidden.
+    """
+    g: SiloGrid = snapshot.grid
+    height = np.asarray(snapshot.height_m, dtype=np.float32)
+    passes = np.asarray(snapshot.passes)
+    k = 1
+    while (height.shape[0] // k) * (height.shape[1] // k) > max_cells:
+        k += 1
+    if k > 1:
+        # nanmean of an all-NaN block is NaN (= unobserved), which is what we want
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            height = _block_reduce(height, k, np.nan, np.nanmean).astype(np.float32)
+        passes = _block_reduce(passes.astype(np.int32), k, np.iinfo(np.int32).max, np.min)
+        # blocks made only of padding would otherwise claim int32.max passes
+        passes[passes == np.iinfo(np.int32).max] = 0
+    nu, nv = height.shape
+    observed = np.isfinite(height)
+    ref_m = math.floor(float(height[observed].min()) * 100.0) / 100.0 if observed.any() else 0.0
+    mm = np.full(height.shape, HEIGHT_NAN_U16, dtype="<u2")
+    mm[observed] = np.clip(np.rint((height[observed] - ref_m) * 1000.0), 0, HEIGHT_NAN_U16 - 1)
+    p8 = np.clip(passes, 0, 255).astype(np.uint8)
+    return {
+        "type": "map",
+        "seq": int(snapshot.seq),
+        "t_ns": int(snapshot.t_ns),
+        "scans": int(snapshot.scans),
+        "points": int(snapshot.points),
+        "geometry": {
+            "nu": nu, "nv": nv, "cell_m": g.cell_m * k, "u0_m": g.u0_m, "v0_m": g.v0_m,
+            "length_m": g.length_m, "width_m": g.width_m, "wall_height_m": g.wall_height_m,
+            "wall_thickness_m": g.wall_thickness_m, "back_wall": bool(g.back_wall),
+            "floor_slope": g.floor_slope, "axis_azimuth_deg": g.axis_azimuth_deg, "decimation": k,
+        },
+        "height": {"encoding": "u16le-mm", "ref_m": ref_m, "nan": HEIGHT_NAN_U16,
+                   "data": base64.b64encode(mm.tobytes()).decode("ascii")},
+        "passes": {"encoding": "u8", "data": base64.b64encode(p8.tobytes()).decode("ascii")},
+        "volume": jsonable(volume_status(snapshot.volume)),
+        "pose": jsonable(pose_status(snapshot.pose, g)) if snapshot.pose is not None else None,
+    }
+
+
+class _MapCache:
+    """Encodes each snapshot once, however many tablets are connected."""
+
+    def __init__(self, state: DashboardState):
+        self._state = state
+        self._key: tuple[int, int] | None = None
+        self._encoded: dict | None = None
+
+    def latest(self) -> dict | None:
+        snap = self._state.map_snapshot()
+        if snap is None:
+            return None
+        key = (id(snap), int(snap.seq))
+        if key != self._key:
+            self._encoded = encode_map(snap)
+            self._key = key
+        return self._encoded
+
+
+# ------------------------------------------------------------------ the app
+
+
+def _error(status_code: int, message: str) -> JSONResponse:
+    return JSONResponse({"ok": False, "error": message}, status_code=status_code)
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def create_app(state: DashboardState, web_dir: Path, *, ws_hz: float = 2.0, map_hz: float = 2.0) -> FastAPI:
+    """Build the dashboard app. ``ws_hz`` is ``WebConfig.ws_hz`` (status pushes per second,
+    at least 1 so the tablet's 3 s connection-lost timer never fires on a healthy link)."""
+    web_dir = Path(web_dir)
+    status_period_s = 1.0 / max(1.0, float(ws_hz))
+    map_period_s = 1.0 / max(0.1, float(map_hz))
+    maps = _MapCache(state)
+    app = FastAPI(title="symeterd", docs_url=None, redoc_url=None, openapi_url=None)
+
+    @app.middleware("http")
+    async def no_stale_assets(request: Request, call_next):
+        # After a software update the tablet must not keep running yesterday's app.js from its
+        # cache; revalidation against the ETag is free on the cab LAN.
+        response = await call_next(request)
+        response.headers.setdefault("Cache-Control", "no-cache")
+        return response
+
+    @app.exception_handler(Exception)
+    async def any_error(request: Request, exc: Exception):
+        log.exception("dashboard request %s failed", request.url.path)
+        return _error(500, _describe(exc))
+
+    @app.get("/", include_in_schema=False)
+    async def index():
+        return FileResponse(web_dir / "index.html", media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=web_dir), name="static")
+
+    @app.get("/api/status")
+    async def get_status():
+        try:
+            return JSONResponse(build_status(state))
+        except Exception as exc:
+            log.exception("status() failed")
+            return _error(500, f"status unavailable: {_describe(exc)}")
+
+    @app.get("/api/map")
+    async def get_map():
+        try:
+            encoded = maps.latest()
+        except Exception as exc:
+            log.exception("map encoding failed")
+            return _error(500, f"map unavailable: {_describe(exc)}")
+        if encoded is None:
+            return _error(404, "no map yet: the mapper has not published a snapshot")
+        return JSONResponse(encoded)
+
+    async def _session(action: str, call):
+        try:
+            session = await call()
+        except SessionError as exc:
+            return _error(409, str(exc))
+        except Exception as exc:
+            log.exception("%s session failed", action)
+            return _error(500, f"could not {action} the session: {_describe(exc)}")
+        return JSONResponse({"ok": True, "session": jsonable(session)})
+
+    @app.post("/api/session/start")
+    async def session_start():
+        return await _session("start", state.start_session)
+
+    @app.post("/api/session/stop")
+    async def session_stop():
+        return await _session("stop", state.stop_session)
+
+    @app.get("/api/health")
+    async def health():
+        try:
+            build_status(state)
+        except Exception as exc:
+            return _error(503, _describe(exc))
+        return {"ok": True}
+
+    @app.websocket("/ws")
+    async def ws(websocket: WebSocket):
+        await websocket.accept()
+        sender = asyncio.create_task(_push(websocket, state, maps, status_period_s, map_period_s))
+        try:
+            # The client sends nothing we need; receiving is how a closed socket is noticed
+            # promptly instead of on the next failed send.
+            while True:
+                msg = await websocket.receive()
+                if msg["type"] == "websocket.disconnect":
+                    break
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            sender.cancel()
+            try:
+                await sender
+            except (asyncio.CancelledError, Exception):
+                pass
+
+    return app
+
+
+async def _push(websocket: WebSocket, state: DashboardState, maps: _MapCache,
+                status_period_s: float, map_period_s: float) -> None:
+    """Status every ``status_period_s``; the map when its seq changed, at most every
+    ``map_period_s``. A state error is reported to the client and the loop carries on."""
+    tick_s = min(status_period_s, map_period_s)
+    last_status_s = last_map_s = -math.inf
+    last_map_seq: int | None = None
+    while True:
+        now = time.monotonic()
+        try:
+            if now - last_status_s >= status_period_s * 0.95:
+                last_status_s = now
+                try:
+                    msg = {"type": "status", **build_status(state)}
+                except Exception as exc:
+                    log.exception("status() failed")
+                    msg = {"type": "error", "message": f"status unavailable: {_describe(exc)}"}
+                await websocket.send_json(msg)
+            if now - last_map_s >= map_period_s * 0.95:
+                try:
+                    encoded = maps.latest()
+                except Exception as exc:
+                    log.exception("map encoding failed")
+                    encoded = None
+                    await websocket.send_json({"type": "error", "message": f"map unavailable: {_describe(exc)}"})
+                if encoded is not None and encoded["seq"] != last_map_seq:
+                    await websocket.send_json(encoded)
+                    last_map_seq = encoded["seq"]
+                    last_map_s = now
+        except (WebSocketDisconnect, RuntimeError, OSError):
+            return  # the socket is gone; the receive side ends the handler
+        await asyncio.sleep(max(0.0, tick_s - (time.monotonic() - now)))

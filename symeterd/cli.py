@@ -1,0 +1,128 @@
+"""`symeterd run | demo | check-config` — the command line of the appliance."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import sys
+from pathlib import Path
+
+from .config import Config, ConfigError, load_config
+
+EXIT_CONFIG = 2
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config.toml"
+
+
+def _config_path(arg: str | None) -> Path:
+    if arg:
+        return Path(arg)
+    for candidate in (Path("config.toml"), Path("/etc/symeter/config.toml"), DEFAULT_CONFIG):
+        if candidate.exists():
+            return candidate
+    return Path("config.toml")
+
+
+def _load(arg: str | None) -> Config:
+    path = _config_path(arg)
+    return load_config(path)
+
+
+def _setup_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    cfg = load_config(args.file)
+    print(f"{args.file}: OK ({cfg.silo.name}; lidar {cfg.lidar.host}:{cfg.lidar.port}, "
+          f"IMU {cfg.imu.port} @ {cfg.imu.baudrate}, GNSS {cfg.gnss.port})")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = _load(args.config)  # before importing the daemon: a bad config is reported first
+    from .daemon import Daemon
+
+    if args.data_dir:
+        cfg = cfg.replace(daemon={"data_dir": args.data_dir})
+    _setup_logging(cfg.daemon.log_level)
+    daemon = Daemon(cfg)
+    asyncio.run(daemon.run())
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    cfg = _load(args.config)
+    from .sim.demo import run_demo
+
+    changes: dict = {}
+    if args.scenario:
+        changes["sim"] = {"scenario": args.scenario}
+    if args.seed is not None:
+        changes.setdefault("sim", {})["seed"] = args.seed
+    if args.data_dir:
+        changes["daemon"] = {"data_dir": args.data_dir}
+    if args.port:
+        changes["web"] = {"port": args.port}
+    if changes:
+        cfg = cfg.replace(**changes)
+    _setup_logging("warning" if args.headless else cfg.daemon.log_level)
+    summary = asyncio.run(run_demo(cfg, headless=args.headless, duration_s=args.duration,
+                                   data_dir=args.data_dir))
+    if args.headless:
+        print(json.dumps(summary, sort_keys=True))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="symeterd", description="Symeter: live silo compaction and volume from a packing tractor.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="run the appliance with the real devices named in the config",
+                       description="Run the appliance: read the Hokuyo lidar, Xsens IMU and GNSS receiver of the "
+                                   "config, map the silo and serve the dashboard.")
+    r.add_argument("--config", "-c", help="config file (default: ./config.toml, /etc/symeter/config.toml)")
+    r.add_argument("--data-dir", help="override daemon.data_dir")
+    r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("demo", help="run with the simulated silo and devices (through the real drivers)",
+                       description="Run the appliance against a simulated silo: fake lidar (TCP), IMU and GNSS "
+                                   "(ptys) speaking the real wire protocols, and serve the dashboard.")
+    d.add_argument("--config", "-c", help="config file (default: ./config.toml)")
+    d.add_argument("--headless", action="store_true",
+                   help="no dashboard; run --duration simulated seconds as fast as possible and print a JSON summary")
+    d.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds to run (default: forever with the UI, 60 headless)")
+    d.add_argument("--scenario", help="named scenario (default: sim.scenario from the config)")
+    d.add_argument("--seed", type=int, help="random seed")
+    d.add_argument("--data-dir", help="where the SQLite file goes (default: a new temporary directory)")
+    d.add_argument("--port", type=int, help="dashboard port (default: web.port)")
+    d.set_defaults(func=cmd_demo)
+
+    c = sub.add_parser("check-config", help="validate a config file",
+                       description="Validate a config file: exit 0 if valid, 2 with the file, key, found and "
+                                   "expected value otherwise.")
+    c.add_argument("file", help="config.toml to check")
+    c.set_defaults(func=cmd_check_config)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"symeterd: invalid configuration: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,507 @@
+"""Composition root: builds every component from the config and wires them (DESIGN §3).
+
+One asyncio loop owns all I/O (drivers, the dashboard's uvicorn, periodic storage). Two
+worker threads run the numeric stages: localization (IMU + GNSS -> poses) and mapping
+(scans + poses -> grid -> compaction -> volume). Between them, bounded queues that drop
+their oldest item when full and count it, so a slow stage never blocks a driver. The
+mapping worker publishes immutable snapshots that the API, the 3D view and the store read.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import signal
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+from . import geo
+from .config import Config
+from .drivers.gnss import GnssDriver
+from .drivers.hokuyo import HokuyoDriver
+from .drivers.xsens import XsensDriver
+from .messages import Event, GnssFix, ImuSample, LidarScan, MapSnapshot, Pose, Severity
+from .pipeline.localization import Localizer
+from .pipeline.mapper import Mapper
+from .sdnotify import Notifier
+from .store.db import Store
+from .timebase import Clock, MonotonicClock
+
+log = logging.getLogger("symeterd")
+
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+# ------------------------------------------------------------------ queues and workers
+
+
+class DropOldestQueue:
+    """A bounded FIFO between the loop and a worker thread; full -> the oldest item goes."""
+
+    def __init__(self, maxsize: int, name: str):
+        self.name = name
+        self.maxsize = maxsize
+        self._items: collections.deque = collections.deque()
+        self._cond = threading.Condition()
+        self.put_count = 0
+        self.done_count = 0
+        self.dropped = 0
+
+    def put(self, item: Any) -> None:
+        with self._cond:
+            if len(self._items) >= self.maxsize:
+                self._items.popleft()
+                self.dropped += 1
+                self.done_count += 1  # a dropped item is finished with
+            self._items.append(item)
+            self.put_count += 1
+            self._cond.notify()
+
+    def get(self, timeout: float) -> Any:
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def task_done(self) -> None:
+        with self._cond:
+            self.done_count += 1
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+    @property
+    def unfinished(self) -> int:
+        return self.put_count - self.done_count
+
+    def stats(self) -> dict:
+        return {"size": self.qsize(), "max": self.maxsize, "dropped": self.dropped, "total": self.put_count}
+
+
+@dataclass(frozen=True)
+class _ResetPasses:
+    """Control message to the mapping worker: a new session starts counting passes."""
+
+
+class _Worker(threading.Thread):
+    """Runs ``handle(item)`` for every item of a queue until stopped; never dies of a bad item."""
+
+    def __init__(self, name: str, queue: DropOldestQueue, handle: Callable[[Any], None], on_error: Callable[[str], None]):
+        super().__init__(name=name, daemon=True)
+        self.queue = queue
+        self._handle = handle
+        self._on_error = on_error
+        self._stop_flag = threading.Event()
+        self.errors = 0
+
+    def run(self) -> None:
+        while not self._stop_flag.is_set():
+            item = self.queue.get(timeout=0.1)
+            if item is None:
+                continue
+            try:
+                self._handle(item)
+            except Exception as exc:  # a bug in a stage must not stop the appliance
+                self.errors += 1
+                log.exception("%s: error on %s", self.name, type(item).__name__)
+                self._on_error(f"{type(exc).__name__}: {exc}")
+            finally:
+                self.queue.task_done()
+
+    def stop(self) -> None:
+        self._stop_flag.set()
+
+
+class _NoSignalServer:
+    """uvicorn.Server that leaves signal handling to the daemon (DESIGN §3)."""
+
+    @staticmethod
+    def build(app, host: str, port: int):
+        import uvicorn
+
+        class Server(uvicorn.Server):
+            @contextlib.contextmanager
+            def capture_signals(self):
+                yield
+
+        config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off", access_log=False)
+        return Server(config)
+
+
+# ------------------------------------------------------------------ the daemon
+
+
+class Daemon:
+    """The appliance. ``await run()`` until ``request_stop()`` (or a signal)."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        clock: Clock | None = None,
+        *,
+        serve_ui: bool = True,
+        install_signals: bool = True,
+        db_path: str | Path | None = None,
+    ):
+        self.cfg = cfg
+        self.clock = clock or MonotonicClock()
+        self.serve_ui = serve_ui
+        self.install_signals = install_signals
+        self.db_path = Path(db_path) if db_path else Path(cfg.daemon.data_dir) / "symeter.sqlite"
+        self.grid = geo.SiloGrid.from_config(cfg.silo)
+        self.site = geo.SiteFrame(cfg.silo.datum_lat_deg, cfg.silo.datum_lon_deg, cfg.silo.datum_h_m)
+
+        self.loc_queue = DropOldestQueue(cfg.daemon.queue_size, "localization")
+        self.map_queue = DropOldestQueue(cfg.daemon.queue_size, "mapping")
+        self.localizer = Localizer(cfg.mounts, self.site)
+        self.mapper = Mapper(cfg)
+
+        self.lidar = HokuyoDriver(cfg.lidar, self.clock, self._emit, name="lidar")
+        self.imu = XsensDriver(cfg.imu, self.clock, self._emit, name="imu")
+        self.gnss = GnssDriver(cfg.gnss, self.clock, self._emit, name="gnss")
+        self.rtcm_relay = None
+
+        self.counts = collections.Counter()
+        self.events: collections.deque[Event] = collections.deque(maxlen=200)
+        self._events_to_store: list[Event] = []
+        self._snapshot: MapSnapshot | None = None
+        self._snapshot_lock = threading.Lock()
+        self.session_id: int | None = None
+        self.session_started_utc: str | None = None
+        self.silo_id: int | None = None
+        self.store: Store | None = None
+        self._db_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="store")
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
+        self._workers: list[_Worker] = []
+        self._last_publish_wall = 0.0
+        self.notifier = Notifier()
+        self.view3d = None
+        self.web_server = None
+        self.started = asyncio.Event()
+
+    # -------------------------------------------------------------- message routing (loop thread)
+
+    def _emit(self, msg: Any) -> None:
+        if isinstance(msg, LidarScan):
+            self.counts["scans"] += 1
+            self.map_queue.put(msg)
+        elif isinstance(msg, ImuSample):
+            self.counts["imu_samples"] += 1
+            self.loc_queue.put(msg)
+        elif isinstance(msg, GnssFix):
+            self.counts["gnss_fixes"] += 1
+            self.loc_queue.put(msg)
+        elif isinstance(msg, Event):
+            self._record_event(msg)
+        else:
+            self.counts["other_messages"] += 1
+
+    def _record_event(self, ev: Event) -> None:
+        self.events.append(ev)
+        self._events_to_store.append(ev)
+        level = {Severity.INFO: logging.INFO, Severity.WARNING: logging.WARNING, Severity.ERROR: logging.ERROR}[ev.severity]
+        log.log(level, "[%s] %s", ev.source, ev.message)
+
+    def event(self, source: str, kind: str, severity: Severity, message: str, **data: Any) -> None:
+        self._record_event(Event(self.clock.now_ns(), source, kind, severity, message, data))
+
+    def _event_from_thread(self, ev: Event) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(self._record_event, ev)
+
+    # -------------------------------------------------------------- worker bodies (worker threads)
+
+    def _handle_localization(self, msg: Any) -> None:
+        for out in self.localizer.update(msg):
+            if isinstance(out, Pose):
+                self.map_queue.put(out)
+            elif isinstance(out, Event):
+                self._event_from_thread(out)
+
+    def _handle_mapping(self, msg: Any) -> None:
+        if isinstance(msg, _ResetPasses):
+            self.mapper.reset_passes()
+        else:
+            self.mapper.update(msg)
+        now = time.monotonic()
+        if now - self._last_publish_wall >= 1.0 / self.cfg.daemon.publish_hz:
+            self._publish()
+
+    def _publish(self) -> None:
+        snap = self.mapper.snapshot()
+        with self._snapshot_lock:
+            self._snapshot = snap
+        self._last_publish_wall = time.monotonic()
+
+    def _worker_error(self, source: str) -> Callable[[str], None]:
+        def report(text: str) -> None:
+            self._event_from_thread(Event(self.clock.now_ns(), source, "stage_error", Severity.ERROR,
+                                          f"{source} stage error ({text}); the item was skipped", {}))
+        return report
+
+    # -------------------------------------------------------------- state for the dashboard
+
+    def map_snapshot(self) -> MapSnapshot | None:
+        with self._snapshot_lock:
+            return self._snapshot
+
+    def status(self) -> dict:
+        snap = self.map_snapshot()
+        pose = None
+        volume = None
+        if snap is not None:
+            if snap.pose is not None:
+                p = snap.pose
+                uv = self.grid.site_to_silo(p.position_m)
+                r, pi, y = geo.quat_to_euler(p.quat_wxyz)
+                heading_deg = (90.0 - float(geo.np.degrees(y))) % 360.0
+                silo_heading_deg = float(geo.np.degrees(y - self.grid.yaw_rad))
+                pose = {
+                    "u_m": float(uv[0]), "v_m": float(uv[1]), "z_m": float(p.position_m[2]),
+                    "heading_deg": heading_deg, "silo_heading_deg": silo_heading_deg,
+                    "roll_deg": float(geo.np.degrees(r)), "pitch_deg": float(geo.np.degrees(pi)),
+                    "fix": p.fix.label,
+                }
+            v = snap.volume
+            volume = {
+                "volume_m3": v.volume_m3, "std_m3": v.std_m3, "coverage": v.coverage,
+                "observed_area_m2": v.observed_area_m2, "unobserved_area_m2": v.unobserved_area_m2,
+                "mass_t": v.volume_m3 * self.cfg.silo.density_kg_m3 / 1000.0,
+            }
+        session = None
+        if self.session_id is not None:
+            session = {"id": self.session_id, "started_utc": self.session_started_utc, "running": True}
+        view3d_url = None
+        if self.view3d is not None:
+            view3d_url = f":{self.cfg.web.view3d_port}/"
+        return {
+            "silo": {
+                "name": self.cfg.silo.name, "length_m": self.cfg.silo.length_m, "width_m": self.cfg.silo.width_m,
+                "wall_height_m": self.cfg.silo.wall_height_m, "wall_thickness_m": self.cfg.silo.wall_thickness_m,
+            },
+            "session": session,
+            "sensors": {"lidar": self.lidar.status(), "imu": self.imu.status(), "gnss": self.gnss.status()},
+            "pose": pose,
+            "volume": volume,
+            "queues": {"localization": self.loc_queue.stats(), "mapping": self.map_queue.stats()},
+            "counts": dict(self.counts),
+            "mapper": dict(self.mapper.counters) if snap is not None else {},
+            "events": [
+                {
+                    "t_utc": _utc_of(self.clock, e.t_ns), "source": e.source, "kind": e.kind,
+                    "severity": e.severity.value, "message": e.message,
+                }
+                for e in list(self.events)[-20:]
+            ],
+            "view3d_url": view3d_url,
+        }
+
+    async def _db(self, fn: Callable, *args: Any) -> Any:
+        return await asyncio.get_running_loop().run_in_executor(self._db_executor, fn, *args)
+
+    async def start_session(self) -> dict:
+        if self.session_id is not None:
+            return {"ok": True, "session_id": self.session_id, "message": "session already running"}
+        t = self.clock.now_ns()
+        settings = {"tractor_mass_kg": self.cfg.tractor.mass_kg, "cell_m": self.cfg.silo.cell_m,
+                    "density_kg_m3": self.cfg.silo.density_kg_m3}
+        self.session_id = await self._db(self.store.start_session, self.silo_id, self.cfg.tractor.name,
+                                         self.cfg.silo.crop, settings, t)
+        self.session_started_utc = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        self.map_queue.put(_ResetPasses())
+        self.event("session", "start", Severity.INFO, f"Session {self.session_id} started on {self.cfg.silo.name}.",
+                   session_id=self.session_id)
+        return {"ok": True, "session_id": self.session_id}
+
+    async def stop_session(self) -> dict:
+        if self.session_id is None:
+            return {"ok": True, "session_id": None, "message": "no session running"}
+        sid = self.session_id
+        snap = self.map_snapshot()
+        if snap is not None:
+            await self._db(self.store.add_snapshot, sid, snap)
+        await self._db(self.store.stop_session, sid, self.clock.now_ns())
+        self.session_id = None
+        self.session_started_utc = None
+        self.event("session", "stop", Severity.INFO, f"Session {sid} stopped.", session_id=sid)
+        return {"ok": True, "session_id": sid}
+
+    # -------------------------------------------------------------- pipeline flow control
+
+    def pipeline_backlog(self) -> int:
+        """Items queued for the workers and not yet processed (the simulator throttles on it)."""
+        return self.loc_queue.unfinished + self.map_queue.unfinished
+
+    async def drain(self, timeout_s: float = 30.0) -> None:
+        """Wait (wall time) until the workers have processed everything queued, then publish."""
+        deadline = time.monotonic() + timeout_s
+        while self.pipeline_backlog() > 0 and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
+        await asyncio.to_thread(self._publish_after_drain)
+
+    def _publish_after_drain(self) -> None:
+        # the mapping worker may be mid-item; one more publish after it settles is enough
+        self._publish()
+
+    # -------------------------------------------------------------- periodic tasks
+
+    async def _every(self, period_s: float, fn: Callable[[], Any], wall: bool = False) -> None:
+        while True:
+            if wall:
+                await asyncio.sleep(period_s)
+            else:
+                await self.clock.sleep(period_s)
+            try:
+                result = fn()
+                if asyncio.iscoroutine(result):
+                    await result
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                log.exception("periodic task failed")
+                self.event("daemon", "task_error", Severity.ERROR, f"Periodic task failed: {exc}")
+
+    async def _store_snapshot(self) -> None:
+        snap = self.map_snapshot()
+        if self.session_id is not None and snap is not None:
+            await self._db(self.store.add_snapshot, self.session_id, snap)
+
+    async def _store_timeseries(self) -> None:
+        snap = self.map_snapshot()
+        if self.session_id is not None and snap is not None:
+            mass_t = snap.volume.volume_m3 * self.cfg.silo.density_kg_m3 / 1000.0
+            await self._db(self.store.add_timeseries, self.session_id, snap.t_ns, snap.volume, mass_t)
+
+    async def _flush_events(self) -> None:
+        if self._events_to_store and self.store is not None:
+            batch, self._events_to_store = self._events_to_store, []
+            await self._db(self.store.add_events, self.session_id, batch)
+
+    async def _update_view3d(self) -> None:
+        snap = self.map_snapshot()
+        if self.view3d is not None and snap is not None:
+            await asyncio.to_thread(self.view3d.update, snap)
+
+    def _watchdog(self) -> None:
+        # only ping while the workers are alive: a hung pipeline should get us restarted
+        if all(w.is_alive() for w in self._workers):
+            self.notifier.watchdog()
+
+    async def _supervise(self, name: str, coro_fn: Callable[[], Any]) -> None:
+        """Run a driver forever; a driver bug is reported and the driver restarted."""
+        while True:
+            try:
+                await coro_fn()
+                self.event(name, "exited", Severity.WARNING, f"{name} driver stopped by itself; restarting it.")
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                log.exception("%s driver crashed", name)
+                self.event(name, "crashed", Severity.ERROR, f"{name} driver failed ({exc}); restarting it in 1 s.")
+            await self.clock.sleep(1.0)
+
+    # -------------------------------------------------------------- lifecycle
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        self.store = await self._db(Store, self.db_path)
+        self.silo_id = await self._db(self.store.ensure_silo, self.cfg.silo)
+        for row in await self._db(self.store.running_sessions):
+            await self._db(self.store.stop_session, row["id"], self.clock.now_ns(), "interrupted")
+            self.event("session", "interrupted", Severity.WARNING,
+                       f"Session {row['id']} was still open from an earlier run (power cut?); it is closed as interrupted.")
+        self._workers = [
+            _Worker("localization", self.loc_queue, self._handle_localization, self._worker_error("localization")),
+            _Worker("mapping", self.map_queue, self._handle_mapping, self._worker_error("mapping")),
+        ]
+        for w in self._workers:
+            w.start()
+        spawn = asyncio.get_running_loop().create_task
+        self._tasks += [
+            spawn(self._supervise("lidar", self.lidar.run), name="lidar"),
+            spawn(self._supervise("imu", self.imu.run), name="imu"),
+            spawn(self._supervise("gnss", self.gnss.run), name="gnss"),
+            spawn(self._every(self.cfg.daemon.snapshot_interval_s, self._store_snapshot), name="snapshots"),
+            spawn(self._every(1.0, self._store_timeseries), name="timeseries"),
+            spawn(self._every(1.0, self._flush_events), name="events"),
+        ]
+        if self.notifier.watchdog_interval_s:
+            self._tasks.append(spawn(self._every(self.notifier.watchdog_interval_s, self._watchdog, wall=True)))
+        if self.serve_ui:
+            await self._start_ui()
+        if self.install_signals:
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, self.request_stop)
+        self.notifier.ready(f"serving {self.cfg.silo.name}")
+        self.event("daemon", "started", Severity.INFO, "Symeter started.")
+        self.started.set()
+
+    async def _start_ui(self) -> None:
+        from .api import create_app
+
+        if self.cfg.web.view3d:
+            from .view3d import View3D
+
+            try:
+                self.view3d = View3D(self.cfg.web.host, self.cfg.web.view3d_port)
+                await asyncio.to_thread(self.view3d.start)
+                self._tasks.append(asyncio.get_running_loop().create_task(
+                    self._every(1.0, self._update_view3d, wall=True), name="view3d"))
+            except OSError as exc:
+                self.view3d = None
+                self.event("view3d", "unavailable", Severity.WARNING,
+                           f"3D view could not start on port {self.cfg.web.view3d_port} ({exc}).")
+        app = create_app(self, WEB_DIR)
+        self.web_server = _NoSignalServer.build(app, self.cfg.web.host, self.cfg.web.port)
+        self._tasks.append(asyncio.get_running_loop().create_task(self.web_server.serve(), name="web"))
+
+    async def shutdown(self) -> None:
+        self.notifier.stopping()
+        if self.web_server is not None:
+            self.web_server.should_exit = True
+        if self.session_id is not None and self.store is not None:
+            snap = self.map_snapshot()
+            if snap is not None:
+                await self._db(self.store.add_snapshot, self.session_id, snap)
+        await self._flush_events()
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+        for w in self._workers:
+            w.stop()
+        for w in self._workers:
+            await asyncio.to_thread(w.join, 2.0)
+        if self.view3d is not None:
+            await asyncio.to_thread(self.view3d.stop)
+        if self.store is not None:
+            await self._db(self.store.close)
+        self._db_executor.shutdown(wait=True)
+
+    async def run(self) -> None:
+        await self.start()
+        try:
+            await self._stop.wait()
+        finally:
+            await self.shutdown()
+
+
+def _utc_of(clock: Clock, t_ns: int) -> str:
+    """Wall-clock UTC of a monotonic timestamp, for display and records only."""
+    offset_s = (t_ns - clock.now_ns()) * 1e-9
+    return datetime.fromtimestamp(time.time() + offset_s, timezone.utc).isoformat(timespec="seconds")

@@ -1,0 +1,311 @@
+"""WGS84 <-> ECEF <-> site ENU, rotations and quaternions (DESIGN §5).
+
+Conventions: quaternions are (w, x, y, z), Hamilton product, active rotation: ``q`` maps
+a vector expressed in frame A to frame B when it is "rotation A -> B". Euler angles are
+roll (about x), pitch (about y), yaw (about z), applied as R = Rz(yaw) Ry(pitch) Rx(roll).
+WGS84 constants from NIMA TR8350.2 (a = 6378137 m, f = 1/298.257223563).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+WGS84_A = 6378137.0
+WGS84_F = 1.0 / 298.257223563
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
+WGS84_B = WGS84_A * (1.0 - WGS84_F)
+WGS84_EP2 = (WGS84_A**2 - WGS84_B**2) / WGS84_B**2
+
+
+# ------------------------------------------------------------------ geodetic <-> ECEF
+
+
+def geodetic_to_ecef(lat_deg, lon_deg, h_m) -> np.ndarray:
+    lat = np.radians(lat_deg)
+    lon = np.radians(lon_deg)
+    s, c = np.sin(lat), np.cos(lat)
+    n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * s * s)
+    return np.stack(
+        [(n + h_m) * c * np.cos(lon), (n + h_m) * c * np.sin(lon), (n * (1.0 - WGS84_E2) + h_m) * s], axis=-1
+    )
+
+
+def ecef_to_geodetic(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bowring's method with two refinement iterations: sub-millimetre at the Earth's surface."""
+    xyz = np.asarray(xyz, dtype=float)
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    lon = np.arctan2(y, x)
+    p = np.hypot(x, y)
+    theta = np.arctan2(z * WGS84_A, p * WGS84_B)
+    lat = np.arctan2(z + WGS84_EP2 * WGS84_B * np.sin(theta) ** 3, p - WGS84_E2 * WGS84_A * np.cos(theta) ** 3)
+    for _ in range(2):
+        s = np.sin(lat)
+        n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * s * s)
+        h = p / np.cos(lat) - n
+        lat = np.arctan2(z, p * (1.0 - WGS84_E2 * n / (n + h)))
+    s = np.sin(lat)
+    n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * s * s)
+    h = p / np.cos(lat) - n
+    return np.degrees(lat), np.degrees(lon), h
+
+
+def ecef_to_enu_matrix(lat_deg: float, lon_deg: float) -> np.ndarray:
+    """Rows are the E, N, U unit vectors in ECEF."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
+
+
+@dataclass(frozen=True)
+class SiteFrame:
+    """Local ENU frame at a datum (lat, lon, ellipsoidal height)."""
+
+    lat_deg: float
+    lon_deg: float
+    h_m: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "_origin", geodetic_to_ecef(self.lat_deg, self.lon_deg, self.h_m))
+        object.__setattr__(self, "_r", ecef_to_enu_matrix(self.lat_deg, self.lon_deg))
+
+    def geodetic_to_enu(self, lat_deg, lon_deg, h_m) -> np.ndarray:
+        d = geodetic_to_ecef(lat_deg, lon_deg, h_m) - self._origin
+        return d @ self._r.T
+
+    def enu_to_geodetic(self, enu) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        xyz = np.asarray(enu, dtype=float) @ self._r + self._origin
+        return ecef_to_geodetic(xyz)
+
+
+# ------------------------------------------------------------------ rotations
+
+
+def quat_normalize(q) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_mul(a, b) -> np.ndarray:
+    """Hamilton product a * b (apply b first, then a)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj(q) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    q = quat_normalize(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    m = np.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        axis=-1,
+    )
+    return m.reshape(q.shape[:-1] + (3, 3))
+
+
+def matrix_to_quat(m) -> np.ndarray:
+    """Shepperd's method (numerically stable for every rotation)."""
+    m = np.asarray(m, dtype=float)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    return q if q[0] >= 0 else -q
+
+
+def euler_to_quat(roll_rad, pitch_rad, yaw_rad) -> np.ndarray:
+    """q = qz(yaw) * qy(pitch) * qx(roll)."""
+    cr, sr = np.cos(np.asarray(roll_rad) / 2), np.sin(np.asarray(roll_rad) / 2)
+    cp, sp = np.cos(np.asarray(pitch_rad) / 2), np.sin(np.asarray(pitch_rad) / 2)
+    cy, sy = np.cos(np.asarray(yaw_rad) / 2), np.sin(np.asarray(yaw_rad) / 2)
+    return np.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=-1,
+    )
+
+
+def quat_to_euler(q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`euler_to_quat`: (roll, pitch, yaw) in radians."""
+    q = quat_normalize(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def quat_from_axis_angle(axis, angle_rad) -> np.ndarray:
+    axis = np.asarray(axis, dtype=float)
+    axis = axis / np.linalg.norm(axis)
+    h = 0.5 * angle_rad
+    return np.concatenate([[math.cos(h)], math.sin(h) * axis])
+
+
+def quat_rotate(q, v) -> np.ndarray:
+    """Rotate vector(s) v (..., 3) by q."""
+    return np.asarray(v, dtype=float) @ quat_to_matrix(q).T
+
+
+def quat_slerp(q0, q1, f: float) -> np.ndarray:
+    q0 = quat_normalize(q0)
+    q1 = quat_normalize(q1)
+    d = float(np.dot(q0, q1))
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        return quat_normalize(q0 + f * (q1 - q0))
+    th = math.acos(d)
+    return (math.sin((1 - f) * th) * q0 + math.sin(f * th) * q1) / math.sin(th)
+
+
+def mount_quat(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """Rotation sensor -> vehicle for a mount given in degrees."""
+    return euler_to_quat(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
+
+
+def wrap_deg(a):
+    """Wrap an angle to (-180, 180]."""
+    return -((-np.asarray(a, dtype=float) + 180.0) % 360.0 - 180.0)
+
+
+def azimuth_to_enu_yaw_rad(azimuth_deg: float) -> float:
+    """Compass azimuth (clockwise from north) -> ENU yaw (counter-clockwise from east)."""
+    return math.radians(90.0 - azimuth_deg)
+
+
+# NWU (x north, y west, z up) -> ENU: E = -W, N = N, U = U.
+R_ENU_FROM_NWU = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+Q_ENU_FROM_NWU = matrix_to_quat(R_ENU_FROM_NWU)
+
+
+# ------------------------------------------------------------------ the silo frame and its grid
+
+
+@dataclass(frozen=True)
+class SiloGrid:
+    """The silo frame and the elevation grid laid over it.
+
+    Silo frame: origin at the datum (centre of the open end, on the floor), ``u`` along the
+    silo axis from the open end inwards, ``v`` to the left of ``u``, z up (the site frame's
+    up; the silo frame is the site ENU frame turned about z). Cell ``(iu, iv)`` spans
+    ``u0_m + iu*cell_m .. +cell_m`` and ``v0_m + iv*cell_m .. +cell_m``; grid arrays are
+    indexed ``[iu, iv]``.
+    """
+
+    axis_azimuth_deg: float
+    cell_m: float
+    u0_m: float
+    v0_m: float
+    nu: int
+    nv: int
+    length_m: float  # inside length (volume footprint is 0 <= u <= length_m)
+    width_m: float  # inside width (|v| <= width_m / 2)
+    wall_height_m: float
+    wall_thickness_m: float
+    floor_slope: float  # rise per metre of u (dimensionless)
+    back_wall: bool = True
+
+    @classmethod
+    def from_config(cls, silo) -> "SiloGrid":
+        c = silo.cell_m
+        u0 = -silo.margin_m
+        u1 = silo.length_m + (silo.wall_thickness_m if silo.back_wall else silo.margin_m)
+        # cell edges fall on the inner wall faces; whole cells cover the walls beyond them
+        n_wall = int(math.ceil(round(silo.wall_thickness_m / c, 6)))
+        n_inside = int(math.ceil(round(silo.width_m / c, 6)))
+        nv = n_inside + 2 * n_wall
+        nu = int(math.ceil(round((u1 - u0) / c, 6)))
+        return cls(
+            axis_azimuth_deg=silo.axis_azimuth_deg, cell_m=c, u0_m=u0, v0_m=-(n_inside / 2 + n_wall) * c, nu=nu, nv=nv,
+            length_m=silo.length_m, width_m=silo.width_m, wall_height_m=silo.wall_height_m,
+            wall_thickness_m=silo.wall_thickness_m, floor_slope=silo.floor_slope_pct / 100.0,
+            back_wall=silo.back_wall,
+        )
+
+    # unit vectors of u and v in site (E, N)
+    @property
+    def u_axis(self) -> np.ndarray:
+        a = math.radians(self.axis_azimuth_deg)
+        return np.array([math.sin(a), math.cos(a)])
+
+    @property
+    def v_axis(self) -> np.ndarray:
+        a = math.radians(self.axis_azimuth_deg)
+        return np.array([-math.cos(a), math.sin(a)])
+
+    @property
+    def yaw_rad(self) -> float:
+        """ENU yaw of the u axis."""
+        return azimuth_to_enu_yaw_rad(self.axis_azimuth_deg)
+
+    def site_to_silo(self, en) -> np.ndarray:
+        """(..., 2+) site E, N (extra columns ignored) -> (..., 2) silo u, v."""
+        en = np.asarray(en, dtype=float)[..., :2]
+        return np.stack([en @ self.u_axis, en @ self.v_axis], axis=-1)
+
+    def silo_to_site(self, uv) -> np.ndarray:
+        uv = np.asarray(uv, dtype=float)
+        return uv[..., :1] * self.u_axis + uv[..., 1:2] * self.v_axis
+
+    def cell_of(self, uv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cell indices (iu, iv) of silo points and a mask of those inside the grid."""
+        uv = np.asarray(uv, dtype=float)
+        iu = np.floor((uv[..., 0] - self.u0_m) / self.cell_m).astype(np.int64)
+        iv = np.floor((uv[..., 1] - self.v0_m) / self.cell_m).astype(np.int64)
+        ok = (iu >= 0) & (iu < self.nu) & (iv >= 0) & (iv < self.nv)
+        return iu, iv, ok
+
+    def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """(U, V) arrays of shape (nu, nv) with each cell's centre in the silo frame."""
+        u = self.u0_m + (np.arange(self.nu) + 0.5) * self.cell_m
+        v = self.v0_m + (np.arange(self.nv) + 0.5) * self.cell_m
+        return np.meshgrid(u, v, indexing="ij")
+
+    def floor_z(self, u) -> np.ndarray:
+        """Floor height (site z) at silo coordinate u; flat apron outside the open end."""
+        return self.floor_slope * np.clip(np.asarray(u, dtype=float), 0.0, self.length_m)
+
+    def inside_mask(self) -> np.ndarray:
+        """Cells whose centre lies inside the walls: the volume footprint."""
+        u, v = self.cell_centres()
+        return (u > 0) & (u < self.length_m) & (np.abs(v) < self.width_m / 2)
+
+    @property
+    def cell_area_m2(self) -> float:
+        return self.cell_m * self.cell_m

@@ -1,0 +1,211 @@
+"""SQLite storage through sqlite-utils (DESIGN §7).
+
+One file per appliance, WAL mode so the dashboard can read while the daemon writes and a
+power cut loses at most the last transaction. Tables:
+
+* ``silos``       one row per silo: datum and geometry (every session of a silo shares its cells)
+* ``sessions``    one packing session: silo, tractor, crop, settings, start/stop, state
+* ``snapshots``   periodic compressed copies of the grid layers of a session
+* ``timeseries``  volume, uncertainty, coverage and mass over time
+* ``events``      sensor faults, fix changes, operator actions
+
+The :class:`Store` is not thread-safe: the daemon uses it from one dedicated thread.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import sqlite3
+import time
+import zlib
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sqlite_utils
+
+from ..messages import Event, MapSnapshot
+
+SCHEMA_VERSION = 1
+
+_LAYERS = ("height_m", "variance_m2", "count", "passes", "last_seen_ns")
+
+
+def utc_now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+def encode_layers(snap: MapSnapshot) -> bytes:
+    """The grid layers of a snapshot as one zlib-compressed .npz blob."""
+    buf = io.BytesIO()
+    np.savez(buf, **{name: getattr(snap, name) for name in _LAYERS})
+    return zlib.compress(buf.getvalue(), 6)
+
+
+def decode_layers(blob: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(zlib.decompress(blob))) as npz:
+        return {name: npz[name] for name in npz.files}
+
+
+class Store:
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        conn = sqlite3.connect(str(self.path), check_same_thread=False, timeout=10.0)
+        self.db = sqlite_utils.Database(conn)
+        self.db.enable_wal()
+        self.db.execute("PRAGMA synchronous=NORMAL")
+        self._migrate()
+
+    # ------------------------------------------------------------------ schema
+
+    def _migrate(self) -> None:
+        db = self.db
+        if "meta" not in db.table_names():
+            db["meta"].create({"key": str, "value": str}, pk="key")
+            db["meta"].insert({"key": "schema_version", "value": str(SCHEMA_VERSION)})
+        db["silos"].create(
+            {
+                "id": int, "name": str, "datum_lat_deg": float, "datum_lon_deg": float, "datum_h_m": float,
+                "axis_azimuth_deg": float, "length_m": float, "width_m": float, "wall_height_m": float,
+                "wall_thickness_m": float, "floor_slope_pct": float, "back_wall": int, "created_utc": str,
+            },
+            pk="id", if_not_exists=True,
+        )
+        db["silos"].create_index(["name"], unique=True, if_not_exists=True)
+        db["sessions"].create(
+            {
+                "id": int, "silo_id": int, "tractor": str, "crop": str, "settings_json": str,
+                "started_utc": str, "stopped_utc": str, "t_start_ns": int, "t_stop_ns": int, "state": str,
+            },
+            pk="id", foreign_keys=[("silo_id", "silos")], if_not_exists=True,
+        )
+        db["snapshots"].create(
+            {
+                "id": int, "session_id": int, "t_ns": int, "utc": str, "seq": int, "nu": int, "nv": int,
+                "cell_m": float, "u0_m": float, "v0_m": float, "volume_m3": float, "volume_std_m3": float,
+                "coverage": float, "layers": bytes,
+            },
+            pk="id", foreign_keys=[("session_id", "sessions")], if_not_exists=True,
+        )
+        db["snapshots"].create_index(["session_id", "t_ns"], if_not_exists=True)
+        db["timeseries"].create(
+            {
+                "session_id": int, "t_ns": int, "utc": str, "volume_m3": float, "volume_std_m3": float,
+                "coverage": float, "unobserved_area_m2": float, "mass_t": float,
+            },
+            foreign_keys=[("session_id", "sessions")], if_not_exists=True,
+        )
+        db["timeseries"].create_index(["session_id", "t_ns"], if_not_exists=True)
+        db["events"].create(
+            {
+                "id": int, "session_id": int, "t_ns": int, "utc": str, "source": str, "kind": str,
+                "severity": str, "message": str, "data_json": str,
+            },
+            pk="id", if_not_exists=True,
+        )
+
+    # ------------------------------------------------------------------ silos and sessions
+
+    def ensure_silo(self, silo_cfg) -> int:
+        """The id of the silo named in the config, creating its record on first use.
+
+        The geometry of an existing silo record is kept: its datum must not move between
+        sessions, or the sessions would not land in the same cells.
+        """
+        rows = list(self.db["silos"].rows_where("name = ?", [silo_cfg.name]))
+        if rows:
+            return int(rows[0]["id"])
+        fields = {f.name: getattr(silo_cfg, f.name) for f in dataclasses.fields(silo_cfg)}
+        record = {k: fields[k] for k in (
+            "name", "datum_lat_deg", "datum_lon_deg", "datum_h_m", "axis_azimuth_deg", "length_m",
+            "width_m", "wall_height_m", "wall_thickness_m", "floor_slope_pct")}
+        record["back_wall"] = int(silo_cfg.back_wall)
+        record["created_utc"] = utc_now_iso()
+        return int(self.db["silos"].insert(record).last_pk)
+
+    def silo(self, silo_id: int) -> dict:
+        return dict(self.db["silos"].get(silo_id))
+
+    def start_session(self, silo_id: int, tractor: str, crop: str, settings: dict, t_ns: int) -> int:
+        row = {
+            "silo_id": silo_id, "tractor": tractor, "crop": crop,
+            "settings_json": json.dumps(settings, default=str), "started_utc": utc_now_iso(),
+            "stopped_utc": None, "t_start_ns": int(t_ns), "t_stop_ns": None, "state": "running",
+        }
+        return int(self.db["sessions"].insert(row).last_pk)
+
+    def stop_session(self, session_id: int, t_ns: int, state: str = "stopped") -> None:
+        self.db["sessions"].update(
+            session_id, {"stopped_utc": utc_now_iso(), "t_stop_ns": int(t_ns), "state": state}
+        )
+
+    def session(self, session_id: int) -> dict:
+        return dict(self.db["sessions"].get(session_id))
+
+    def sessions(self, silo_id: int | None = None) -> list[dict]:
+        if silo_id is None:
+            return [dict(r) for r in self.db["sessions"].rows_where(order_by="id")]
+        return [dict(r) for r in self.db["sessions"].rows_where("silo_id = ?", [silo_id], order_by="id")]
+
+    def running_sessions(self) -> list[dict]:
+        return [dict(r) for r in self.db["sessions"].rows_where("state = 'running'", order_by="id")]
+
+    # ------------------------------------------------------------------ data
+
+    def add_snapshot(self, session_id: int, snap: MapSnapshot) -> int:
+        g = snap.grid
+        row = {
+            "session_id": session_id, "t_ns": int(snap.t_ns), "utc": utc_now_iso(), "seq": int(snap.seq),
+            "nu": int(g.nu), "nv": int(g.nv), "cell_m": float(g.cell_m), "u0_m": float(g.u0_m),
+            "v0_m": float(g.v0_m), "volume_m3": float(snap.volume.volume_m3),
+            "volume_std_m3": float(snap.volume.std_m3), "coverage": float(snap.volume.coverage),
+            "layers": encode_layers(snap),
+        }
+        return int(self.db["snapshots"].insert(row).last_pk)
+
+    def latest_snapshot(self, session_id: int) -> dict | None:
+        rows = list(self.db["snapshots"].rows_where("session_id = ?", [session_id], order_by="t_ns desc", limit=1))
+        if not rows:
+            return None
+        row = dict(rows[0])
+        row["layers"] = decode_layers(row["layers"])
+        return row
+
+    def add_timeseries(self, session_id: int, t_ns: int, volume, mass_t: float) -> None:
+        self.db["timeseries"].insert({
+            "session_id": session_id, "t_ns": int(t_ns), "utc": utc_now_iso(),
+            "volume_m3": float(volume.volume_m3), "volume_std_m3": float(volume.std_m3),
+            "coverage": float(volume.coverage), "unobserved_area_m2": float(volume.unobserved_area_m2),
+            "mass_t": float(mass_t),
+        })
+
+    def add_events(self, session_id: int | None, events: list[Event]) -> None:
+        if not events:
+            return
+        self.db["events"].insert_all(
+            {
+                "session_id": session_id, "t_ns": int(e.t_ns), "utc": utc_now_iso(), "source": e.source,
+                "kind": e.kind, "severity": e.severity.value, "message": e.message,
+                "data_json": json.dumps(e.data, default=str),
+            }
+            for e in events
+        )
+
+    def count(self, table: str, where: str | None = None, args: list[Any] | None = None) -> int:
+        return self.db[table].count_where(where, args) if where else self.db[table].count
+
+    def close(self) -> None:
+        self.db.conn.close()
+
+
+def wait_for_wal_checkpoint(store: Store, retries: int = 3) -> None:
+    """Fold the WAL into the main file (on a clean stop), retrying while readers hold it."""
+    for _ in range(retries):
+        row = store.db.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+        if row and row[0] == 0:
+            return
+        time.sleep(0.05)

@@ -1,0 +1,110 @@
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+
+from symeterd.config import Config, ConfigError, describe_schema, load_config, parse_config
+from tests.conftest import ROOT
+
+
+def test_shipped_config_is_the_documented_defaults():
+    cfg = load_config(ROOT / "config.toml")
+    assert dataclasses.replace(cfg, source="<defaults>") == Config()
+    assert cfg.lidar.host == "192.168.0.10" and cfg.lidar.port == 10940
+    assert cfg.imu.port == "/dev/xsens" and cfg.imu.baudrate == 115200
+    assert cfg.gnss.port == "/dev/gnss"
+    assert cfg.ntrip.enabled is False
+
+
+def test_every_key_of_the_schema_is_in_config_toml_with_a_comment():
+    text = (ROOT / "config.toml").read_text()
+    for key, doc, _ in describe_schema():
+        name = key.rsplit(".", 1)[1]
+        assert any(line.startswith(f"{name} =") and "#" in line for line in text.splitlines()), key
+        assert doc
+
+
+@pytest.mark.parametrize(
+    "toml, key, found, expected",
+    [
+        ("[lidar]\nport = 'abc'\n", "lidar.port", "'abc' (str)", "an integer from 1 to 65535"),
+        ("[lidar]\nport = 70000\n", "lidar.port", "70000 (int)", "an integer from 1 to 65535"),
+        ("[lidar]\nprot = 10940\n", "lidar.prot", "an unknown key", "one of:"),
+        ("[imu]\norientation = 'matrix'\n", "imu.orientation", "'matrix'", "one of 'quaternion', 'euler'"),
+        ("[imu]\ntemperature = 1\n", "imu.temperature", "1 (int)", "true or false"),
+        ("[mounts.lidar]\npitch_deg = 400\n", "mounts.lidar.pitch_deg", "400", "a number from -180 to 180"),
+        ("[silo]\nwidth_m = nan\n", "silo.width_m", "nan", "a number"),
+        ("[bogus]\nx = 1\n", "bogus", "an unknown key", "one of:"),
+        ("lidar = 3\n", "lidar", "3 (int)", "a table [lidar]"),
+        ("[lidar]\nstart_step = 500\nend_step = 400\n", "lidar.end_step", "400", "greater than lidar.start_step"),
+        ("[ntrip]\nenabled = true\n", "ntrip.host", "an empty string", "ntrip.enabled = true"),
+    ],
+)
+def test_invalid_values_name_file_key_found_and_expected(tmp_path, toml, key, found, expected):
+    path = tmp_path / "bad.toml"
+    path.write_text(toml)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    e = err.value
+    assert e.file == str(path) and e.key == key
+    assert found in e.found
+    assert expected in e.expected
+    assert str(path) in str(e) and key in str(e)
+
+
+def test_syntax_error_and_missing_file(tmp_path):
+    path = tmp_path / "broken.toml"
+    path.write_text("[lidar\nport = 1\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert err.value.key == "(syntax)"
+    with pytest.raises(ConfigError) as err:
+        load_config(tmp_path / "missing.toml")
+    assert "no such file" in err.value.found
+
+
+def test_partial_config_keeps_other_defaults():
+    cfg = parse_config({"lidar": {"port": 20000}, "mounts": {"lidar": {"z_m": 2.5}}})
+    assert cfg.lidar.port == 20000 and cfg.lidar.host == "192.168.0.10"
+    assert cfg.mounts.lidar.z_m == 2.5 and cfg.mounts.lidar.pitch_deg == 30.0
+    assert cfg.mounts.imu == Config().mounts.imu
+
+
+def test_ints_are_accepted_for_floats_but_bools_are_not_numbers():
+    assert parse_config({"silo": {"width_m": 12}}).silo.width_m == 12.0
+    with pytest.raises(ConfigError):
+        parse_config({"silo": {"width_m": True}})
+
+
+def _symeterd(*args):
+    return subprocess.run([sys.executable, "-m", "symeterd", *args], capture_output=True, text=True, timeout=60)
+
+
+def test_check_config_cli_accepts_the_shipped_file():
+    r = _symeterd("check-config", str(ROOT / "config.toml"))
+    assert r.returncode == 0, r.stderr
+    assert "OK" in r.stdout
+
+
+def test_check_config_cli_refuses_a_bad_file_with_exit_2(tmp_path):
+    path = tmp_path / "config.toml"
+    path.write_text("[gnss]\nbaudrate = 12345\n")
+    r = _symeterd("check-config", str(path))
+    assert r.returncode == 2
+    assert str(path) in r.stderr and "gnss.baudrate" in r.stderr and "12345" in r.stderr and "one of" in r.stderr
+
+
+def test_daemon_refuses_to_start_on_an_invalid_config(tmp_path):
+    path = tmp_path / "config.toml"
+    path.write_text("[web]\nport = -1\n")
+    for cmd in (["run", "--config", str(path)], ["demo", "--headless", "--duration", "1", "--config", str(path)]):
+        r = _symeterd(*cmd)
+        assert r.returncode == 2, (cmd, r.stderr)
+        assert "web.port" in r.stderr and str(path) in r.stderr
+
+
+def test_help_on_every_command():
+    for cmd in ([], ["run"], ["demo"], ["check-config"]):
+        r = _symeterd(*cmd, "--help")
+        assert r.returncode == 0 and "usage" in r.stdout
