@@ -10,8 +10,8 @@ Routes
 ``GET /static/...``          the rest of web/ (no build step, nothing from a CDN)
 ``GET /api/status``          ``DashboardState.status()`` plus a ``level`` per sensor
 ``GET /api/map``             the latest map snapshot, encoded as described in :func:`encode_map`
-``POST /api/session/start``  ``{"ok": true, "session": {...}}``
-``POST /api/session/stop``   ``{"ok": true, "session": {...}}``
+``POST /api/session/start``  ``{"ok": true, "session": status()["session"]}``; 409 on SessionError
+``POST /api/session/stop``   ``{"ok": true, "session": status()["session"] or null}``
 ``GET /api/health``          ``{"ok": true}`` (503 when ``status()`` fails)
 ``WS /ws``                   ``{"type": "status", ...}`` at ``ws_hz``; ``{"type": "map", ...}``
                              whenever a new snapshot ``seq`` appears (at most ``map_hz``)
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import enum
 import logging
 import math
@@ -33,6 +34,7 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+import uvicorn
 from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
@@ -76,8 +78,10 @@ class DashboardState(Protocol):
     (see :func:`sensor_level`). The helpers :func:`pose_status`, :func:`volume_status` and
     :func:`event_status` build the sub-dicts with the conventions the dashboard expects.
 
-    ``start_session()`` / ``stop_session()`` return the new ``status()["session"]`` dict and
-    raise :class:`SessionError` to refuse with a message for the driver.
+    ``start_session()`` / ``stop_session()`` raise :class:`SessionError` to refuse with a
+    message for the driver (HTTP 409). The HTTP answer is ``{"ok": true, "session":
+    status()["session"]}`` read right after the call; the call's own return value is used
+    only when ``status()`` fails, so it may be any JSON-ready dict.
     """
 
     def status(self) -> dict: ...
@@ -346,6 +350,12 @@ def create_app(state: DashboardState, web_dir: Path, *, ws_hz: float = 2.0, map_
         except Exception as exc:
             log.exception("%s session failed", action)
             return _error(500, f"could not {action} the session: {_describe(exc)}")
+        # The button shows the session as status() reports it right after the call, so the
+        # tablet never disagrees with the next status push whatever the call returned.
+        try:
+            session = build_status(state).get("session")
+        except Exception:
+            log.exception("status() failed after %s session", action)
         return JSONResponse({"ok": True, "session": jsonable(session)})
 
     @app.post("/api/session/start")
@@ -419,3 +429,25 @@ async def _push(websocket: WebSocket, state: DashboardState, maps: _MapCache,
         except (WebSocketDisconnect, RuntimeError, OSError):
             return  # the socket is gone; the receive side ends the handler
         await asyncio.sleep(max(0.0, tick_s - (time.monotonic() - now)))
+
+
+class EmbeddedServer(uvicorn.Server):
+    """uvicorn run inside the daemon's own loop with ``await server.serve()``.
+
+    Stock ``serve()`` replaces the process' SIGINT/SIGTERM handlers while it runs (from the
+    main thread); the daemon owns those (DESIGN §3) and stops the server itself by setting
+    ``should_exit``, so signal capture is switched off here.
+    """
+
+    @contextlib.contextmanager
+    def capture_signals(self):
+        yield
+
+
+def embedded_server(app: FastAPI, host: str, port: int, **config) -> EmbeddedServer:
+    """An :class:`EmbeddedServer` for ``app``; ``config`` goes to ``uvicorn.Config``. Open
+    WebSockets get at most 2 s to close on shutdown so a stuck tablet cannot hold the daemon."""
+    config.setdefault("log_level", "warning")
+    config.setdefault("lifespan", "off")
+    config.setdefault("timeout_graceful_shutdown", 2)
+    return EmbeddedServer(uvicorn.Config(app, host=host, port=port, **config))

@@ -65,7 +65,7 @@ class LidarConfig:
 class ImuConfig:
     port: str = _f("/dev/xsens", "serial device of the Xsens USB converter (udev symlink)")
     baudrate: int = _f(115200, "serial bit rate", choices=(4800, 9600, 14400, 19200, 28800, 38400, 57600, 76800, 115200, 230400, 460800, 921600))
-    rate_hz: int = _f(100, "output rate; the period sent is 115200/rate_hz", lo=1, hi=512)
+    rate_hz: int = _f(100, "output rate; the period sent is 115200/rate_hz (16-bit: >= 2 Hz)", lo=2, hi=512)
     orientation: str = _f("quaternion", "orientation output format", choices=("quaternion", "euler"))
     temperature: bool = _f(False, "also output the temperature")
     magnetic_declination_deg: float = _f(0.0, "declination added to magnetic heading (east positive)", lo=-180, hi=180)

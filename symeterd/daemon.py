@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
 import logging
 import signal
 import threading
@@ -27,7 +26,7 @@ from .config import Config
 from .drivers.gnss import GnssDriver
 from .drivers.hokuyo import HokuyoDriver
 from .drivers.xsens import XsensDriver
-from .messages import Event, GnssFix, ImuSample, LidarScan, MapSnapshot, Pose, Severity
+from .messages import Event, GnssFix, ImuSample, LidarScan, MapSnapshot, Pose, RtcmChunk, Severity
 from .pipeline.localization import Localizer
 from .pipeline.mapper import Mapper
 from .sdnotify import Notifier
@@ -119,22 +118,6 @@ class _Worker(threading.Thread):
         self._stop_flag.set()
 
 
-class _NoSignalServer:
-    """uvicorn.Server that leaves signal handling to the daemon (DESIGN §3)."""
-
-    @staticmethod
-    def build(app, host: str, port: int):
-        import uvicorn
-
-        class Server(uvicorn.Server):
-            @contextlib.contextmanager
-            def capture_signals(self):
-                yield
-
-        config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off", access_log=False)
-        return Server(config)
-
-
 # ------------------------------------------------------------------ the daemon
 
 
@@ -166,7 +149,7 @@ class Daemon:
         self.lidar = HokuyoDriver(cfg.lidar, self.clock, self._emit, name="lidar")
         self.imu = XsensDriver(cfg.imu, self.clock, self._emit, name="imu")
         self.gnss = GnssDriver(cfg.gnss, self.clock, self._emit, name="gnss")
-        self.rtcm_relay = None
+        self.rtcm_relay = self._build_rtcm_relay()
 
         self.counts = collections.Counter()
         self.events: collections.deque[Event] = collections.deque(maxlen=200)
@@ -188,6 +171,20 @@ class Daemon:
         self.web_server = None
         self.started = asyncio.Event()
 
+    def _build_rtcm_relay(self):
+        """Corrections for the receiver, from the source the config names (or none)."""
+        from .drivers.ntrip import NtripClient
+        from .drivers.rtcm import RtcmRelay, SerialRtcmSource
+
+        source = self.cfg.gnss.rtcm_source
+        if source == "none":
+            return None
+        if source == "ntrip":
+            src = NtripClient(self.cfg.ntrip, self.clock, self.gnss.last_gga)
+        else:
+            src = SerialRtcmSource(self.cfg.gnss, self.clock)
+        return RtcmRelay(self.gnss, self.clock, self._emit, sources=[src])
+
     # -------------------------------------------------------------- message routing (loop thread)
 
     def _emit(self, msg: Any) -> None:
@@ -202,6 +199,8 @@ class Daemon:
             self.loc_queue.put(msg)
         elif isinstance(msg, Event):
             self._record_event(msg)
+        elif isinstance(msg, RtcmChunk):
+            self.counts["rtcm_frames"] += 1
         else:
             self.counts["other_messages"] += 1
 
@@ -232,7 +231,8 @@ class Daemon:
         if isinstance(msg, _ResetPasses):
             self.mapper.reset_passes()
         else:
-            self.mapper.update(msg)
+            for ev in self.mapper.update(msg) or ():
+                self._event_from_thread(ev)
         now = time.monotonic()
         if now - self._last_publish_wall >= 1.0 / self.cfg.daemon.publish_hz:
             self._publish()
@@ -283,7 +283,7 @@ class Daemon:
             session = {"id": self.session_id, "started_utc": self.session_started_utc, "running": True}
         view3d_url = None
         if self.view3d is not None:
-            view3d_url = f":{self.cfg.web.view3d_port}/"
+            view3d_url = self.view3d.url_path
         return {
             "silo": {
                 "name": self.cfg.silo.name, "length_m": self.cfg.silo.length_m, "width_m": self.cfg.silo.width_m,
@@ -293,6 +293,7 @@ class Daemon:
             "sensors": {"lidar": self.lidar.status(), "imu": self.imu.status(), "gnss": self.gnss.status()},
             "pose": pose,
             "volume": volume,
+            "corrections": self.rtcm_relay.status() if self.rtcm_relay is not None else None,
             "queues": {"localization": self.loc_queue.stats(), "mapping": self.map_queue.stats()},
             "counts": dict(self.counts),
             "mapper": dict(self.mapper.counters) if snap is not None else {},
@@ -387,10 +388,10 @@ class Daemon:
             batch, self._events_to_store = self._events_to_store, []
             await self._db(self.store.add_events, self.session_id, batch)
 
-    async def _update_view3d(self) -> None:
+    def _update_view3d(self) -> None:
         snap = self.map_snapshot()
         if self.view3d is not None and snap is not None:
-            await asyncio.to_thread(self.view3d.update, snap)
+            self.view3d.update(snap)  # cheap: viser's own thread redraws
 
     def _watchdog(self) -> None:
         # only ping while the workers are alive: a hung pipeline should get us restarted
@@ -439,6 +440,8 @@ class Daemon:
             spawn(self._every(1.0, self._store_timeseries), name="timeseries"),
             spawn(self._every(1.0, self._flush_events), name="events"),
         ]
+        if self.rtcm_relay is not None:
+            self._tasks.append(spawn(self._supervise("rtcm", self.rtcm_relay.run), name="rtcm"))
         if self.notifier.watchdog_interval_s:
             self._tasks.append(spawn(self._every(self.notifier.watchdog_interval_s, self._watchdog, wall=True)))
         if self.serve_ui:
@@ -452,7 +455,7 @@ class Daemon:
         self.started.set()
 
     async def _start_ui(self) -> None:
-        from .api import create_app
+        from .api import create_app, embedded_server
 
         if self.cfg.web.view3d:
             from .view3d import View3D
@@ -466,8 +469,8 @@ class Daemon:
                 self.view3d = None
                 self.event("view3d", "unavailable", Severity.WARNING,
                            f"3D view could not start on port {self.cfg.web.view3d_port} ({exc}).")
-        app = create_app(self, WEB_DIR)
-        self.web_server = _NoSignalServer.build(app, self.cfg.web.host, self.cfg.web.port)
+        app = create_app(self, WEB_DIR, ws_hz=self.cfg.web.ws_hz)
+        self.web_server = embedded_server(app, self.cfg.web.host, self.cfg.web.port)
         self._tasks.append(asyncio.get_running_loop().create_task(self.web_server.serve(), name="web"))
 
     async def shutdown(self) -> None:

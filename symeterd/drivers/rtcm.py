@@ -307,7 +307,8 @@ class SerialRtcmSource:
         self.detail = ""
 
     async def run(self, on_data: Callable[[bytes], None], emit: Callable[[Message], None]) -> None:
-        backoff = 0.5
+        first = min(0.5, self.cfg.reconnect_max_s)
+        backoff = first
         reported_down = False
         while True:
             self.state = "opening"
@@ -331,7 +332,7 @@ class SerialRtcmSource:
             emit(Event(self.clock.now_ns(), "rtcm", "connected", Severity.INFO,
                        f"Base radio port {self.cfg.rtcm_port} open.", {}))
             reported_down = False
-            backoff = 0.5
+            backoff = first
             try:
                 while True:
                     data = await stream.read()

@@ -1,0 +1,559 @@
+"""Xsens MTi-28A driver: serial transport, configuration, MTData -> :class:`ImuSample`.
+
+Wire facts are in /work/shared/PROTOCOLS.md §2 and are encoded in :mod:`symeterd.drivers.mt`;
+this module owns the I/O and the two conversions DESIGN.md assigns to the adapter:
+
+* **Frames (DESIGN §5, PROTOCOLS §2.8).** The MTi-28A reports q_GS with G = NWU (x magnetic
+  north, y west, z up). The adapter returns ``quat_enu_wxyz`` = q_ENU_S (S -> site ENU, true
+  north)::
+
+      q_ENU_S = q_decl ⊗ Q_ENU_FROM_NWU ⊗ q_NWU_S,   q_decl = rotation about +z by -D
+
+  D = ``magnetic_declination_deg`` (east positive). Magnetic north lies D east of true north,
+  i.e. at compass azimuth D = ENU yaw 90° - D, while ``Q_ENU_FROM_NWU`` alone puts it at ENU
+  yaw 90°; the declination term therefore turns by -D about up. Euler output (roll, pitch,
+  yaw in degrees, R = Rz(yaw) Ry(pitch) Rx(roll), §2.8) is made a quaternion first and
+  converted the same way. acc/gyro/mag stay in the sensor frame S.
+* **Time (DESIGN §4).** The 16-bit sample counter is unwrapped; sensor time is
+  ``counter * period`` and is mapped onto the host timeline with
+  :class:`~symeterd.timebase.OffsetEstimator` on (sensor time, arrival). The fixed delay
+  subtracted is the frame's transmission time at the bit rate (the sample cannot arrive
+  before its last byte is on the wire). A counter that jumps ahead of the host clock (a
+  glitch or a device restart, not lost samples) is detected because its sample would have
+  "arrived before it was measured"; the driver then re-anchors on the host clock and emits
+  a ``counter_jump`` event. Published ``t_ns`` is strictly increasing over the driver's life.
+
+Fault handling per the driver contract (docs/CONTRACTS-for-helpers.md): every fault (port
+missing, unplugged, stall, refused configuration step, device reset) emits an Event, then the
+driver waits (capped exponential back-off, ``reconnect_max_s``), reopens, reconfigures and
+resumes. Only ``asyncio.CancelledError`` leaves :meth:`XsensDriver.run`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import struct
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from symeterd import geo
+from symeterd.config import ImuConfig
+from symeterd.drivers import mt
+from symeterd.drivers.serialio import SerialStream
+from symeterd.messages import Event, ImuSample, Message, Severity
+from symeterd.timebase import Clock, OffsetEstimator
+
+BACKOFF_MIN_S = 0.1
+GOTO_CONFIG_TRIES = 3  # [cmt] CMT_GOTO_CONFIG_TRIES: the first GoToConfig may drown in MTData
+JUMP_TOLERANCE_S = 0.05  # a sample "arriving" this much before it was measured is a counter jump
+RATE_WINDOW_S = 1.0
+
+
+# ------------------------------------------------------------------ the frame adapter (pure)
+
+
+def declination_quat(declination_deg: float) -> np.ndarray:
+    """Rotation ENU(magnetic) -> ENU(true): about +z by -D (D east positive)."""
+    return geo.quat_from_axis_angle([0.0, 0.0, 1.0], -math.radians(declination_deg))
+
+
+def enu_from_nwu_quat(declination_deg: float) -> np.ndarray:
+    """q_decl ⊗ Q_ENU_FROM_NWU: the constant part of the adapter."""
+    return geo.quat_mul(declination_quat(declination_deg), geo.Q_ENU_FROM_NWU)
+
+
+def nwu_quat_to_enu(q_nwu_wxyz, declination_deg: float = 0.0) -> np.ndarray:
+    """q_NWU_S (device, magnetic) -> q_ENU_S (site, true north), normalised, w >= 0."""
+    q = geo.quat_normalize(geo.quat_mul(enu_from_nwu_quat(declination_deg), np.asarray(q_nwu_wxyz, dtype=float)))
+    return q if q[0] >= 0 else -q
+
+
+def nwu_euler_to_enu(roll_deg: float, pitch_deg: float, yaw_deg: float, declination_deg: float = 0.0) -> np.ndarray:
+    """Device Euler angles (degrees, NWU, R = Rz Ry Rx) -> q_ENU_S."""
+    q_nwu = geo.euler_to_quat(math.radians(roll_deg), math.radians(pitch_deg), math.radians(yaw_deg))
+    return nwu_quat_to_enu(q_nwu, declination_deg)
+
+
+# ------------------------------------------------------------------ faults
+
+
+class ConfigStepError(Exception):
+    """A configuration step was refused, not answered, or answered with something wrong."""
+
+    def __init__(self, step: str, reason: str, error_code: int | None = None):
+        self.step, self.reason, self.error_code = step, reason, error_code
+        super().__init__(f"{step}: {reason}")
+
+
+class StallError(Exception):
+    pass
+
+
+class DeviceResetError(Exception):
+    """The device sent WakeUp while measuring: it restarted and lost our settings' state."""
+
+
+class _OpenError(Exception):
+    def __init__(self, exc: OSError):
+        self.exc = exc
+        super().__init__(str(exc))
+
+
+# ------------------------------------------------------------------ the driver
+
+
+def output_config(cfg: ImuConfig) -> tuple[int, int]:
+    """(output mode, output settings) the driver configures for ``cfg`` (PROTOCOLS §2.4-2.5):
+    calibrated data + orientation + status (+ temperature), sample counter, float."""
+    mode = int(
+        mt.OutputMode.CALIBRATED
+        | mt.OutputMode.ORIENTATION
+        | mt.OutputMode.STATUS
+        | (mt.OutputMode.TEMPERATURE if cfg.temperature else 0)
+    )
+    orient = mt.OutputSettings.ORIENTATION_EULER if cfg.orientation == "euler" else mt.OutputSettings.ORIENTATION_QUATERNION
+    return mode, int(mt.OutputSettings.TIMESTAMP_SAMPLE_COUNTER | orient | mt.OutputSettings.FORMAT_FLOAT)
+
+
+class XsensDriver:
+    """Driver for one Xsens MTi-28A on a serial port (contract: docs/CONTRACTS-for-helpers.md)."""
+
+    def __init__(self, cfg: ImuConfig, clock: Clock, emit: Callable[[Message], None], name: str = "imu"):
+        self.cfg = cfg
+        self.clock = clock
+        self.emit = emit
+        self.name = name
+        self.period = mt.period_for_rate(cfg.rate_hz)
+        self.output_mode, self.output_settings = output_config(cfg)
+        self.layout = mt.mtdata_layout(self.output_mode, self.output_settings)
+        self._q_adapt = enu_from_nwu_quat(cfg.magnetic_declination_deg)
+        self._period_ns = self.period * 1_000_000_000 / mt.SAMPLE_CLOCK_HZ
+        self._estimator = OffsetEstimator(
+            window=200, fixed_delay_ns=mt.wire_time_ns(mt.frame_len(self.layout.length), cfg.baudrate)
+        )
+        self._reader = mt.FrameReader()
+        self.counters: dict[str, int] = {
+            "samples": 0,
+            "gaps": 0,  # samples missing according to the sample counter
+            "bad_checksum": 0,
+            "resyncs": 0,
+            "reconnects": 0,
+            "config_failures": 0,
+            "stalls": 0,
+            "disconnects": 0,
+            "open_failures": 0,
+            "device_resets": 0,
+            "counter_jumps": 0,
+            "duplicates": 0,
+            "bad_length": 0,  # MTData whose length does not fit the configured layout
+            "device_errors": 0,  # unsolicited Error 0x42 while measuring
+        }
+        self.device: dict[str, Any] = {}
+        self._state = "starting"
+        self._detail = "Not started."
+        self._step = ""
+        self._stream: SerialStream | None = None
+        self._pending: tuple[int, asyncio.Future] | None = None
+        self._streaming = False
+        self._ever_streamed = False
+        self._open_failed_reported = False
+        self._last_error = ""
+        self._session_had_samples = False
+        # sample timing, per session (the counter restarts when the device does)
+        self._last_raw: int | None = None
+        self._unwrapped = 0
+        self._counter_base = 0
+        self._last_counter_out: int | None = None
+        self._last_arrival_ns = 0
+        self._last_t_ns = 0
+        self._last_sample_rx_ns = 0
+        self._rate_hz = 0.0
+        self._rate_times: deque[int] = deque()
+
+    # -------------------------------------------------------------- public
+
+    async def run(self) -> None:
+        """Open, configure, stream; on any fault emit an Event, back off, retry. Forever."""
+        backoff = BACKOFF_MIN_S
+        while True:
+            try:
+                await self._session()
+            except asyncio.CancelledError:
+                self._state, self._detail = "stopped", "Stopped."
+                raise
+            except Exception as exc:  # every fault, including unexpected ones, is reported and retried
+                self._on_fault(exc)
+            if self._ever_streamed and self._session_had_samples:
+                backoff = BACKOFF_MIN_S
+            wait = min(backoff, self.cfg.reconnect_max_s)
+            self._state = "reconnecting"
+            self._detail = f"Reopening {self.cfg.port} in {wait:.1f} s after: {self._last_error}"
+            await self.clock.sleep(wait)
+            backoff = min(backoff * 2.0, self.cfg.reconnect_max_s)
+
+    def status(self) -> dict:
+        self.counters["bad_checksum"] = self._reader.counters.bad_checksum
+        self.counters["resyncs"] = self._reader.counters.resyncs
+        fresh = self._streaming and (self.clock.now_ns() - self._last_sample_rx_ns) <= self.cfg.stall_timeout_s * 1e9
+        ok = self._state == "streaming" and fresh and self.counters["samples"] > 0
+        if self._state == "streaming":
+            if self.counters["samples"] == 0 or not fresh:
+                detail = f"Waiting for the first samples from {self._device_label()}."
+            else:
+                detail = f"Streaming {self._rate_hz:.0f} Hz from {self._device_label()}."
+        else:
+            detail = self._detail
+        return {
+            "state": self._state,
+            "ok": bool(ok),
+            "rate_hz": round(self._rate_hz if fresh else 0.0, 2),
+            "detail": detail,
+            "counters": dict(self.counters),
+            "device": dict(self.device),
+        }
+
+    # -------------------------------------------------------------- session
+
+    async def _session(self) -> None:
+        self._session_had_samples = False
+        self._state, self._detail = "opening", f"Opening {self.cfg.port}."
+        try:
+            stream = await SerialStream.open(self.cfg.port, self.cfg.baudrate)
+        except OSError as exc:
+            raise _OpenError(exc) from exc
+        self._stream = stream
+        self._reader.reset()
+        pump = asyncio.create_task(self._pump(stream), name=f"{self.name}-pump")
+        work = asyncio.create_task(self._configure_and_watch(), name=f"{self.name}-work")
+        try:
+            done, _ = await asyncio.wait({pump, work}, return_when=asyncio.FIRST_COMPLETED)
+            # the pump's fault (port gone, device reset) explains why the work stopped, not vice versa
+            for task in (pump, work):
+                if task in done:
+                    task.result()
+        finally:
+            for task in (pump, work):
+                task.cancel()
+            await asyncio.gather(pump, work, return_exceptions=True)
+            self._streaming = False
+            self._pending = None
+            self._stream = None
+            stream.close()
+
+    async def _pump(self, stream: SerialStream) -> None:
+        while True:
+            chunk = await stream.read()  # OSError when the port goes away
+            arrival = self.clock.now_ns()
+            for frame in self._reader.feed(chunk):
+                self._dispatch(frame, arrival)
+
+    def _dispatch(self, frame: mt.Frame, arrival_ns: int) -> None:
+        mid = frame.mid
+        if mid == mt.Mid.MT_DATA:
+            if self._streaming:
+                self._on_mtdata(frame.data, arrival_ns)
+            return  # MTData before GoToMeasurement's ack is the previous configuration's output
+        if mid == mt.Mid.WAKE_UP:
+            # answering within 500 ms keeps a freshly powered device in Config state (§2.3)
+            self._write(mt.encode_frame(mt.Mid.WAKE_UP_ACK))
+            if self._streaming:
+                raise DeviceResetError("the IMU restarted (sent WakeUp while measuring)")
+            return
+        pending = self._pending
+        if pending is not None and (mid == pending[0] or mid == mt.Mid.ERROR) and not pending[1].done():
+            pending[1].set_result(frame)
+            return
+        if mid == mt.Mid.ERROR and self._streaming:
+            self.counters["device_errors"] += 1
+            code = frame.data[0] if frame.data else -1
+            self._event("device_error", Severity.WARNING, f"The IMU reported an error: {mt.error_text(code)}.", code=code)
+
+    def _write(self, data: bytes) -> None:
+        if self._stream is not None:
+            self._stream.write(data)
+
+    async def _command(self, step: str, mid: int, data: bytes = b"") -> bytes:
+        """Send one command and wait for its ack (MID + 1) or Error 0x42 (§2.2), in clock time."""
+        self._step = step
+        self._detail = f"Configuring the IMU: {step}."
+        fut = asyncio.get_running_loop().create_future()
+        self._pending = ((mid + 1) & 0xFF, fut)
+        try:
+            self._write(mt.encode_frame(mid, data))
+            sleeper = asyncio.ensure_future(self.clock.sleep(self.cfg.command_timeout_s))
+            try:
+                await asyncio.wait({fut, sleeper}, return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                sleeper.cancel()
+        finally:
+            self._pending = None
+        if not fut.done():
+            fut.cancel()
+            raise ConfigStepError(step, f"no answer within {self.cfg.command_timeout_s:g} s")
+        frame: mt.Frame = fut.result()
+        if frame.mid == mt.Mid.ERROR:
+            code = frame.data[0] if frame.data else -1
+            raise ConfigStepError(step, f"the device answered Error 0x{code & 0xFF:02X} ({mt.error_text(code)})", code)
+        return frame.data
+
+    async def _configure_and_watch(self) -> None:
+        self._state = "configuring"
+        await self._configure()
+        self._state = "streaming"
+        self._detail = f"Streaming from {self._device_label()}."
+        if self._ever_streamed:
+            self.counters["reconnects"] += 1
+            self._event("reconnected", Severity.INFO, f"IMU {self._device_label()} is streaming again at {self.cfg.rate_hz} Hz.")
+        else:
+            self._event("connected", Severity.INFO, f"IMU {self._device_label()} is streaming at {self.cfg.rate_hz} Hz.")
+        self._open_failed_reported = False
+        self._ever_streamed = True
+        stall_ns = int(self.cfg.stall_timeout_s * 1e9)
+        while True:
+            await self.clock.sleep(self.cfg.stall_timeout_s / 4.0)
+            if self.clock.now_ns() - self._last_sample_rx_ns > stall_ns:
+                raise StallError(f"no MTData for {self.cfg.stall_timeout_s:g} s")
+
+    async def _configure(self) -> None:
+        """The configuration sequence; each step awaits its ack (PROTOCOLS §2.3)."""
+        for attempt in range(GOTO_CONFIG_TRIES):
+            try:
+                await self._command("GoToConfig", mt.Mid.GO_TO_CONFIG)
+                break
+            except ConfigStepError as exc:
+                if exc.error_code is not None or attempt == GOTO_CONFIG_TRIES - 1:
+                    raise
+
+        data = await self._command("ReqDID", mt.Mid.REQ_DID)
+        if len(data) != 4:
+            raise ConfigStepError("ReqDID", f"device ID of {len(data)} bytes, expected 4")
+        device_id = struct.unpack(">I", data)[0]
+        data = await self._command("ReqProductCode", mt.Mid.REQ_PRODUCT_CODE)
+        product = data.split(b"\x00", 1)[0].decode("ascii", "replace").strip()
+        data = await self._command("ReqFWRev", mt.Mid.REQ_FW_REV)
+        if len(data) < 3:
+            raise ConfigStepError("ReqFWRev", f"firmware revision of {len(data)} bytes, expected 3")
+        self.device = {"device_id": f"{device_id:08X}", "product_code": product, "firmware": f"{data[0]}.{data[1]}.{data[2]}"}
+
+        if not mt.PERIOD_MIN <= self.period <= mt.PERIOD_MAX:
+            raise ConfigStepError(
+                "SetPeriod",
+                f"rate_hz = {self.cfg.rate_hz} needs a period of {self.period} x 1/115200 s, outside "
+                f"{mt.PERIOD_MIN}..{mt.PERIOD_MAX}; choose a rate between 2 and 512 Hz",
+            )
+        await self._command("SetPeriod", mt.Mid.PERIOD, struct.pack(">H", self.period))
+        # a skip factor left by another tool would divide the output rate (§2.3): force every sample out
+        await self._command("SetOutputSkipFactor", mt.Mid.OUTPUT_SKIP_FACTOR, struct.pack(">H", 0))
+        await self._command("SetOutputMode", mt.Mid.OUTPUT_MODE, struct.pack(">H", self.output_mode))
+        await self._command("SetOutputSettings", mt.Mid.OUTPUT_SETTINGS, struct.pack(">I", self.output_settings))
+
+        data = await self._command("ReqConfiguration", mt.Mid.REQ_CONFIGURATION)
+        try:
+            conf = mt.DeviceConfiguration.decode(data)
+        except ValueError as exc:
+            raise ConfigStepError("ReqConfiguration", str(exc)) from exc
+        if conf.data_length != self.layout.length:
+            raise ConfigStepError(
+                "ReqConfiguration",
+                f"the device will send {conf.data_length}-byte MTData, the layout for output mode "
+                f"0x{self.output_mode:04X} / settings 0x{self.output_settings:08X} is {self.layout.length} bytes",
+            )
+        if (conf.output_mode, conf.output_settings, conf.sampling_period) != (self.output_mode, self.output_settings, self.period):
+            raise ConfigStepError(
+                "ReqConfiguration",
+                f"the device kept output mode 0x{conf.output_mode:04X}, settings 0x{conf.output_settings:08X}, "
+                f"period {conf.sampling_period} instead of the values set",
+            )
+        if conf.output_skip_factor != 0:
+            raise ConfigStepError("ReqConfiguration", f"the device kept output skip factor {conf.output_skip_factor} instead of 0")
+
+        self._start_timing()
+        self._streaming = True  # MTData may follow the ack in the same chunk
+        try:
+            await self._command("GoToMeasurement", mt.Mid.GO_TO_MEASUREMENT)
+        except BaseException:
+            self._streaming = False
+            raise
+        self._step = ""
+        self._last_sample_rx_ns = self.clock.now_ns()
+
+    # -------------------------------------------------------------- samples
+
+    def _start_timing(self) -> None:
+        self._estimator.reset()
+        self._last_raw = None
+        self._unwrapped = 0
+        self._rate_times.clear()
+
+    def _on_mtdata(self, data: bytes, arrival_ns: int) -> None:
+        try:
+            d = mt.decode_mtdata(self.layout, data)
+        except mt.MTDataError:
+            self.counters["bad_length"] += 1
+            return
+        raw = int(d.sample_counter)
+        if self._last_raw is None:
+            # first sample of a session: continue the published counter, gap by host time
+            if self._last_counter_out is None:
+                self._counter_base = 0
+            else:
+                missed = max(0, int(round((arrival_ns - self._last_arrival_ns) / self._period_ns)) - 1)
+                self._counter_base = self._last_counter_out + 1 + missed
+            self._unwrapped = 0
+        else:
+            delta = (raw - self._last_raw) & 0xFFFF
+            if delta == 0:
+                self.counters["duplicates"] += 1
+                return
+            sensor_ns = (self._unwrapped + delta) * self._period_ns
+            min_diff = self._estimator.offset_ns + self._estimator.fixed_delay_ns
+            if arrival_ns - sensor_ns - min_diff < -max(JUMP_TOLERANCE_S * 1e9, 5 * self._period_ns):
+                elapsed = max(1, int(round((arrival_ns - self._last_arrival_ns) / self._period_ns)))
+                self.counters["counter_jumps"] += 1
+                self.counters["gaps"] += elapsed - 1
+                self._event(
+                    "counter_jump",
+                    Severity.WARNING,
+                    f"The IMU sample counter jumped from {self._last_raw} to {raw} without the time to match; "
+                    "sample times were re-anchored on the host clock.",
+                    from_counter=self._last_raw,
+                    to_counter=raw,
+                )
+                delta = elapsed
+            else:
+                self.counters["gaps"] += delta - 1
+            self._unwrapped += delta
+        self._last_raw = raw
+        self._last_arrival_ns = arrival_ns
+        self._last_sample_rx_ns = arrival_ns
+        t_ns = self._estimator.update(int(round(self._unwrapped * self._period_ns)), arrival_ns)
+        # While the offset estimate settles (first samples of a session arrive late) it can
+        # drop by more than a period; consumers need strictly increasing sample times.
+        t_ns = max(t_ns, self._last_t_ns + 1)
+        self._last_t_ns = t_ns
+        counter = self._counter_base + self._unwrapped
+        self._last_counter_out = counter
+
+        if d.quaternion is not None:
+            q = nwu_quat_to_enu_fast(self._q_adapt, d.quaternion)
+        elif d.euler_deg is not None:
+            r, p, y = d.euler_deg
+            q_nwu = geo.euler_to_quat(math.radians(r), math.radians(p), math.radians(y))
+            q = nwu_quat_to_enu_fast(self._q_adapt, q_nwu)
+        else:
+            q = None
+        self.emit(
+            ImuSample(
+                t_ns=t_ns,
+                counter=counter,
+                acc_mps2=None if d.acc_mps2 is None else np.array(d.acc_mps2, dtype=float),
+                gyro_radps=None if d.gyr_radps is None else np.array(d.gyr_radps, dtype=float),
+                mag=None if d.mag is None else np.array(d.mag, dtype=float),
+                quat_enu_wxyz=q,
+                temperature_c=d.temperature_c,
+                status=int(d.status or 0),
+            )
+        )
+        self.counters["samples"] += 1
+        self._session_had_samples = True
+        self._update_rate(arrival_ns)
+
+    def _update_rate(self, now_ns: int) -> None:
+        """Output rate over the last second of arrivals (for the dashboard)."""
+        times = self._rate_times
+        times.append(now_ns)
+        while times and now_ns - times[0] > RATE_WINDOW_S * 1e9:
+            times.popleft()
+        span = times[-1] - times[0]
+        self._rate_hz = (len(times) - 1) * 1e9 / span if span > 0 else 0.0
+
+    # -------------------------------------------------------------- events
+
+    def _device_label(self) -> str:
+        if not self.device:
+            return f"on {self.cfg.port}"
+        return f"{self.device['product_code']} (ID {self.device['device_id']}, FW {self.device['firmware']})"
+
+    def _event(self, kind: str, severity: Severity, message: str, **data: Any) -> None:
+        self.emit(Event(t_ns=self.clock.now_ns(), source=self.name, kind=kind, severity=severity, message=message, data=data))
+
+    def _on_fault(self, exc: Exception) -> None:
+        was_streaming = self._state == "streaming"
+        port = self.cfg.port
+        if isinstance(exc, _OpenError):
+            self.counters["open_failures"] += 1
+            reason = _os_reason(exc.exc)
+            self._last_error = f"cannot open {port} ({reason})"
+            # one event per outage: a missing port retried every few seconds must not flood the log
+            if not self._open_failed_reported:
+                self._open_failed_reported = True
+                self._event(
+                    "open_failed",
+                    Severity.ERROR,
+                    f"The IMU port {port} cannot be opened ({reason}); "
+                    "check the Xsens USB cable and the udev rule. Retrying.",
+                    port=port,
+                )
+            return
+        if isinstance(exc, ConfigStepError):
+            self.counters["config_failures"] += 1
+            self._last_error = f"configuration failed at {exc.step}: {exc.reason}"
+            self._event(
+                "config_failed",
+                Severity.ERROR,
+                f"IMU configuration failed at step {exc.step}: {exc.reason}. Retrying.",
+                step=exc.step,
+                error_code=exc.error_code,
+                reason=exc.reason,
+            )
+        elif isinstance(exc, StallError):
+            self.counters["stalls"] += 1
+            self._last_error = f"stalled ({exc})"
+            self._event(
+                "stall",
+                Severity.WARNING,
+                f"No IMU data for {self.cfg.stall_timeout_s:g} s; reopening {port}.",
+                port=port,
+            )
+        elif isinstance(exc, DeviceResetError):
+            self.counters["device_resets"] += 1
+            self._last_error = str(exc)
+            self._event("device_reset", Severity.WARNING, "The IMU restarted while measuring; reconfiguring it.")
+        elif isinstance(exc, OSError):
+            self.counters["disconnects"] += 1
+            reason = _os_reason(exc)
+            self._last_error = f"{port} went away ({reason})"
+            self._event(
+                "disconnected",
+                Severity.WARNING,
+                f"The IMU port {port} went away ({reason}); check the USB cable. Reopening.",
+                port=port,
+                while_streaming=was_streaming,
+            )
+        else:
+            self._last_error = f"unexpected {type(exc).__name__}: {exc}"
+            self._event("driver_error", Severity.ERROR, f"IMU driver error ({type(exc).__name__}: {exc}); restarting the port.")
+
+
+def _os_reason(exc: OSError) -> str:
+    """A short reason for an OSError, preferring the errno of its cause (pyserial wraps it)."""
+    code = getattr(exc.__cause__, "errno", None)
+    if isinstance(code, int) and code > 0:
+        return os.strerror(code).lower()
+    if exc.strerror:
+        return exc.strerror.rsplit(": ", 1)[-1]  # drop the "<path>: " prefix of SerialClosed
+    return str(exc)
+
+
+def nwu_quat_to_enu_fast(q_adapt: np.ndarray, q_nwu_wxyz) -> np.ndarray:
+    """:func:`nwu_quat_to_enu` with the constant factor precomputed (per-sample path)."""
+    q = geo.quat_mul(q_adapt, np.asarray(q_nwu_wxyz, dtype=float))
+    n = float(np.linalg.norm(q))
+    if n > 0:
+        q = q / n
+    return q if q[0] >= 0 else -q

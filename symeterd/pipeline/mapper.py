@@ -1,0 +1,172 @@
+"""The mapping stage: poses + scans -> elevation grid, passes, volume (DESIGN §3, §6).
+
+Used by the mapping worker thread; knows nothing about threads or queues. Poses and scans
+arrive interleaved and in any order relative to each other (separate queues upstream), so a
+scan waits in a small buffer until the pose history covers its last beam; a scan whose last
+beam is more than ``scan_timeout_s`` older than the newest time seen and still not coverable
+is dropped and counted (GNSS outage, localization not ready, queue drops of poses).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+
+import numpy as np
+
+from .. import geo
+from ..config import Config, MountConfig
+from ..messages import Event, FixType, LidarScan, MapSnapshot, Pose, Severity
+from ._events import EventLimiter
+from .compaction import PassCounter
+from .elevation import ElevationGrid
+from .localization import PoseHistory
+from .scan_points import scan_to_points
+from .volume import compute_volume
+
+
+class Mapper:
+    """Composition of PoseHistory, PassCounter, scan_to_points, ElevationGrid and compute_volume.
+
+    * ``min_fix``: poses with a worse GNSS solution are not used (a 2.5 m single-point pose
+      would smear the map and invent passes); their scans time out and are counted.
+    * ``scan_timeout_s``: how long a scan may wait for poses.
+    * ``max_pending_scans``: bound of the wait buffer (oldest dropped first).
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        min_fix: FixType = FixType.RTK_FLOAT,
+        scan_timeout_s: float = 1.0,
+        max_pending_scans: int = 64,
+        pose_capacity: int = 4096,
+        max_pose_gap_s: float = 0.2,
+    ):
+        self.cfg = cfg
+        self.grid = geo.SiloGrid.from_config(cfg.silo)
+        self.min_fix = FixType(min_fix)
+        self.scan_timeout_ns = int(scan_timeout_s * 1e9)
+        self.poses = PoseHistory(pose_capacity, int(max_pose_gap_s * 1e9))
+        self.elevation = ElevationGrid(self.grid)
+        self.passes = PassCounter(self.grid, cfg.tractor)
+        self._pending: collections.deque[LidarScan] = collections.deque(maxlen=max_pending_scans)
+        self._ev = EventLimiter("pipeline")
+        self._seq = 0
+        self._newest_ns = 0
+        self.counters: dict[str, int] = {k: 0 for k in (
+            "poses", "poses_low_fix", "poses_out_of_order", "scans", "scans_fused", "scans_dropped_no_pose",
+            "scans_dropped_overflow", "scans_unknown_lidar", "points_fused", "points_outside_grid",
+            "points_wall", "cells_relearnt")}
+
+    def reset_passes(self) -> None:
+        """A new packing session: passes start from zero (the surface map is kept)."""
+        self.passes.reset()
+
+    def update(self, msg: object) -> list[Event]:
+        out: list[Event] = []
+        if isinstance(msg, Pose):
+            self._on_pose(msg, out)
+        elif isinstance(msg, LidarScan):
+            self._on_scan(msg, out)
+        return out
+
+    # ------------------------------------------------------------------ inputs
+
+    def _on_pose(self, pose: Pose, out: list) -> None:
+        self._newest_ns = max(self._newest_ns, int(pose.t_ns))
+        if pose.fix < self.min_fix:
+            self.counters["poses_low_fix"] += 1
+            return
+        if not self.poses.add(pose):
+            self.counters["poses_out_of_order"] += 1
+            return
+        self.counters["poses"] += 1
+        self.passes.update(pose)
+        self._flush(out)
+
+    def _on_scan(self, scan: LidarScan, out: list) -> None:
+        self.counters["scans"] += 1
+        t_last = self._t_last(scan)
+        self._newest_ns = max(self._newest_ns, t_last)
+        if len(self._pending) == self._pending.maxlen:
+            self.counters["scans_dropped_overflow"] += 1
+        self._pending.append(scan)
+        self._flush(out)
+
+    @staticmethod
+    def _t_last(scan: LidarScan) -> int:
+        return int(scan.t_ns + round(scan.beam_dt_ns * max(scan.n_beams - 1, 0)))
+
+    def _mount(self, name: str) -> MountConfig | None:
+        m = getattr(self.cfg.mounts, name, None)
+        return m if isinstance(m, MountConfig) else None
+
+    def _flush(self, out: list) -> None:
+        latest = self.poses.latest_t_ns
+        keep: list[LidarScan] = []
+        while self._pending:
+            scan = self._pending.popleft()
+            t_last = self._t_last(scan)
+            if latest is not None and t_last <= latest:
+                self._process(scan, out)
+            elif self._newest_ns - t_last > self.scan_timeout_ns:
+                self._drop(scan, out, "no poses for it in time")
+            else:
+                keep.append(scan)
+        self._pending.extend(keep)
+
+    def _drop(self, scan: LidarScan, out: list, why: str) -> None:
+        self.counters["scans_dropped_no_pose"] += 1
+        self._ev.make(int(scan.t_ns), "scan_dropped", Severity.WARNING,
+                      f"Lidar scans dropped: {why} (is localization running with an RTK fix?)", out,
+                      dropped_total=self.counters["scans_dropped_no_pose"])
+
+    def _process(self, scan: LidarScan, out: list) -> None:
+        mount = self._mount(scan.lidar)
+        if mount is None:
+            self.counters["scans_unknown_lidar"] += 1
+            self._ev.make(int(scan.t_ns), "unknown_lidar", Severity.ERROR,
+                          f"Scan from lidar '{scan.lidar}' has no [mounts.{scan.lidar}] in the config; ignored", out)
+            return
+        pts = scan_to_points(scan, self.poses, mount, self.cfg.lidar.min_range_m, self.cfg.lidar.max_range_m)
+        if pts is None:  # older than the history or across a pose gap
+            self._drop(scan, out, "the pose history does not cover them")
+            return
+        e = self.elevation
+        before = (e.points_outside, e.points_wall, e.cells_relearnt)
+        fused = e.update(pts)
+        self.counters["scans_fused"] += 1
+        self.counters["points_fused"] += fused
+        self.counters["points_outside_grid"] += e.points_outside - before[0]
+        self.counters["points_wall"] += e.points_wall - before[1]
+        self.counters["cells_relearnt"] += e.cells_relearnt - before[2]
+
+    # ------------------------------------------------------------------ output
+
+    def snapshot(self) -> MapSnapshot:
+        """Immutable copies of all layers plus the volume, the latest pose and the counters."""
+        a = self.elevation.snapshot_arrays()
+        vol = compute_volume(a["height_m"], a["variance_m2"], self.grid)
+        self._seq += 1
+        arrays = {
+            "height_m": a["height_m"].astype(np.float32),
+            "variance_m2": a["variance_m2"].astype(np.float32),
+            "count": a["count"].astype(np.int32),
+            "passes": self.passes.passes.copy(),
+            "last_seen_ns": a["last_seen_ns"],
+        }
+        for arr in arrays.values():
+            arr.flags.writeable = False
+        return MapSnapshot(
+            t_ns=self._newest_ns, seq=self._seq, grid=self.grid, volume=vol, pose=self.poses.latest(),
+            scans=self.counters["scans_fused"], points=self.counters["points_fused"], **arrays,
+        )
+
+    def status(self) -> dict:
+        return {"pending_scans": len(self._pending), "counters": dict(self.counters),
+                "odometer_m": self.passes.odometer_m, "grid": dataclasses.asdict(self.grid)}
+
+
+__all__ = ["Mapper"]

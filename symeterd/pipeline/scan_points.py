@@ -1,0 +1,140 @@
+"""Lidar scan -> points in the site frame, de-skewed per beam, with height variances (DESIGN §6).
+
+For beam i (range r_i, angle θ_i CCW about lidar +z, time t_i):
+
+    p_L  = r_i (cos θ_i, sin θ_i, 0)                       lidar frame
+    p_V  = t_L + R_VL p_L                                  vehicle frame (mount)
+    p_S  = p(t_i) + R_SV(t_i) p_V                          site frame, pose at the beam's own time
+
+Height variance of each point (first order, errors independent):
+
+    σ_z² = σ_r(r)² d_z²                                    range noise along the unit beam d = R_SV R_VL (cosθ, sinθ, 0)
+         + σ_U²                                            vehicle height (pose position std)
+         + Σ_{j ∈ roll, pitch} σ_j² ((R_SV e_j) × s)_z²    small attitude error δθ_j about body axis j
+                                                           moves the point by (R_SV e_j) × s, s = R_SV p_V
+                                                           (yaw turns about the vertical: no height change)
+
+σ_r(r) is the Hokuyo UTM-30LX accuracy, ±30 mm up to 10 m and ±50 mm beyond, used as 1-sigma.
+Horizontal errors are not mapped into height (they matter only on steep faces).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import geo
+from ..config import MountConfig
+from ..messages import LidarScan
+from .localization import PoseHistory
+
+
+@dataclass(frozen=True, eq=False)
+class Points:
+    """Points of one scan in the site frame."""
+
+    xyz_site: np.ndarray  # (N, 3) float64, site ENU metres
+    var_z: np.ndarray  # (N,) float64, height variance m²
+    t_ns: np.ndarray  # (N,) int64, time of each point's beam
+
+    def __len__(self) -> int:
+        return int(self.xyz_site.shape[0])
+
+
+@dataclass(frozen=True)
+class RangeNoise:
+    """1-sigma range noise: ``near_m`` up to ``knee_m``, ``far_m`` beyond (UTM-30LX datasheet)."""
+
+    near_m: float = 0.03
+    far_m: float = 0.05
+    knee_m: float = 10.0
+
+    def std(self, range_m: np.ndarray) -> np.ndarray:
+        return np.where(range_m <= self.knee_m, self.near_m, self.far_m)
+
+
+UTM30LX_NOISE = RangeNoise()
+
+
+@functools.lru_cache(maxsize=16)
+def _mount_transform(mount: MountConfig) -> tuple[np.ndarray, np.ndarray]:
+    r = geo.quat_to_matrix(geo.mount_quat(mount.roll_deg, mount.pitch_deg, mount.yaw_deg))
+    return r, np.array([mount.x_m, mount.y_m, mount.z_m])
+
+
+def empty_points() -> Points:
+    return Points(np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64))
+
+
+def scan_to_points(
+    scan: LidarScan,
+    poses: PoseHistory,
+    mount: MountConfig,
+    min_range_m: float,
+    max_range_m: float,
+    noise: RangeNoise = UTM30LX_NOISE,
+) -> Points | None:
+    """Transform one scan to site points (see module docstring for the equations).
+
+    NaN and out-of-range returns are dropped. Returns None when the pose history does not
+    cover the scan (its first to last beam, or a gap inside it); an empty :class:`Points` when
+    it is covered but has no valid return.
+    """
+    n = scan.n_beams
+    if n == 0:
+        return empty_points()
+    t_last = scan.t_ns + int(round(scan.beam_dt_ns * (n - 1)))
+    if not poses.covers(scan.t_ns, t_last):
+        return None
+    r = np.asarray(scan.range_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        keep = np.isfinite(r) & (r >= min_range_m) & (r <= max_range_m)
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return empty_points()
+    r = r[idx]
+    theta = scan.angle0_rad + scan.angle_step_rad * idx
+    t = scan.t_ns + np.round(scan.beam_dt_ns * idx).astype(np.int64)
+
+    s = poses.sample(t)
+    if not s.valid.all():
+        return None
+    R_VL, t_L = _mount_transform(mount)
+    d_L = np.empty((idx.size, 3))
+    d_L[:, 0] = np.cos(theta)
+    d_L[:, 1] = np.sin(theta)
+    d_L[:, 2] = 0.0
+    d_V = d_L @ R_VL.T  # unit beam directions, vehicle frame
+    p_V = t_L + r[:, None] * d_V
+    R = s.rotation
+    lever = np.einsum("nij,nj->ni", R, p_V)  # s = R_SV p_V
+    xyz = s.position_m + lever
+
+    # range noise projected on z: only the z row of R_SV is needed for d_z
+    d_z = np.einsum("nj,nj->n", R[:, 2, :], d_V)
+    sig_r = noise.std(r)
+    var = (sig_r * d_z) ** 2 + s.pos_std_m[:, 2] ** 2
+    # attitude: ((R e_j) × s)_z = R[0, j] s_y − R[1, j] s_x for j = roll (x), pitch (y)
+    for j in (0, 1):
+        g = R[:, 0, j] * lever[:, 1] - R[:, 1, j] * lever[:, 0]
+        var += (s.att_std_rad[:, j] * g) ** 2
+    return Points(xyz, var, t)
+
+
+def naive_scan_to_points(scan: LidarScan, pose_position_m: np.ndarray, pose_rotation: np.ndarray, mount: MountConfig,
+                         min_range_m: float, max_range_m: float) -> np.ndarray:
+    """Every beam with ONE pose (no de-skew): the reference the tests compare de-skew against."""
+    r = np.asarray(scan.range_m, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        keep = np.isfinite(r) & (r >= min_range_m) & (r <= max_range_m)
+    theta = scan.beam_angles_rad()[keep]
+    r = r[keep]
+    R_VL, t_L = _mount_transform(mount)
+    p_L = np.stack([r * np.cos(theta), r * np.sin(theta), np.zeros_like(r)], axis=-1)
+    p_V = t_L + p_L @ R_VL.T
+    return pose_position_m + p_V @ np.asarray(pose_rotation).T
+
+
+__all__ = ["Points", "RangeNoise", "UTM30LX_NOISE", "empty_points", "naive_scan_to_points", "scan_to_points"]

@@ -1,0 +1,265 @@
+"""A fake RTK receiver on a pty: NMEA out, RTCM in (PROTOCOLS.md §3, DESIGN §8).
+
+``start()`` returns a stable path (a symlink in a temp dir) pointing at the current pty
+slave; the driver opens that path like ``/dev/gnss``. ``push_epoch`` writes GGA + GST + RMC +
+VTG (+ ZDA once per UTC second) with 8-decimal coordinates, using the encoders of
+:mod:`symeterd.drivers.gnss`. Bytes the driver writes are scanned for RTCM 3 frames (CRC
+checked); with ``degrade_without_rtcm`` the receiver behaves like a real rover: RTK fixed
+only while corrections arrive, RTK float after ``float_after_s`` without a valid frame,
+single after ``single_after_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import random
+import tempfile
+import tty
+from pathlib import Path
+
+from symeterd.drivers.gnss import (encode_gga, encode_gst, encode_rmc, encode_vtg, encode_zda)
+from symeterd.drivers.rtcm import RtcmFrameScanner
+from symeterd.sim.measurements import SimGnssEpoch
+from symeterd.timebase import Clock
+
+EARTH_M_PER_DEG_LAT = 111_320.0
+
+
+class FakeGnss:
+    def __init__(self, clock: Clock, link_dir: str | None = None, *, talker: str = "GN",
+                 degrade_without_rtcm: bool = False, float_after_s: float = 5.0, single_after_s: float = 30.0,
+                 gst: bool = True, seed: int = 1):
+        self.clock = clock
+        self.talker = talker
+        self.degrade_without_rtcm = degrade_without_rtcm
+        self.float_after_s = float_after_s
+        self.single_after_s = single_after_s
+        self.gst = gst
+        self._rng = random.Random(seed)
+        self._tmp = None if link_dir else tempfile.TemporaryDirectory(prefix="fake-gnss-")
+        self.link_dir = Path(link_dir or self._tmp.name)
+        self.path = str(self.link_dir / "gnss")
+        self._master: int | None = None
+        self._slave: int | None = None  # kept open so the master never sees a hang-up
+        self._out = bytearray()
+        self._writer_registered = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._unplug_task: asyncio.Task | None = None
+        self.scanner = RtcmFrameScanner()
+        self.rtcm_frames: list[bytes] = []
+        self.rtcm_bytes = bytearray()  # every byte received from the driver
+        self.last_rtcm_ns: int | None = None
+        self.last_rtcm_station = -1
+        self.epochs_written = 0
+        self.bytes_written = 0
+        self._last_zda_s: int | None = None
+        self._stall_until_ns = 0
+        self._unplugged = False
+        self._pending_faults: list[str] = []
+        self._jump_m = 0.0
+        self._jump_epochs = 0
+        self.last_quality = 0
+
+    # ---------------------------------------------------------------- lifecycle
+    async def start(self) -> str:
+        self._loop = asyncio.get_running_loop()
+        self._open_pty()
+        return self.path
+
+    async def stop(self) -> None:
+        if self._unplug_task is not None:
+            self._unplug_task.cancel()
+            await asyncio.gather(self._unplug_task, return_exceptions=True)
+        self._close_pty()
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+        if self._tmp is not None:
+            self._tmp.cleanup()
+
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        tty.setraw(master)
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        tmp = self.path + ".new"
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.path)  # atomic: the driver never sees a missing link while plugged
+        self._loop.add_reader(master, self._on_readable)
+        self._unplugged = False
+
+    def _close_pty(self) -> None:
+        if self._master is not None and self._loop is not None:
+            try:
+                self._loop.remove_reader(self._master)
+                if self._writer_registered:
+                    self._loop.remove_writer(self._master)
+            except (ValueError, OSError):
+                pass
+        self._writer_registered = False
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+        self._out.clear()
+
+    # ---------------------------------------------------------------- I/O
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self._master, 65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            return
+        if not data:
+            return
+        self.rtcm_bytes += data
+        frames = self.scanner.feed(data)
+        if frames:
+            self.last_rtcm_ns = self.clock.now_ns()
+            for fr in frames:
+                self.rtcm_frames.append(fr.raw)
+                if fr.station_id >= 0:
+                    self.last_rtcm_station = fr.station_id
+
+    def _write(self, data: bytes) -> None:
+        if self._master is None or self._unplugged:
+            return
+        self._out += data
+        self._flush()
+
+    def _flush(self) -> None:
+        while self._out and self._master is not None:
+            try:
+                n = os.write(self._master, self._out)
+            except BlockingIOError:
+                break
+            except OSError:
+                self._out.clear()
+                break
+            self.bytes_written += n
+            del self._out[:n]
+        if self._master is None:
+            return
+        if self._out and not self._writer_registered:
+            self._loop.add_writer(self._master, self._flush)
+            self._writer_registered = True
+        elif not self._out and self._writer_registered:
+            self._loop.remove_writer(self._master)
+            self._writer_registered = False
+
+    def pending_bytes(self) -> int:
+        return len(self._out)
+
+    # ---------------------------------------------------------------- measurements
+    def rtcm_age_s(self) -> float:
+        if self.last_rtcm_ns is None:
+            return math.inf
+        return (self.clock.now_ns() - self.last_rtcm_ns) * 1e-9
+
+    def _effective(self, e: SimGnssEpoch) -> tuple[int, float, int, float, float, float]:
+        """(quality, age_s, station, std_lat, std_lon, std_alt) after the RTCM degradation model."""
+        q, age, station = e.gga_quality, e.age_s, e.station_id
+        sl, so, sa = e.std_lat_m, e.std_lon_m, e.std_alt_m
+        if self.degrade_without_rtcm:
+            a = self.rtcm_age_s()
+            if q in (4, 5):
+                if a > self.single_after_s:
+                    q = 1
+                elif a > self.float_after_s:
+                    q = 5
+            if q == 5 and e.gga_quality == 4:
+                sl, so, sa = max(sl * 10, 0.2), max(so * 10, 0.2), max(sa * 10, 0.3)
+            elif q == 1 and e.gga_quality in (4, 5):
+                sl, so, sa = max(sl * 50, 1.5), max(so * 50, 1.5), max(sa * 50, 2.5)
+            if q in (4, 5, 2) and math.isfinite(a):
+                age, station = a, self.last_rtcm_station if self.last_rtcm_station >= 0 else station
+            elif q == 1:
+                age, station = math.nan, -1
+        return q, age, station, sl, so, sa
+
+    def push_epoch(self, e: SimGnssEpoch) -> None:
+        if self._unplugged or self.clock.now_ns() < self._stall_until_ns:
+            return
+        q, age, station, sl, so, sa = self._effective(e)
+        self.last_quality = q
+        lat = e.lat_deg
+        if self._jump_epochs != 0:
+            lat += self._jump_m / EARTH_M_PER_DEG_LAT
+            self._jump_epochs -= 1
+        t = self.talker
+        gga = encode_gga(e.utc_ns, lat, e.lon_deg, q, e.num_sats, e.hdop, e.alt_msl_m, e.geoid_sep_m,
+                         age, station, talker=t)
+        parts = [encode_rmc(e.utc_ns, lat, e.lon_deg, e.speed_mps, e.course_deg, q, talker=t),
+                 encode_vtg(e.course_deg, e.speed_mps, q, talker=t), gga]
+        if self.gst:
+            parts.append(encode_gst(e.utc_ns, sl, so, sa, rms_m=0.5 * (sl + so), talker=t))
+        sec = e.utc_ns // 1_000_000_000
+        if self._last_zda_s != sec:
+            parts.append(encode_zda(e.utc_ns, talker=t))
+            self._last_zda_s = sec
+        while self._pending_faults:
+            kind = self._pending_faults.pop(0)
+            if kind == "bad_checksum":
+                bad = bytearray(gga)
+                bad[-3] = ord("0") if bad[-3] != ord("0") else ord("1")  # wrong checksum digit
+                parts[parts.index(gga)] = bytes(bad)
+            elif kind == "truncate":
+                parts[parts.index(gga)] = gga[: len(gga) // 2]  # cut mid-sentence, no line end
+        self._write(b"".join(parts))
+        self.epochs_written += 1
+
+    # ---------------------------------------------------------------- faults
+    def inject(self, kind: str, **params) -> None:
+        """Faults: "unplug" (seconds=1.0), "stall" (seconds=1.0), "garbage" (n=200), "ubx"
+        (count=3 UBX-framed binary messages), "bad_checksum" / "truncate" (next epoch's GGA),
+        "jump" (metres=5.0 north, epochs=1; epochs=-1 = from now on)."""
+        if kind == "unplug":
+            seconds = float(params.get("seconds", 1.0))
+            self._unplugged = True
+            self._close_pty()
+            try:
+                os.unlink(self.path)
+            except FileNotFoundError:
+                pass
+            self._unplug_task = asyncio.ensure_future(self._replug(seconds))
+        elif kind == "stall":
+            self._stall_until_ns = self.clock.now_ns() + int(float(params.get("seconds", 1.0)) * 1e9)
+        elif kind == "garbage":
+            n = int(params.get("n", 200))
+            self._write(bytes(self._rng.randrange(256) for _ in range(n)))
+        elif kind == "ubx":
+            for _ in range(int(params.get("count", 3))):
+                self._write(self._ubx_frame())
+        elif kind in ("bad_checksum", "truncate"):
+            self._pending_faults.append(kind)
+        elif kind == "jump":
+            self._jump_m = float(params.get("metres", 5.0))
+            self._jump_epochs = int(params.get("epochs", 1))
+        else:
+            raise ValueError(f"unknown fault {kind!r}")
+
+    async def _replug(self, seconds: float) -> None:
+        await self.clock.sleep(seconds)
+        self._open_pty()
+
+    def _ubx_frame(self) -> bytes:
+        """A UBX-NAV-PVT-like frame: B5 62, class 0x01, id 0x07, length, payload, Fletcher checksum."""
+        payload = bytes(self._rng.randrange(256) for _ in range(92))
+        body = bytes((0x01, 0x07)) + len(payload).to_bytes(2, "little") + payload
+        a = b = 0
+        for x in body:
+            a = (a + x) & 0xFF
+            b = (b + a) & 0xFF
+        return b"\xb5\x62" + body + bytes((a, b))

@@ -1,0 +1,165 @@
+"""A fake NTRIP caster on loopback (PROTOCOLS.md §3.5).
+
+Serves the RTCM 3 frames of real captures in a loop, paced at ``rate_bytes_per_s``: v1
+requests get ``ICY 200 OK`` and raw bytes, v2 requests (``Ntrip-Version: Ntrip/2.0``) get
+``HTTP/1.1 200 OK`` with ``Transfer-Encoding: chunked`` (chunk boundaries deliberately not on
+frame boundaries). ``GET /`` or an unknown mount point returns the source table (v1
+``SOURCETABLE 200 OK``, v2 ``Content-Type: gnss/sourcetable``), bad credentials get 401. GGA
+sentences the client sends (v1 stream body, v2 ``Ntrip-GGA`` header) are recorded.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import re
+
+from symeterd.drivers.rtcm import scan_frames
+from symeterd.timebase import Clock, MonotonicClock
+
+_GGA = re.compile(rb"\$[A-Z]{2}GGA,[^\r\n]*")
+
+
+class FakeNtripCaster:
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, mountpoints: dict[str, bytes] | None = None,
+                 user: str = "", password: str = "", rate_bytes_per_s: float = 4000.0, clock: Clock | None = None):
+        self.host = host
+        self.port = port
+        self.user = user
+        self.password = password
+        self.rate_bytes_per_s = rate_bytes_per_s
+        self.clock = clock or MonotonicClock()
+        # keep only CRC-valid frames: the caster relays RTCM, not the NMEA/comments of a capture
+        self.mountpoints = {name: [f.raw for f in scan_frames(data)] for name, data in (mountpoints or {}).items()}
+        self.gga_received: list[bytes] = []
+        self.requests: list[dict] = []
+        self.bytes_sent = 0
+        self.frames_sent = 0
+        self._server: asyncio.base_events.Server | None = None
+        self._clients: set[asyncio.StreamWriter] = set()
+        self._tasks: set[asyncio.Task] = set()
+
+    async def start(self) -> tuple[str, int]:
+        self._server = await asyncio.start_server(self._handle, self.host, self.port)
+        self.port = self._server.sockets[0].getsockname()[1]
+        return self.host, self.port
+
+    async def stop(self) -> None:
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+        self.inject("disconnect")
+        for t in list(self._tasks):
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+
+    def inject(self, kind: str, **params) -> None:
+        """"disconnect": drop every client connection (the server keeps listening)."""
+        if kind != "disconnect":
+            raise ValueError(f"unknown fault {kind!r}")
+        for w in list(self._clients):
+            w.transport.abort()
+        self._clients.clear()
+
+    def pending_bytes(self) -> int:
+        return sum(w.transport.get_write_buffer_size() for w in self._clients)
+
+    # ---------------------------------------------------------------- protocol
+    def sourcetable(self) -> bytes:
+        lines = [f"STR;{m};{m};RTCM 3.3;1005(1),1077(1),1087(1),1230(1);2;GPS+GLO;SYM;DEU;52.00;10.00;1;0;"
+                 f"fake;none;B;N;4000;" for m in self.mountpoints]
+        lines.insert(0, f"CAS;{self.host};{self.port};FAKE;Symeter;0;DEU;52.00;10.00;0.0.0.0;0;")
+        return ("\r\n".join(lines) + "\r\nENDSOURCETABLE\r\n").encode()
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        self._tasks.add(task)
+        self._clients.add(writer)
+        try:
+            head = await reader.readuntil(b"\r\n\r\n")
+            lines = head.decode("latin-1").split("\r\n")
+            method, path, proto = (lines[0].split() + ["", "", ""])[:3]
+            headers = {}
+            for line in lines[1:]:
+                if ":" in line:
+                    k, v = line.split(":", 1)
+                    headers[k.strip().lower()] = v.strip()
+            v2 = headers.get("ntrip-version", "").lower() == "ntrip/2.0"
+            self.requests.append({"method": method, "path": path, "proto": proto, "v2": v2, "headers": headers})
+            if "ntrip-gga" in headers:
+                self.gga_received.append(headers["ntrip-gga"].encode())
+            mount = path.lstrip("/")
+            status_proto = "HTTP/1.1" if v2 else "HTTP/1.0"
+            if mount not in self.mountpoints:
+                table = self.sourcetable()
+                if v2:
+                    writer.write(f"HTTP/1.1 200 OK\r\nNtrip-Version: Ntrip/2.0\r\nContent-Type: gnss/sourcetable\r\n"
+                                 f"Content-Length: {len(table)}\r\nConnection: close\r\n\r\n".encode() + table)
+                else:
+                    writer.write(b"SOURCETABLE 200 OK\r\nServer: FakeCaster/1.0\r\nContent-Type: text/plain\r\n"
+                                 + f"Content-Length: {len(table)}\r\n\r\n".encode() + table)
+                await writer.drain()
+                return
+            if not self._authorised(headers.get("authorization", "")):
+                writer.write(f"{status_proto} 401 Unauthorized\r\nWWW-Authenticate: Basic realm=\"/{mount}\"\r\n"
+                             "Content-Length: 0\r\nConnection: close\r\n\r\n".encode())
+                await writer.drain()
+                return
+            gga_task = asyncio.create_task(self._collect_gga(reader))
+            try:
+                if v2:
+                    writer.write(b"HTTP/1.1 200 OK\r\nNtrip-Version: Ntrip/2.0\r\nContent-Type: gnss/data\r\n"
+                                 b"Transfer-Encoding: chunked\r\nCache-Control: no-store\r\n\r\n")
+                else:
+                    writer.write(b"ICY 200 OK\r\n\r\n")
+                await writer.drain()
+                await self._stream(writer, self.mountpoints[mount], chunked=v2)
+            finally:
+                gga_task.cancel()
+        except (ConnectionError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, OSError):
+            pass
+        finally:
+            self._clients.discard(writer)
+            writer.transport.abort()
+            self._tasks.discard(task)
+
+    def _authorised(self, auth: str) -> bool:
+        if not self.user and not self.password:
+            return True
+        expected = base64.b64encode(f"{self.user}:{self.password}".encode()).decode()
+        return auth == f"Basic {expected}"
+
+    async def _collect_gga(self, reader: asyncio.StreamReader) -> None:
+        buf = b""
+        while True:
+            data = await reader.read(4096)
+            if not data:
+                return
+            buf += data
+            *lines, buf = buf.split(b"\n")
+            for line in lines:
+                m = _GGA.search(line)
+                if m:
+                    self.gga_received.append(m.group(0))
+
+    async def _stream(self, writer: asyncio.StreamWriter, frames: list[bytes], chunked: bool) -> None:
+        if not frames:
+            await asyncio.Event().wait()
+        carry = b""
+        i = 0
+        while True:
+            # send 2 frames per write; in chunked mode cut the chunk 5 bytes short so that chunk
+            # and frame boundaries differ (a client must reassemble frames across chunks)
+            block = carry + frames[i % len(frames)] + frames[(i + 1) % len(frames)]
+            i += 2
+            self.frames_sent += 2
+            if chunked:
+                cut = max(1, len(block) - 5)
+                send, carry = block[:cut], block[cut:]
+                writer.write(f"{len(send):X}\r\n".encode() + send + b"\r\n")
+            else:
+                send, carry = block, b""
+                writer.write(send)
+            self.bytes_sent += len(send)
+            await writer.drain()
+            await self.clock.sleep(len(send) / self.rate_bytes_per_s)

@@ -1,0 +1,295 @@
+"""Sensor models: truth (world + tractor) -> what the Hokuyo, the Xsens and the GNSS measure.
+
+Each sensor sits on the vehicle per ``cfg.mounts``: position ``r`` in the vehicle frame and
+rotation ``R_m = mount_quat(roll, pitch, yaw)`` sensor -> vehicle. With the vehicle pose
+``(p, R_v)`` (vehicle -> site ENU) a sensor-frame vector ``x_S`` is ``R_v R_m x_S`` in the
+site frame and the sensor origin is ``p + R_v r``.
+
+The models produce the types of :mod:`symeterd.sim.measurements`; the fake devices encode them.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime, timezone
+
+import numpy as np
+
+from ..geo import (
+    Q_ENU_FROM_NWU, SiteFrame, euler_to_quat, mount_quat, quat_conj, quat_from_axis_angle, quat_mul,
+    quat_to_matrix,
+)
+from .measurements import SimGnssEpoch, SimImuSample, SimLidarScan
+
+GRAVITY_MPS2 = 9.81
+EARTH_RATE_RADPS = 7.2921150e-5
+#: UTC of simulation time 0 (a September morning of maize harvest)
+UTC_START_NS = int(datetime(2024, 9, 16, 9, 0, 0, tzinfo=timezone.utc).timestamp()) * 1_000_000_000
+
+
+def _mount(m) -> tuple[np.ndarray, np.ndarray]:
+    """(R_m sensor -> vehicle (3, 3), position (3,)) of a MountConfig."""
+    return quat_to_matrix(mount_quat(m.roll_deg, m.pitch_deg, m.yaw_deg)), np.array([m.x_m, m.y_m, m.z_m])
+
+
+# ---------------------------------------------------------------------- Hokuyo UTM-30LX-EW
+
+
+class LidarModel:
+    """UTM-30LX-EW: 1081 steps over 270 deg, 40 Hz, beams swept in time.
+
+    Step ``i`` points at ``a_i = (i - 540) * 2 pi / 1440`` about the lidar z axis (CCW seen
+    from above; step 540 = lidar +x), beam direction ``(cos a_i, sin a_i, 0)`` in the lidar
+    frame. The mirror turns once per 25 ms, so step ``i`` is measured at
+    ``t_0 + i * 25 ms / 1440`` (``t_0`` = ``SimLidarScan.t_ns``, time of step 0); each beam is
+    cast from the tractor pose interpolated at its own time (the skew the mapper must undo).
+
+    Measured range = true range + N(0, sigma) (``cfg.sim.lidar_range_noise_m``), in integer
+    mm. No hit or beyond 30 m -> error code 1 ("no object in range"). Dust: each beam, with
+    probability ``dust_prob``, returns from a dust puff at U(0.3 m, min(5 m, true range)).
+    Intensity (ME mode) is a plausible fall-off with range, 0 for error codes.
+    """
+
+    N_STEPS = 1081
+    FRONT_STEP = 540
+    STEPS_PER_REV = 1440
+    SCAN_PERIOD_NS = 25_000_000
+    MAX_RANGE_M = 30.0
+    DMIN_MM = 23
+    NO_OBJECT = 1
+
+    def __init__(self, cfg, rng: np.random.Generator, *, dust_prob: float = 2e-4):
+        self.rng = rng
+        self.sigma_m = float(cfg.sim.lidar_range_noise_m)
+        self.dust_prob = float(dust_prob)
+        self.R_m, self.r_m = _mount(cfg.mounts.lidar)
+        self.step_s = self.SCAN_PERIOD_NS * 1e-9 / self.STEPS_PER_REV
+        self.angles_rad = (np.arange(self.N_STEPS) - self.FRONT_STEP) * (2 * math.pi / self.STEPS_PER_REV)
+        d_s = np.column_stack([np.cos(self.angles_rad), np.sin(self.angles_rad), np.zeros(self.N_STEPS)])
+        self.dirs_vehicle = d_s @ self.R_m.T
+
+    @property
+    def sweep_ns(self) -> int:
+        """Time from step 0 to the end of step 1080 (when the scan can be sent)."""
+        return int(round(self.N_STEPS * self.step_s * 1e9))
+
+    def beam_times_s(self, t0_s: float) -> np.ndarray:
+        return t0_s + np.arange(self.N_STEPS) * self.step_s
+
+    def rays_site(self, pos_enu: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-beam origins and unit directions in the site frame for per-beam vehicle poses."""
+        origins = pos_enu + np.einsum("nij,j->ni", rot, self.r_m)
+        dirs = np.einsum("nij,nj->ni", rot, self.dirs_vehicle)
+        return origins, dirs
+
+    def true_ranges_m(self, pos_enu: np.ndarray, rot: np.ndarray, world) -> np.ndarray:
+        o, d = self.rays_site(pos_enu, rot)
+        return world.cast_rays_site(o, d, self.MAX_RANGE_M)
+
+    def measure_poses(self, t_ns: int, pos_enu: np.ndarray, rot: np.ndarray, world) -> SimLidarScan:
+        """One scan from per-beam vehicle poses (N_STEPS, 3) and (N_STEPS, 3, 3)."""
+        r = self.true_ranges_m(pos_enu, rot, world)
+        rng = self.rng
+        noise = rng.standard_normal(self.N_STEPS) * self.sigma_m
+        dust_u = rng.random(self.N_STEPS)
+        dust_r = rng.uniform(0.3, 5.0, self.N_STEPS)
+        hit = ~np.isnan(r)
+        meas = np.where(hit, r + noise, np.inf)
+        dust = dust_u < self.dust_prob
+        meas = np.where(dust & (dust_r < meas), dust_r, meas)
+        valid = np.isfinite(meas) & (meas <= self.MAX_RANGE_M)
+        mm = np.where(valid, np.maximum(np.rint(np.where(valid, meas, 0.0) * 1000.0), self.DMIN_MM), self.NO_OBJECT)
+        inten = np.where(valid, 1500.0 + 6000.0 * np.exp(-np.where(valid, meas, 0.0) / 10.0) + 80.0 * rng.standard_normal(self.N_STEPS), 0.0)
+        return SimLidarScan(t_ns=int(t_ns), range_mm=mm.astype(np.int32), intensity=np.maximum(inten, 0).astype(np.int32))
+
+    def beam_poses(self, t_s: float, tractor, n_knots: int = 12) -> tuple[np.ndarray, np.ndarray]:
+        """Vehicle pose at every beam's time: the truth at ``n_knots`` instants across the
+        sweep (1.7 ms apart), linearly interpolated per beam. The error is far below a
+        micrometre / microradian (the fastest motion, 27 Hz engine vibration of a few um,
+        is sampled 20 times per period)."""
+        tb = self.beam_times_s(t_s)
+        knots = np.linspace(tb[0], tb[-1], n_knots)
+        k = tractor.kinematics(knots)
+        x = (tb - tb[0]) * ((n_knots - 1) / (tb[-1] - tb[0]))
+        i0 = np.minimum(x.astype(np.intp), n_knots - 2)
+        f = x - i0
+        pos = k["pos_enu"][i0] * (1 - f)[:, None] + k["pos_enu"][i0 + 1] * f[:, None]
+        rot = k["rot"][i0] * (1 - f)[:, None, None] + k["rot"][i0 + 1] * f[:, None, None]
+        return pos, rot
+
+    def measure(self, t_ns: int, t_s: float, tractor, world) -> SimLidarScan:
+        """Scan whose step 0 is at ``t_ns`` (= simulation time ``t_s``)."""
+        pos, rot = self.beam_poses(t_s, tractor)
+        return self.measure_poses(t_ns, pos, rot, world)
+
+
+# ---------------------------------------------------------------------- Xsens MTi-28A
+
+
+class ImuModel:
+    """MTi-28A: calibrated gyro, accelerometer and magnetometer in its sensor frame S, and its
+    orientation output.
+
+    Truth at the IMU (lever arm ``r`` in the vehicle frame, vehicle rate ``w``, angular
+    acceleration ``al``, origin acceleration ``a`` in site ENU, ``R_ES = R_v R_m``)::
+
+        f_S  = R_ES^T (a + R_v (al x r + w x (w x r)) + [0, 0, g])      specific force
+        w_S  = R_m^T (w + R_v^T w_ie),  w_ie = Omega (0, cos lat, sin lat)  (ENU)
+
+    so a level IMU at rest reads ``+g`` on its up axis. Measurements add a turn-on bias, a bias
+    random walk (``b_k = b_{k-1} + sigma_rw sqrt(dt) n``) and white noise (``cfg.sim.imu_*``).
+    Vibration is in the truth (the tractor's engine vibration).
+
+    Orientation ``q_GS`` (S -> the device's global frame G: x magnetic north, y west, z up).
+    With ``R_ENU_FROM_NWU`` and the declination D (``cfg.imu.magnetic_declination_deg``, east
+    positive: magnetic north lies D east of true north), the true-north NWU frame is G turned
+    by -D about z, hence::
+
+        R_GS = Rz(+D) R_ENU_FROM_NWU^T R_ES        (q_GS = q_z(D) * conj(Q_ENU_FROM_NWU) * q_ES)
+
+    i.e. the magnetic yaw is the true NWU yaw + D, and the driver recovers true ENU with
+    ``R_ES = R_ENU_FROM_NWU Rz(-D) R_GS``. Output errors: a rotation in G by white noise
+    roll/pitch ``N(0, imu_att_noise_deg)`` and yaw ``N(0, imu_heading_noise_deg)``, applied as
+    ``q_out = q_err * q_GS``.
+
+    Magnetometer: the unit Earth field ``m_E = (cos I sin D, cos I cos D, -sin I)`` (inclination
+    ``I`` down, default 66 deg) expressed in S, plus white noise.
+    """
+
+    def __init__(self, cfg, rng: np.random.Generator, *, latitude_deg: float | None = None,
+                 gyro_bias_sigma_dps: float = 0.1, gyro_bias_rw_dps_rts: float = 0.004,
+                 acc_bias_sigma_mps2: float = 0.02, acc_bias_rw_mps2_rts: float = 2e-4,
+                 mag_noise: float = 0.005, inclination_deg: float = 66.0, t0_ns: int = 0):
+        self.rng = rng
+        self.rate_hz = float(cfg.imu.rate_hz)
+        self.dt_s = 1.0 / self.rate_hz
+        self.R_m, self.r_m = _mount(cfg.mounts.imu)
+        self.q_m = mount_quat(cfg.mounts.imu.roll_deg, cfg.mounts.imu.pitch_deg, cfg.mounts.imu.yaw_deg)
+        lat = math.radians(cfg.silo.datum_lat_deg if latitude_deg is None else latitude_deg)
+        self.w_ie_enu = EARTH_RATE_RADPS * np.array([0.0, math.cos(lat), math.sin(lat)])
+        self.decl_rad = math.radians(cfg.imu.magnetic_declination_deg)
+        self.q_G_from_ENU = quat_mul(quat_from_axis_angle([0, 0, 1], self.decl_rad), quat_conj(Q_ENU_FROM_NWU))
+        inc = math.radians(inclination_deg)
+        self.mag_enu = np.array([math.cos(inc) * math.sin(self.decl_rad), math.cos(inc) * math.cos(self.decl_rad), -math.sin(inc)])
+        self.sigma_gyro = math.radians(cfg.sim.imu_gyro_noise_dps)
+        self.sigma_acc = float(cfg.sim.imu_acc_noise_mps2)
+        self.sigma_att = math.radians(cfg.sim.imu_att_noise_deg)
+        self.sigma_head = math.radians(cfg.sim.imu_heading_noise_deg)
+        self.sigma_mag = float(mag_noise)
+        self.rw_gyro = math.radians(gyro_bias_rw_dps_rts)
+        self.rw_acc = float(acc_bias_rw_mps2_rts)
+        self.gyro_bias = rng.standard_normal(3) * math.radians(gyro_bias_sigma_dps)
+        self.acc_bias = rng.standard_normal(3) * acc_bias_sigma_mps2
+        self.t0_ns = int(t0_ns)
+
+    def period_ns(self) -> float:
+        return 1e9 / self.rate_hz
+
+    def measure_truth(self, t_ns, quat_vs, acc_enu, omega_body, alpha_body) -> list[SimImuSample]:
+        """Samples at ``t_ns`` (N,) from vehicle truth: attitude quaternions vehicle -> site (N, 4),
+        origin acceleration (N, 3), body rate and angular acceleration (N, 3)."""
+        t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        n = len(t_ns)
+        q_vs = np.asarray(quat_vs, dtype=float).reshape(n, 4)
+        R_v = quat_to_matrix(q_vs)
+        w = np.asarray(omega_body, dtype=float).reshape(n, 3)
+        al = np.asarray(alpha_body, dtype=float).reshape(n, 3)
+        r = self.r_m
+        lever = np.cross(al, r) + np.cross(w, np.cross(w, r))
+        f_enu = np.asarray(acc_enu, dtype=float).reshape(n, 3) + np.einsum("nij,nj->ni", R_v, lever)
+        f_enu[:, 2] += GRAVITY_MPS2
+        f_v = np.einsum("nji,nj->ni", R_v, f_enu)  # R_v^T f
+        f_s = f_v @ self.R_m  # R_m^T f_v (row-vector form)
+        w_v = w + np.einsum("nji,j->ni", R_v, self.w_ie_enu)
+        w_s = w_v @ self.R_m
+        rng = self.rng
+        dt = self.dt_s
+        gb = self.gyro_bias + np.cumsum(rng.standard_normal((n, 3)) * (self.rw_gyro * math.sqrt(dt)), axis=0)
+        ab = self.acc_bias + np.cumsum(rng.standard_normal((n, 3)) * (self.rw_acc * math.sqrt(dt)), axis=0)
+        self.gyro_bias, self.acc_bias = gb[-1].copy(), ab[-1].copy()
+        gyro = w_s + gb + rng.standard_normal((n, 3)) * self.sigma_gyro
+        acc = f_s + ab + rng.standard_normal((n, 3)) * self.sigma_acc
+        # orientation output
+        q_es = quat_mul(q_vs, self.q_m)
+        q_gs = quat_mul(self.q_G_from_ENU, q_es)
+        err = rng.standard_normal((n, 3)) * np.array([self.sigma_att, self.sigma_att, self.sigma_head])
+        q_out = quat_mul(euler_to_quat(err[:, 0], err[:, 1], err[:, 2]), q_gs)
+        q_out = q_out / np.linalg.norm(q_out, axis=1, keepdims=True)
+        q_out = np.where(q_out[:, :1] < 0, -q_out, q_out)
+        R_es = quat_to_matrix(q_es)
+        mag = np.einsum("nji,j->ni", R_es, self.mag_enu) + rng.standard_normal((n, 3)) * self.sigma_mag
+        temp = 25.0 + 3.0 * (1.0 - np.exp(-(t_ns - self.t0_ns) * 1e-9 / 600.0))  # warming up in the cab
+        return [
+            SimImuSample(t_ns=int(t_ns[i]), acc_mps2=acc[i], gyro_radps=gyro[i], mag=mag[i], quat_nwu_wxyz=q_out[i],
+                         temperature_c=float(temp[i]), status=0)
+            for i in range(n)
+        ]
+
+    def measure(self, t_ns, t_s, tractor) -> list[SimImuSample]:
+        k = tractor.kinematics(t_s)
+        q_vs = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
+        return self.measure_truth(t_ns, q_vs, k["acc_enu"], k["omega_body"], k["alpha_body"])
+
+
+# ---------------------------------------------------------------------- RTK GNSS
+
+
+class GnssModel:
+    """RTK-fixed receiver: the antenna (``cfg.mounts.gnss``) position in site ENU, converted to
+    WGS84 through ``SiteFrame(datum)``, with white noise ``N(0, s)`` east and north and
+    ``N(0, 2 s)`` up (``s = cfg.sim.gnss_rtk_std_m``). The GST sigmas equal those noise sigmas.
+    ``alt_msl_m = h_ellipsoid - geoid_sep_m``. Speed / course over ground come from the
+    antenna velocity ``v + R_v (w x r)`` with N(0, 0.02 m/s) noise per axis (so the course is
+    the direction of motion: 180 deg from the heading when reversing). Corrections arrive
+    once a second (age 0.3..1.3 s) from base station 0.
+    """
+
+    GEOID_SEP_M = 45.0
+
+    def __init__(self, cfg, rng: np.random.Generator, *, t0_ns: int = 0, geoid_sep_m: float = GEOID_SEP_M, speed_noise_mps: float = 0.02):
+        self.rng = rng
+        self.rate_hz = float(cfg.gnss.rate_hz)
+        self.R_m, self.r_m = _mount(cfg.mounts.gnss)
+        self.site = SiteFrame(cfg.silo.datum_lat_deg, cfg.silo.datum_lon_deg, cfg.silo.datum_h_m)
+        self.sigma_h = float(cfg.sim.gnss_rtk_std_m)
+        self.geoid_sep_m = float(geoid_sep_m)
+        self.latency_ns = int(round(cfg.gnss.latency_ms * 1e6))
+        self.t0_ns = int(t0_ns)
+        self.speed_noise_mps = float(speed_noise_mps)
+
+    def period_ns(self) -> float:
+        return 1e9 / self.rate_hz
+
+    def antenna_truth(self, k: dict) -> tuple[np.ndarray, np.ndarray]:
+        """(position, velocity) of the antenna in site ENU from tractor kinematics."""
+        R = k["rot"]
+        pos = k["pos_enu"] + np.einsum("nij,j->ni", R, self.r_m)
+        vel = k["vel_enu"] + np.einsum("nij,nj->ni", R, np.cross(k["omega_body"], self.r_m))
+        return pos, vel
+
+    def measure_truth(self, t_ns, pos_enu, vel_enu) -> list[SimGnssEpoch]:
+        t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        n = len(t_ns)
+        rng = self.rng
+        sig = np.array([self.sigma_h, self.sigma_h, 2.0 * self.sigma_h])
+        p = np.asarray(pos_enu, dtype=float).reshape(n, 3) + rng.standard_normal((n, 3)) * sig
+        v = np.asarray(vel_enu, dtype=float).reshape(n, 3) + rng.standard_normal((n, 3)) * self.speed_noise_mps
+        lat, lon, h = self.site.enu_to_geodetic(p)
+        lat, lon, h = np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(h)
+        speed = np.hypot(v[:, 0], v[:, 1])
+        course = np.degrees(np.arctan2(v[:, 0], v[:, 1])) % 360.0
+        rel_s = (t_ns - self.t0_ns) * 1e-9
+        age = 0.3 + np.mod(rel_s, 1.0)
+        return [
+            SimGnssEpoch(
+                t_ns=int(t_ns[i]), utc_ns=UTC_START_NS + int(t_ns[i] - self.t0_ns), lat_deg=float(lat[i]), lon_deg=float(lon[i]),
+                alt_msl_m=float(h[i] - self.geoid_sep_m), geoid_sep_m=self.geoid_sep_m, gga_quality=4, num_sats=16, hdop=0.7,
+                age_s=float(age[i]), station_id=0, std_lat_m=float(sig[1]), std_lon_m=float(sig[0]), std_alt_m=float(sig[2]),
+                speed_mps=float(speed[i]), course_deg=float(course[i]),
+            )
+            for i in range(n)
+        ]
+
+    def measure(self, t_ns, t_s, tractor) -> list[SimGnssEpoch]:
+        pos, vel = self.antenna_truth(tractor.kinematics(t_s))
+        return self.measure_truth(t_ns, pos, vel)

@@ -1,0 +1,434 @@
+"""The simulated bunker silo: floor, walls, a heap height field and vectorised ray casting.
+
+Everything here is in the **silo frame** of :class:`~symeterd.geo.SiloGrid` (``u`` along the
+axis from the open end inwards, ``v`` to the left, ``z`` = site up; the silo frame is the
+site ENU frame turned about z, same origin), except :meth:`SiloWorld.cast_rays_site`, which
+takes site ENU rays.
+
+Geometry
+--------
+* Floor: ``z_floor(u) = s * clip(u, 0, L)`` (``SiloGrid.floor_z``), flat apron for u < 0.
+* Side walls: boxes ``W/2 <= |v| <= W/2 + T``, ``0 <= u <= L``, top ``z_floor(u) + H_wall``
+  (the wall top follows the floor slope); optional back wall ``L <= u <= L + T`` across the
+  full outer width, flat top ``z_floor(L) + H_wall``. Each box is a convex polyhedron
+  ``{x : n_k . x <= d_k}`` and is intersected exactly (Cyrus-Beck clipping).
+* Heap: thickness ``h(u, v) >= 0`` above the floor on a node grid (default 5 cm) covering
+  ``u0 <= u <= L``, ``|v| <= W/2``, padded by one ring of zero nodes; between nodes it is
+  bilinear. ``surface_z = z_floor(u) + h(u, v)`` (= max(floor, floor + heap), h >= 0).
+
+Compaction law (mass is conserved per node)
+-------------------------------------------
+Each node carries thickness ``h`` (m) and mass per area ``m`` (kg/m^2). Its fully compacted
+thickness is ``h_f = m / rho_f``. One tyre pass over the node moves the thickness a fixed
+fraction ``k`` of the way to ``h_f``::
+
+    h <- h_f + (1 - k) (h - h_f)        =>  after n passes  h_n = h_f + (1 - k)^n (h_0 - h_f)
+
+Loose forage is laid at ``rho_0`` (``lay_layer``), so a fresh layer of thickness ``d`` adds
+``m = rho_0 d`` and, fully packed, ``rho_0/rho_f d`` of thickness.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geo import SiloGrid
+
+#: Slope of the heap's ramp at the open end (rise / run): tractors drive up 1:4.
+RAMP_SLOPE = 0.25
+#: u of the foot of the heap's ramp (m from the open end)
+HEAP_TOE_U_M = 1.0
+#: Loose (freshly laid) density as a fraction of the packed density rho_f.
+LOOSE_DENSITY_FRACTION = 0.5
+_PLANES_PER_BOX = 5
+#: Fraction k of the loose excess removed by one tyre pass.
+COMPACTION_PER_PASS = 0.35
+
+
+def points_in_rect(
+    centre_xy, yaw_rad: float, length_m: float, width_m: float,
+    x0: float, dx: float, nx: int, y0: float, dy: float, ny: int,
+) -> np.ndarray:
+    """Flat indices ``ix * ny + iy`` of the grid points ``(x0 + ix dx, y0 + iy dy)`` inside a
+    rectangle (centre, long axis at ``yaw_rad``, length along it, width across it)."""
+    cx, cy = float(centre_xy[0]), float(centre_xy[1])
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    hl, hw = 0.5 * length_m, 0.5 * width_m
+    ex = abs(c) * hl + abs(s) * hw  # half extents of the bounding box
+    ey = abs(s) * hl + abs(c) * hw
+    i0 = max(0, int(math.ceil((cx - ex - x0) / dx)))
+    i1 = min(nx - 1, int(math.floor((cx + ex - x0) / dx)))
+    j0 = max(0, int(math.ceil((cy - ey - y0) / dy)))
+    j1 = min(ny - 1, int(math.floor((cy + ey - y0) / dy)))
+    if i1 < i0 or j1 < j0:
+        return np.empty(0, dtype=np.int64)
+    ix = np.arange(i0, i1 + 1)
+    iy = np.arange(j0, j1 + 1)
+    px = (x0 + ix * dx - cx)[:, None]
+    py = (y0 + iy * dy - cy)[None, :]
+    along = px * c + py * s
+    across = -px * s + py * c
+    inside = (np.abs(along) <= hl) & (np.abs(across) <= hw)
+    ii, jj = np.nonzero(inside)
+    return (ix[ii] * ny + iy[jj]).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class TruthSurface:
+    """A copy of the heap state on the world's node grid (silo frame)."""
+
+    u_m: np.ndarray  # (NU,) node u
+    v_m: np.ndarray  # (NV,) node v
+    thickness_m: np.ndarray  # (NU, NV) heap thickness above the floor
+    surface_z_m: np.ndarray  # (NU, NV) floor + heap
+    mass_kg_m2: np.ndarray  # (NU, NV)
+    density_kg_m3: np.ndarray  # (NU, NV) mass / thickness, NaN where there is no heap
+    volume_m3: float
+
+
+class SiloWorld:
+    """Floor, walls and heap of one bunker silo, with ray casting against all of them."""
+
+    def __init__(
+        self,
+        grid: SiloGrid,
+        *,
+        heap_height_m: float = 0.0,
+        heap_cell_m: float = 0.05,
+        packed_density_kg_m3: float = 700.0,
+        loose_density_kg_m3: float | None = None,
+        compaction_per_pass: float = COMPACTION_PER_PASS,
+        loose_top_m: float = 0.0,
+        ramp_slope: float = RAMP_SLOPE,
+    ):
+        self.grid = grid
+        self.L = float(grid.length_m)
+        self.W = float(grid.width_m)
+        self.T = float(grid.wall_thickness_m)
+        self.H_wall = float(grid.wall_height_m)
+        self.slope = float(grid.floor_slope)
+        self.rho_f = float(packed_density_kg_m3)
+        self.rho_0 = float(loose_density_kg_m3 if loose_density_kg_m3 is not None else LOOSE_DENSITY_FRACTION * self.rho_f)
+        self.k_pass = float(compaction_per_pass)
+        self.ramp_slope = float(ramp_slope)
+
+        # node grid: 0, L and +-W/2 are nodes, so the trapezoid rule over the footprint is the
+        # exact integral of the bilinear interpolant
+        n_len = max(1, int(round(self.L / heap_cell_m)))
+        self.hu = self.L / n_len
+        n_margin = int(math.floor(-grid.u0_m / self.hu + 1e-9))
+        n_wid = max(1, int(round(self.W / heap_cell_m)))
+        self.hv = self.W / n_wid
+        # interior nodes plus one zero pad node each side
+        self.NU = n_margin + n_len + 1 + 2
+        self.NV = n_wid + 1 + 2
+        self.u_start = -(n_margin + 1) * self.hu
+        self.v_start = -self.W / 2 - self.hv
+        self.u_nodes = self.u_start + np.arange(self.NU) * self.hu
+        self.v_nodes = self.v_start + np.arange(self.NV) * self.hv
+        self._interior = (slice(1, self.NU - 1), slice(1, self.NV - 1))
+        self._floor_nodes = grid.floor_z(self.u_nodes)
+        self.thick = np.zeros((self.NU, self.NV))
+        self.mass = np.zeros((self.NU, self.NV))
+        i0 = 1 + n_margin  # node index of u = 0
+        self._fp = (slice(i0, i0 + n_len + 1), slice(1, self.NV - 1))  # footprint nodes
+        wu = np.full(n_len + 1, self.hu)
+        wu[[0, -1]] *= 0.5
+        wv = np.full(n_wid + 1, self.hv)
+        wv[[0, -1]] *= 0.5
+        self._w_fp = wu[:, None] * wv[None, :]
+        self.zmin = min(0.0, self.slope * self.L)
+        self._floor_max = max(0.0, self.slope * self.L)
+        self._boxes = self._wall_boxes()
+        self.heap_height_m = float(heap_height_m)
+        self.heap_toe_u_m = HEAP_TOE_U_M
+        if heap_height_m > 0:
+            self._init_heap(heap_height_m, loose_top_m)
+        self._update_bounds()
+
+    @classmethod
+    def from_config(cls, cfg, rng: np.random.Generator | None = None, *, heap_height_m: float | None = None, **kw) -> "SiloWorld":
+        """World for ``cfg.silo`` with the initial heap of ``cfg.sim.heap_height_m``.
+
+        ``rng`` is accepted for a uniform constructor signature; the initial world is
+        deterministic (its randomness lives in the sensor models).
+        """
+        grid = SiloGrid.from_config(cfg.silo)
+        h = cfg.sim.heap_height_m if heap_height_m is None else heap_height_m
+        kw.setdefault("packed_density_kg_m3", cfg.silo.density_kg_m3)
+        return cls(grid, heap_height_m=h, **kw)
+
+    # ------------------------------------------------------------------ heap shape
+
+    def heap_profile_u(self, u) -> np.ndarray:
+        """Initial heap thickness along u (m): ramp 1:4 up from the toe at ``HEAP_TOE_U_M``,
+        flat top ``H``; with no back wall it tapers down again to zero at u = L."""
+        H = self.heap_height_m
+        u = np.asarray(u, dtype=float)
+        if H <= 0:
+            return np.zeros_like(u)
+        R = H / self.ramp_slope
+        h = np.clip((u - self.heap_toe_u_m) / R, 0.0, 1.0) * H
+        if not self.grid.back_wall:
+            h = np.minimum(h, np.clip((self.L - u) / R, 0.0, 1.0) * H)
+        return np.where(u <= self.L + 1e-9, h, 0.0)
+
+    def _init_heap(self, H: float, loose_top_m: float) -> None:
+        # the ramp starts 1 m inside the open end, so a tractor at u = -2 stands level on the apron
+        self.heap_toe_u_m = HEAP_TOE_U_M
+        h = self.heap_profile_u(self.u_nodes)
+        th = np.zeros((self.NU, self.NV))
+        th[self._interior] = h[1:-1, None]
+        self.thick = th
+        loose = np.minimum(th, loose_top_m)
+        self.mass = self.rho_f * (th - loose) + self.rho_0 * loose
+
+    def lay_layer(self, u0_m: float, u1_m: float, thickness_m: float, taper_m: float = 1.0) -> None:
+        """Spread loose forage of ``thickness_m`` over ``u0 <= u <= u1`` between the walls.
+
+        The layer tapers linearly to zero over ``taper_m`` at both ends (a loader leaves a
+        slope, not a step); it is laid at the loose density rho_0.
+        """
+        u = self.u_nodes
+        d = np.minimum(u - u0_m, u1_m - u)
+        if taper_m > 0:
+            prof = np.clip(d / taper_m, 0.0, 1.0)
+        else:
+            prof = (d >= 0).astype(float)
+        prof[u > self.L + 1e-9] = 0.0
+        add = thickness_m * prof
+        sl = self._interior
+        self.thick[sl] += add[1:-1, None]
+        self.mass[sl] += self.rho_0 * add[1:-1, None]
+        self._update_bounds()
+
+    def compact_nodes(self, flat_idx: np.ndarray, passes: int = 1) -> None:
+        """Apply ``passes`` tyre passes to the nodes ``flat_idx`` (flat indices into (NU, NV))."""
+        if len(flat_idx) == 0:
+            return
+        th = self.thick.reshape(-1)
+        m = self.mass.reshape(-1)
+        hf = m[flat_idx] / self.rho_f
+        th[flat_idx] = hf + (1.0 - self.k_pass) ** passes * (th[flat_idx] - hf)
+        self._zs.reshape(-1)[flat_idx] = th[flat_idx] + self._floor_nodes[flat_idx // self.NV]
+        # zmax stays a valid upper bound: compaction only lowers the surface
+
+    def compact(self, centre_uv, yaw_rad: float, length_m: float, width_m: float, passes: int = 1) -> np.ndarray:
+        """One pass of a tyre contact patch (rectangle in the silo frame); returns the nodes touched."""
+        idx = self.nodes_in_rect(centre_uv, yaw_rad, length_m, width_m)
+        self.compact_nodes(idx, passes)
+        return idx
+
+    def nodes_in_rect(self, centre_uv, yaw_rad: float, length_m: float, width_m: float) -> np.ndarray:
+        """Flat indices of interior heap nodes inside a rectangle (silo frame, yaw from +u)."""
+        idx = points_in_rect(centre_uv, yaw_rad, length_m, width_m, self.u_start, self.hu, self.NU, self.v_start, self.hv, self.NV)
+        iu, iv = idx // self.NV, idx % self.NV
+        keep = (iu > 0) & (iu < self.NU - 1) & (iv > 0) & (iv < self.NV - 1)
+        return idx[keep]
+
+    def _update_bounds(self) -> None:
+        # floor + heap on the nodes: the floor is linear in u between nodes (its kinks at 0 and
+        # L are nodes) and constant beyond the pad ring, so one bilinear lookup of this grid,
+        # clamped at its edges, is exactly floor + heap everywhere
+        self._zs = self.thick + self._floor_nodes[:, None]
+        self.zmax = max(float(self._zs.max()), self._floor_max)
+
+    # ------------------------------------------------------------------ queries
+
+    def _bilinear(self, arr: np.ndarray, u, v) -> np.ndarray:
+        fi = (np.asarray(u, dtype=float) - self.u_start) * (1.0 / self.hu)
+        fj = (np.asarray(v, dtype=float) - self.v_start) * (1.0 / self.hv)
+        # clamping onto the outer (pad) ring: points outside the grid take edge values
+        np.minimum(np.maximum(fi, 0.0, out=fi), self.NU - 1.000001, out=fi)
+        np.minimum(np.maximum(fj, 0.0, out=fj), self.NV - 1.000001, out=fj)
+        i0 = fi.astype(np.intp)
+        j0 = fj.astype(np.intp)
+        fi -= i0
+        fj -= j0
+        flat = arr.reshape(-1)
+        k = i0 * self.NV
+        k += j0
+        f00 = flat[k]
+        f01 = flat[k + 1]
+        k += self.NV
+        f10 = flat[k]
+        f11 = flat[k + 1]
+        f10 -= f00
+        f10 *= fi
+        f00 += f10  # top edge
+        f11 -= f01
+        f11 *= fi
+        f01 += f11  # bottom edge
+        f01 -= f00
+        f01 *= fj
+        f00 += f01
+        return f00
+
+    def heap_thickness(self, u, v) -> np.ndarray:
+        """Heap thickness above the floor (m), bilinear between nodes."""
+        return self._bilinear(self.thick, u, v)
+
+    def floor_z(self, u) -> np.ndarray:
+        return self.slope * np.clip(np.asarray(u, dtype=float), 0.0, self.L)
+
+    def surface_z(self, u, v) -> np.ndarray:
+        """Height of the ground the tyres roll on: floor + heap (walls excluded)."""
+        return self._bilinear(self._zs, u, v)
+
+    def wall_mask(self, u, v) -> np.ndarray:
+        """True where (u, v) lies inside a wall's footprint."""
+        u = np.asarray(u, dtype=float)
+        av = np.abs(np.asarray(v, dtype=float))
+        side = (av >= self.W / 2) & (av <= self.W / 2 + self.T) & (u >= 0) & (u <= self.L)
+        back = np.zeros_like(side)
+        if self.grid.back_wall:
+            back = (u >= self.L) & (u <= self.L + self.T) & (av <= self.W / 2 + self.T)
+        return side | back
+
+    def top_z(self, u, v) -> np.ndarray:
+        """What is seen from above: wall tops in wall footprints, else floor + heap."""
+        u = np.asarray(u, dtype=float)
+        wall_top = self.floor_z(u) + self.H_wall
+        return np.where(self.wall_mask(u, v), np.maximum(wall_top, self.surface_z(u, v)), self.surface_z(u, v))
+
+    def true_volume_m3(self) -> float:
+        """Heap volume above the floor inside the walls (0 <= u <= L, |v| <= W/2): the exact
+        integral of the bilinear heap (trapezoid rule on the nodes)."""
+        return float((self.thick[self._fp] * self._w_fp).sum())
+
+    def true_mass_kg(self) -> float:
+        return float((self.mass[self._fp] * self._w_fp).sum())
+
+    def truth_surface(self) -> TruthSurface:
+        th = self.thick.copy()
+        m = self.mass.copy()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rho = np.where(th > 1e-6, m / th, np.nan)
+        return TruthSurface(
+            u_m=self.u_nodes.copy(), v_m=self.v_nodes.copy(), thickness_m=th,
+            surface_z_m=th + self._floor_nodes[:, None], mass_kg_m2=m, density_kg_m3=rho,
+            volume_m3=self.true_volume_m3(),
+        )
+
+    # ------------------------------------------------------------------ ray casting
+
+    def _wall_boxes(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """Half-space form of the wall boxes: normals (B*5, 3), offsets (B*5,)."""
+        L, W, T, H, s = self.L, self.W, self.T, self.H_wall, self.slope
+        planes = []
+
+        def box(u_lo, u_hi, v_lo, v_hi, top_n, top_d):
+            # no bottom plane: rays come from above the floor, the floor hides the rest
+            return [((-1, 0, 0), -u_lo), ((1, 0, 0), u_hi), ((0, -1, 0), -v_lo), ((0, 1, 0), v_hi), (top_n, top_d)]
+
+        # side walls: top plane z - s u <= H follows the floor slope over 0..L
+        planes += box(0.0, L, W / 2, W / 2 + T, (-s, 0, 1), H)
+        planes += box(0.0, L, -W / 2 - T, -W / 2, (-s, 0, 1), H)
+        if self.grid.back_wall:
+            planes += box(L, L + T, -W / 2 - T, W / 2 + T, (0, 0, 1), s * L + H)
+        n = np.array([p[0] for p in planes], dtype=float)
+        d = np.array([p[1] for p in planes], dtype=float)
+        return n, d, len(planes) // _PLANES_PER_BOX
+
+    def _cast_walls(self, O: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """Distance to the nearest wall box along each ray (inf for none); Cyrus-Beck:
+        ``t_in = max over entering planes``, ``t_out = min over exiting planes``, hit if
+        ``t_in <= t_out`` and ``t_out >= 0``."""
+        n, d, nb = self._boxes
+        den = D @ n.T  # (N, P)
+        # a ray parallel to a plane: count it as entering at -inf (origin inside the half
+        # space) or +inf (outside: never inside the box)
+        den[den == 0.0] = -1e-300
+        t = (d[None, :] - O @ n.T) / den
+        t_in = np.where(den < 0, t, -np.inf).reshape(-1, nb, _PLANES_PER_BOX).max(axis=2)
+        t_out = np.where(den > 0, t, np.inf).reshape(-1, nb, _PLANES_PER_BOX).min(axis=2)
+        th = np.where((t_in <= t_out) & (t_out >= 0), np.maximum(t_in, 0.0), np.inf)
+        return th.min(axis=1)
+
+    def _terrain_gap(self, u, v, z) -> np.ndarray:
+        """Height of a point above floor + heap (negative below)."""
+        return z - self._bilinear(self._zs, u, v)
+
+    def cast_rays(self, origins, dirs, max_range_m: float = 30.0, step_m: float = 0.25, n_bisect: int = 6) -> np.ndarray:
+        """Ranges (m) from ``origins`` (N, 3) along ``dirs`` (N, 3) in the silo frame to the
+        first surface (floor, heap, walls); NaN where nothing is hit within ``max_range_m``.
+
+        Terrain (floor + heap height field): the hit lies where the ray is inside the height
+        slab ``zmin <= z <= zmax``, i.e. for ``t`` in ``[t_a, t_b]`` with
+        ``t_a = (z0 - zmax)/(-dz)`` and ``t_b = (z0 - zmin)/(-dz)``, cut at the wall hit and
+        the maximum range. That interval is sampled every ``step_m`` for all rays at once
+        (one flat array), the first sample below the surface brackets the crossing, then
+        ``n_bisect`` bisections and a final secant step locate it (error << 1 mm on the
+        smooth heap). Walls: exact convex-box clipping. Features thinner than ``step_m``
+        seen at grazing incidence can be stepped over: the same limitation as a real
+        sensor's footprint, far below the lidar's noise for this scene.
+        """
+        O = np.ascontiguousarray(origins, dtype=float).reshape(-1, 3)
+        D = np.asarray(dirs, dtype=float).reshape(-1, 3)
+        D = D / np.linalg.norm(D, axis=1, keepdims=True)
+        N = len(O)
+        t_wall = self._cast_walls(O, D)
+        t_lim = np.minimum(t_wall, max_range_m)
+        oz, dz = O[:, 2], D[:, 2]
+        # the slab is padded by 1 mm so that even a flat floor (zmin = zmax) brackets its hit
+        zmax, zmin = self.zmax + 1e-3, self.zmin - 1e-3
+        with np.errstate(divide="ignore", invalid="ignore"):
+            down = dz < 0
+            t_a = np.where(oz > zmax, np.where(down, (oz - zmax) / -dz, np.inf), 0.0)
+            t_b = np.where(down, (oz - zmin) / -dz, np.inf)
+        t_b = np.minimum(t_b, t_lim)
+        rays = np.flatnonzero(t_a < t_b)
+        t_hit = np.full(N, np.inf)
+        if len(rays):
+            ta, tb = t_a[rays], t_b[rays]
+            ns = np.ceil((tb - ta) / step_m).astype(np.int64) + 1  # samples incl. both ends
+            ns = np.maximum(ns, 2)
+            dt = (tb - ta) / (ns - 1)
+            total = int(ns.sum())
+            start = np.cumsum(ns) - ns
+            r_of = np.repeat(np.arange(len(rays)), ns)
+            k = np.arange(total) - np.repeat(start, ns)
+            t = ta[r_of] + k * dt[r_of]
+            Or, Dr = O[rays], D[rays]
+            gap = self._terrain_gap(
+                Or[r_of, 0] + t * Dr[r_of, 0], Or[r_of, 1] + t * Dr[r_of, 1], Or[r_of, 2] + t * Dr[r_of, 2]
+            )
+            below = np.flatnonzero(gap <= 0)
+            if len(below):
+                rb = r_of[below]
+                first = np.ones(len(below), dtype=bool)
+                first[1:] = rb[1:] != rb[:-1]
+                s = below[first]  # first sample under the surface, per ray that has one
+                rr = rb[first]
+                at_start = k[s] == 0
+                hi = t[s]
+                lo = np.where(at_start, hi, t[np.maximum(s - 1, 0)])
+                g_lo = np.where(at_start, 0.0, gap[np.maximum(s - 1, 0)])
+                g_hi = gap[s]
+                o, d = Or[rr], Dr[rr]
+                for _ in range(n_bisect):
+                    mid = 0.5 * (lo + hi)
+                    g = self._terrain_gap(o[:, 0] + mid * d[:, 0], o[:, 1] + mid * d[:, 1], o[:, 2] + mid * d[:, 2])
+                    above = g > 0
+                    lo = np.where(above, mid, lo)
+                    g_lo = np.where(above, g, g_lo)
+                    hi = np.where(above, hi, mid)
+                    g_hi = np.where(above, g_hi, g)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    f = np.where(g_lo - g_hi > 0, g_lo / (g_lo - g_hi), 0.0)
+                t_hit[rays[rr]] = lo + f * (hi - lo)
+        r = np.minimum(t_hit, t_wall)
+        return np.where(r <= max_range_m, r, np.nan)
+
+    def silo_from_site(self, xyz) -> np.ndarray:
+        """Site ENU points/vectors (..., 3) -> silo frame (u, v, z) (pure rotation about z)."""
+        xyz = np.asarray(xyz, dtype=float)
+        ua, va = self.grid.u_axis, self.grid.v_axis
+        return np.stack([xyz[..., 0] * ua[0] + xyz[..., 1] * ua[1], xyz[..., 0] * va[0] + xyz[..., 1] * va[1], xyz[..., 2]], axis=-1)
+
+    def cast_rays_site(self, origins_enu, dirs_enu, max_range_m: float = 30.0, **kw) -> np.ndarray:
+        """:meth:`cast_rays` for rays given in the site ENU frame (ranges are frame-free)."""
+        return self.cast_rays(self.silo_from_site(origins_enu), self.silo_from_site(dirs_enu), max_range_m, **kw)

@@ -1,0 +1,318 @@
+"""The cab dashboard in headless Chromium against a real uvicorn, and the viser 3D view.
+
+``FillingSilo`` is a DashboardState whose map grows and whose tractor moves with wall-clock
+time, built from real MapSnapshot objects (test scaffolding standing in for the daemon; the
+integrator runs the same browser checks against ``symeterd demo``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from playwright.sync_api import expect, sync_playwright
+
+from symeterd.api import create_app, embedded_server, event_status, pose_status, volume_status
+from symeterd.config import SiloConfig
+from symeterd.geo import SiloGrid, euler_to_quat
+from symeterd.messages import Event, FixType, MapSnapshot, Pose, Severity, VolumeEstimate
+from symeterd.view3d import View3D
+
+pytestmark = pytest.mark.e2e
+
+WEB_DIR = Path(__file__).resolve().parents[2] / "web"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class FillingSilo:
+    """A 24 m x 9 m silo being filled from the open end: the observed area grows at 1.5 m/s,
+    the tractor drives up and down lanes, a new snapshot every 0.25 s."""
+
+    def __init__(self, view3d_url: str | None = None, sensors: dict | None = None):
+        self.sensor_overrides = sensors or {}
+        self.grid = SiloGrid.from_config(SiloConfig(name="Silo Nord", length_m=24.0, width_m=9.0, cell_m=0.2,
+                                                    axis_azimuth_deg=60.0))
+        self.t0 = time.monotonic()
+        self.session: dict | None = None
+        self.start_calls = 0
+        self.stop_calls = 0
+        self.view3d_url = view3d_url
+        self._snap: MapSnapshot | None = None
+        U, V = self.grid.cell_centres()
+        self._U, self._V = U, V
+        # a heap sloping down to the open end with some waves, about 2 m at the back wall
+        self._surface = (self.grid.floor_z(U) + np.clip(0.6 + U / 12.0, 0.0, 2.6)
+                         + 0.15 * np.sin(V * 1.3) * np.cos(U / 2.5)).astype(np.float32)
+
+    def _pose(self, t: float) -> Pose:
+        lane = int(t / 8.0) % 4
+        along = (t % 8.0) / 8.0
+        u = 2.0 + 18.0 * (along if lane % 2 == 0 else 1.0 - along)
+        v = -3.0 + 2.0 * lane
+        heading_silo = 0.0 if lane % 2 == 0 else math.pi  # angle from +u towards +v
+        heading_deg = self.grid.axis_azimuth_deg - math.degrees(heading_silo)
+        en = self.grid.silo_to_site(np.array([u, v]))
+        yaw = math.radians(90.0 - heading_deg)
+        return Pose(t_ns=int(t * 1e9), position_m=np.array([en[0], en[1], 2.0]),
+                    quat_wxyz=euler_to_quat(0.0, 0.0, yaw), velocity_mps=np.zeros(3),
+                    pos_std_m=np.full(3, 0.02), att_std_rad=np.full(3, 0.005), fix=FixType.RTK_FIXED)
+
+    def map_snapshot(self) -> MapSnapshot:
+        t = time.monotonic() - self.t0
+        seq = int(t / 0.25)
+        if self._snap is None or self._snap.seq != seq:
+            g = self.grid
+            seen = (self._U < 4.0 + 1.5 * t) & ~((np.abs(self._U - 15) < 2) & (np.abs(self._V - 2) < 1.5))
+            height = np.where(seen, self._surface, np.nan).astype(np.float32)
+            passes = (np.clip(5.5 - np.abs(self._V) - self._U / 10.0, 0, 6).astype(np.int16)) * seen
+            inside = g.inside_mask()
+            obs = float((seen & inside).sum()) * g.cell_area_m2
+            foot = float(inside.sum()) * g.cell_area_m2
+            vol = VolumeEstimate(volume_m3=float(np.nansum(np.where(inside, height - g.floor_z(self._U), 0))) * g.cell_area_m2,
+                                 std_m3=1.2, observed_area_m2=obs, unobserved_area_m2=foot - obs, footprint_area_m2=foot)
+            self._snap = MapSnapshot(t_ns=int(t * 1e9), seq=seq, grid=g, height_m=height,
+                                     variance_m2=np.full(height.shape, 1e-4, np.float32), count=seen.astype(np.int32),
+                                     passes=passes.astype(np.int16), last_seen_ns=seen.astype(np.int64), volume=vol,
+                                     pose=self._pose(t), scans=seq * 10, points=seq * 10_000)
+        return self._snap
+
+    def status(self) -> dict:
+        snap = self.map_snapshot()
+        ok = {"ok": True, "state": "streaming"}
+        sensors = {
+            "lidar": dict(ok, rate_hz=40.0, detail="UTM-30LX-EW streaming at 40 Hz"),
+            "imu": dict(ok, rate_hz=100.0, detail="MTi-28A streaming at 100 Hz"),
+            "gnss": dict(ok, rate_hz=10.0, detail="RTK fixed, 18 satellites", fix=FixType.RTK_FIXED.label),
+        }
+        return {
+            "silo": {"name": "Silo Nord", "crop": "maize"},
+            "session": self.session,
+            "sensors": sensors,
+            **({"sensors": {**sensors, **self.sensor_overrides}} if self.sensor_overrides else {}),
+            "pose": pose_status(snap.pose, self.grid),
+            "volume": volume_status(snap.volume, 700.0),
+            "queues": {"scans": {"dropped": 0}},
+            "events": [
+                event_status(Event(0, "gnss", "fix_change", Severity.INFO, "GNSS fix is RTK fixed."),
+                             "2025-09-01T08:00:02Z"),
+                event_status(Event(0, "ntrip", "reconnected", Severity.WARNING,
+                                   "NTRIP caster reconnected after 4 s; corrections are flowing again."),
+                             "2025-09-01T08:03:11Z"),
+            ],
+            "view3d_url": self.view3d_url,
+        }
+
+    async def start_session(self) -> dict:
+        self.start_calls += 1
+        self.session = {"id": self.start_calls, "started_utc": "2025-09-01T08:05:00Z", "running": True}
+        return self.session
+
+    async def stop_session(self) -> dict:
+        self.stop_calls += 1
+        self.session = dict(self.session or {"id": 0, "started_utc": None}, running=False)
+        return self.session
+
+
+class ServerThread:
+    """The dashboard app on a real uvicorn in its own thread and loop."""
+
+    def __init__(self, state, port: int | None = None):
+        self.port = port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}/"
+        self.server = embedded_server(create_app(state, WEB_DIR, ws_hz=2.0), "127.0.0.1", self.port)
+        self.thread = threading.Thread(target=lambda: asyncio.run(self.server.serve()), daemon=True)
+
+    def start(self) -> "ServerThread":
+        self.thread.start()
+        deadline = time.monotonic() + 10
+        while not self.server.started:
+            assert time.monotonic() < deadline, "uvicorn did not start"
+            time.sleep(0.02)
+        return self
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def dashboard():
+    state = FillingSilo(view3d_url=":1/")
+    server = ServerThread(state).start()
+    yield state, server
+    server.stop()
+
+
+@pytest.fixture
+def page(browser):
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    pg = context.new_page()
+    yield pg
+    context.close()
+
+
+NON_BLANK_JS = """() => {
+  const c = document.querySelector('[data-testid=map-canvas]');
+  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  let coloured = 0;
+  for (let i = 0; i < d.length; i += 4) if (d[i] !== 255 || d[i+1] !== 255 || d[i+2] !== 255) coloured++;
+  return coloured / (d.length / 4);
+}"""
+
+
+def test_badges_volume_and_live_map(dashboard, page):
+    state, server = dashboard
+    page.goto(server.url)
+    for name in ("lidar", "imu", "gnss"):
+        badge = page.get_by_test_id(f"badge-{name}")
+        expect(badge).to_have_attribute("data-state", "ok")
+        expect(badge).to_contain_text("OK")
+    expect(page.get_by_test_id("badge-gnss")).to_contain_text("RTK fixed")
+    expect(page.get_by_test_id("volume")).to_contain_text("m³")
+    expect(page.get_by_test_id("coverage")).to_contain_text("%")
+
+    canvas = page.get_by_test_id("map-canvas")
+    page.wait_for_function("document.querySelector('[data-testid=map-canvas]').dataset.frames > 2")
+    assert page.evaluate(NON_BLANK_JS) > 0.2  # cells, hatching and walls cover most of it
+    frames = int(canvas.get_attribute("data-frames"))
+    page.wait_for_function(f"document.querySelector('[data-testid=map-canvas]').dataset.frames > {frames}")
+    page.screenshot(path="/tmp/dashboard.png")
+
+    page.get_by_test_id("layer-height").click()
+    expect(page.get_by_test_id("legend")).to_contain_text("HEIGHT")
+    expect(page.get_by_test_id("legend")).to_contain_text(" m")
+    page.wait_for_timeout(600)
+    page.screenshot(path="/tmp/dashboard-height.png")
+    expect(page.get_by_test_id("view3d-toggle")).to_be_enabled()
+    expect(page.get_by_test_id("view3d-link")).to_have_attribute("href", "http://127.0.0.1:1/")
+
+
+def test_portrait_layout_draws_map(dashboard, browser):
+    _, server = dashboard
+    context = browser.new_context(viewport={"width": 800, "height": 1280})
+    pg = context.new_page()
+    try:
+        pg.goto(server.url)
+        pg.wait_for_function("document.querySelector('[data-testid=map-canvas]').dataset.frames > 1")
+        expect(pg.get_by_test_id("session-button")).to_be_visible()
+        box = pg.get_by_test_id("session-button").bounding_box()
+        assert box["height"] >= 96
+        assert pg.evaluate(NON_BLANK_JS) > 0.1
+        pg.screenshot(path="/tmp/dashboard-portrait.png")
+    finally:
+        context.close()
+
+
+def test_session_button_starts_and_stops(dashboard, page):
+    state, server = dashboard
+    page.goto(server.url)
+    button = page.get_by_test_id("session-button")
+    expect(button).to_have_attribute("data-running", "false")
+    expect(button).to_contain_text("START")
+    assert button.bounding_box()["height"] >= 96
+
+    button.click()
+    expect(button).to_have_attribute("data-running", "true")
+    expect(button).to_contain_text("STOP")
+    assert state.start_calls == 1
+    expect(page.get_by_test_id("session-info")).to_contain_text("Session 1")
+
+    button.click()  # inside the debounce window: a gloved double tap must not stop it
+    page.wait_for_timeout(300)
+    assert state.stop_calls == 0
+    page.wait_for_timeout(1500)
+    button.click()
+    expect(button).to_have_attribute("data-running", "false")
+    expect(button).to_contain_text("START")
+    assert state.stop_calls == 1 and state.start_calls == 1
+
+
+def test_connection_lost_banner_and_reconnect(dashboard, page):
+    state, server = dashboard
+    page.goto(server.url)
+    banner = page.get_by_test_id("connection-lost")
+    expect(page.get_by_test_id("badge-lidar")).to_have_attribute("data-state", "ok")
+    expect(banner).to_be_hidden()
+    server.stop()
+    expect(banner).to_be_visible(timeout=8000)
+    expect(banner).to_contain_text("CONNECTION LOST")
+    page.screenshot(path="/tmp/dashboard-lost.png")
+
+    # stale data must not look live behind the banner
+    expect(page.get_by_test_id("badge-lidar")).to_have_attribute("data-state", "unknown")
+    expect(page.get_by_test_id("session-button")).to_be_disabled()
+
+    # the daemon comes back on the same port: the page reconnects by itself
+    again = ServerThread(state, port=server.port).start()
+    try:
+        expect(banner).to_be_hidden(timeout=10000)
+        expect(page.get_by_test_id("badge-lidar")).to_have_attribute("data-state", "ok")
+        expect(page.get_by_test_id("session-button")).to_be_enabled()
+    finally:
+        again.stop()
+
+
+def test_degraded_sensors_say_so_in_words(browser):
+    state = FillingSilo(sensors={
+        "lidar": {"ok": False, "state": "disconnected", "rate_hz": 0.0,
+                  "detail": "No answer from 192.168.0.10:10940; check the lidar cable."},
+        "gnss": {"ok": True, "state": "streaming", "rate_hz": 10.0, "fix": "RTK float",
+                 "detail": "RTK float for 40 s: corrections are 12 s old, check the NTRIP link."},
+    })
+    server = ServerThread(state).start()
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    try:
+        pg = context.new_page()
+        pg.goto(server.url)
+        expect(pg.get_by_test_id("badge-lidar")).to_have_attribute("data-state", "error")
+        expect(pg.get_by_test_id("badge-lidar")).to_contain_text("FAULT")
+        expect(pg.get_by_test_id("badge-gnss")).to_have_attribute("data-state", "warn")
+        expect(pg.get_by_test_id("badge-gnss")).to_contain_text("RTK float")
+        expect(pg.get_by_test_id("badge-imu")).to_have_attribute("data-state", "ok")
+        expect(pg.get_by_test_id("sensor-alerts")).to_contain_text("LIDAR: No answer from 192.168.0.10:10940")
+        pg.screenshot(path="/tmp/dashboard-degraded.png")
+    finally:
+        context.close()
+        server.stop()
+
+
+def test_view3d_serves_offline_client_and_accepts_snapshots():
+    state = FillingSilo()
+    view = View3D("127.0.0.1", free_port(), min_interval_s=0.2)
+    view.start()
+    try:
+        view.update(state.map_snapshot())
+        deadline = time.monotonic() + 10
+        while view.renders < 1:
+            assert time.monotonic() < deadline, "3D view never drew the snapshot"
+            time.sleep(0.05)
+        time.sleep(0.3)
+        view.update(state.map_snapshot())
+        html = urllib.request.urlopen(f"http://127.0.0.1:{view.port}/", timeout=5).read().decode()
+        assert "<html" in html.lower() and "https://" not in html  # its client is bundled: works offline
+        assert view.url_path == f":{view.port}/"
+    finally:
+        view.stop()

@@ -1,0 +1,189 @@
+"""ElevationGrid: inverse-variance fusion, change acceptance, wall faces."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from symeterd import geo
+from symeterd.config import SiloConfig
+from symeterd.pipeline.elevation import ElevationGrid
+from symeterd.pipeline.scan_points import Points
+
+SILO = SiloConfig(length_m=6.0, width_m=3.0, cell_m=0.1, margin_m=1.0, floor_slope_pct=0.0, axis_azimuth_deg=60.0)
+GRID = geo.SiloGrid.from_config(SILO)
+
+
+def patch_points(u0, u1, v0, v1, z, sigma, per_cell=4, rng=None, noise=None, t_ns=0) -> Points:
+    """``per_cell`` points in every cell of the silo-frame rectangle, at height z(u, v)."""
+    c = GRID.cell_m
+    u = np.arange(u0 + c / 2, u1, c)
+    v = np.arange(v0 + c / 2, v1, c)
+    U, V = np.meshgrid(u, v, indexing="ij")
+    offs = np.linspace(-0.3, 0.3, per_cell) * c
+    uu = (U[..., None] + offs).ravel()
+    vv = (V[..., None] + offs[::-1]).ravel()
+    zz = np.broadcast_to(z(uu, vv) if callable(z) else z, uu.shape).astype(float).copy()
+    if noise is not None:
+        zz += noise(zz.shape)
+    elif rng is not None:
+        zz += rng.normal(0.0, sigma, zz.shape)
+    en = GRID.silo_to_site(np.stack([uu, vv], axis=-1))
+    xyz = np.column_stack([en, zz])
+    return Points(xyz, np.full(zz.size, sigma**2), np.full(zz.size, t_ns, dtype=np.int64))
+
+
+def cells(u0, u1, v0, v1):
+    c = GRID.cell_m
+    iu = np.arange(int(round((u0 - GRID.u0_m) / c)), int(round((u1 - GRID.u0_m) / c)))
+    iv = np.arange(int(round((v0 - GRID.v0_m) / c)), int(round((v1 - GRID.v0_m) / c)))
+    return np.ix_(iu, iv)
+
+
+def test_unobserved_is_nan_and_snapshots_are_copies():
+    e = ElevationGrid(GRID)
+    a = e.snapshot_arrays()
+    assert np.all(np.isnan(a["height_m"])) and np.all(a["count"] == 0) and np.all(a["last_seen_ns"] == 0)
+    e.update(patch_points(1.0, 1.5, -0.5, 0.0, 0.7, 0.01, per_cell=1, t_ns=123))
+    a = e.snapshot_arrays()
+    sel = cells(1.0, 1.5, -0.5, 0.0)
+    np.testing.assert_allclose(a["height_m"][sel], 0.7)
+    assert np.all(a["last_seen_ns"][sel] == 123)
+    assert np.isnan(a["height_m"]).sum() == GRID.nu * GRID.nv - 25
+    a["height_m"][:] = 99.0
+    assert np.nanmax(e.snapshot_arrays()["height_m"]) == 0.7
+
+
+def test_variance_shrinks_as_one_over_n_on_a_static_surface():
+    e = ElevationGrid(GRID)
+    sigma = 0.02
+    rng = np.random.default_rng(1)
+    sel = cells(2.0, 3.0, -1.0, 1.0)
+    for n in range(1, 31):
+        # bounded noise (±1σ) so no scan departs by chance: the closed form is then exact
+        e.update(patch_points(2.0, 3.0, -1.0, 1.0, 1.2, sigma, per_cell=1,
+                              noise=lambda s: rng.uniform(-sigma, sigma, s)))
+        a = e.snapshot_arrays()
+        np.testing.assert_allclose(a["variance_m2"][sel], sigma**2 / n, rtol=1e-9)
+        assert np.all(a["count"][sel] == n)
+    assert abs(np.mean(a["height_m"][sel]) - 1.2) < 1e-3
+    assert np.max(np.abs(a["height_m"][sel] - 1.2)) < 3 * sigma / np.sqrt(30)
+    assert e.cells_relearnt == 0
+
+
+def test_change_accepted_within_a_few_scans_outliers_are_not():
+    e = ElevationGrid(GRID)
+    rng = np.random.default_rng(7)
+    sigma = 0.01
+    area = (0.5, 4.5, -1.0, 1.0)
+    sel = cells(*area)
+
+    def scan(z):
+        return e.update(patch_points(*area, z, sigma, per_cell=4, rng=rng))
+
+    for _ in range(20):
+        scan(1.0)
+    h = e.snapshot_arrays()["height_m"][sel]
+    assert np.max(np.abs(h - 1.0)) < 0.01
+
+    # a new 10 cm layer: held for one scan, learnt on the second (a cell whose two departing
+    # scan means happen to disagree beyond 3σ restarts its confirmation: all within four scans)
+    scan(1.10)
+    assert np.max(np.abs(e.snapshot_arrays()["height_m"][sel] - 1.0)) < 0.01
+    scan(1.10)
+    h = e.snapshot_arrays()["height_m"][sel]
+    assert np.mean(np.abs(h - 1.10) < 0.015) > 0.98
+    scan(1.10)
+    scan(1.10)
+    assert np.max(np.abs(e.snapshot_arrays()["height_m"][sel] - 1.10)) < 0.015
+    for _ in range(3):
+        scan(1.10)
+    a = e.snapshot_arrays()
+    assert np.max(np.abs(a["height_m"][sel] - 1.10)) < 0.01
+    assert np.max(a["count"][sel]) <= 4 * 7  # re-learnt from the new data only
+    assert np.mean(a["count"][sel] == 4 * 7) > 0.95  # a scan beyond 3σ by chance is held, not fused
+
+    # compaction: 5 cm down, learnt within three scans
+    for _ in range(3):
+        scan(1.05)
+    assert np.max(np.abs(e.snapshot_arrays()["height_m"][sel] - 1.05)) < 0.015
+
+    # one outlier scan (+30 cm everywhere) changes nothing, before or after the next good scan
+    before = e.snapshot_arrays()
+    scan(1.35)
+    mid = e.snapshot_arrays()
+    np.testing.assert_array_equal(mid["height_m"], before["height_m"])
+    np.testing.assert_array_equal(mid["variance_m2"], before["variance_m2"])
+    scan(1.05)
+    after = e.snapshot_arrays()
+    assert np.max(np.abs(after["height_m"][sel] - 1.05)) < 0.01
+    # and an outlier followed by an unrelated departure does not combine into a re-learn
+    scan(1.35)
+    scan(0.80)
+    assert np.max(np.abs(e.snapshot_arrays()["height_m"][sel] - 1.05)) < 0.01
+
+
+def test_single_outlier_point_does_not_move_the_cell():
+    e = ElevationGrid(GRID)
+    rng = np.random.default_rng(2)
+    area = (1.0, 2.0, 0.0, 1.0)
+    sel = cells(*area)
+    for _ in range(10):
+        e.update(patch_points(*area, 0.5, 0.01, rng=rng))
+    h0 = e.snapshot_arrays()["height_m"][sel].copy()
+    p = patch_points(*area, 0.5, 0.01, rng=rng)
+    z = p.xyz_site[:, 2].copy()
+    z[::4] += 0.4  # one point in every cell is wild
+    e.update(Points(np.column_stack([p.xyz_site[:, :2], z]), p.var_z, p.t_ns))
+    np.testing.assert_array_equal(e.snapshot_arrays()["height_m"][sel], h0)
+
+
+def test_points_outside_the_grid_are_dropped():
+    e = ElevationGrid(GRID)
+    far = Points(np.array([[1e3, 1e3, 1.0], [np.nan, 0.0, 1.0]]), np.array([1e-4, 1e-4]), np.zeros(2, dtype=np.int64))
+    assert e.update(far) == 0
+    assert e.points_outside == 2
+    assert np.all(np.isnan(e.snapshot_arrays()["height_m"]))
+
+
+def wall_face_points(z_lo, z_hi, rng, n=4000, side=+1) -> Points:
+    """Returns from the inner face of the side wall at v = side·w/2, with up to 8 cm of
+    horizontal noise into the silo (what the range noise of grazing beams does)."""
+    half = SILO.width_m / 2
+    u = rng.uniform(0.5, 4.5, n)
+    v = side * (half - np.abs(rng.normal(0.0, 0.03, n)).clip(max=0.08))
+    z = rng.uniform(z_lo, z_hi, n)
+    en = GRID.silo_to_site(np.stack([u, v], axis=-1))
+    return Points(np.column_stack([en, z]), np.full(n, 0.01**2), np.zeros(n, dtype=np.int64))
+
+
+def merge(a: Points, b: Points) -> Points:
+    return Points(np.vstack([a.xyz_site, b.xyz_site]), np.r_[a.var_z, b.var_z], np.r_[a.t_ns, b.t_ns])
+
+
+def test_wall_faces_do_not_smear_into_the_interior():
+    half = SILO.width_m / 2
+    area = (0.5, 4.5, -half, half)
+    band = cells(0.5, 4.5, half - 0.2, half)
+    results = {}
+    for margin in (0.0, 0.2):
+        rng = np.random.default_rng(5)
+        e = ElevationGrid(GRID, wall_margin_m=margin)
+        for _ in range(5):  # scans seeing the silage and the face together
+            e.update(merge(patch_points(*area, 1.0, 0.01, rng=rng), wall_face_points(1.0, 3.0, rng)))
+        for _ in range(5):  # scans that see only the face near the wall (a tilted scan line)
+            e.update(wall_face_points(1.3, 3.0, rng))
+        results[margin] = e.snapshot_arrays()["height_m"][band]
+    assert np.nanmax(results[0.0]) > 1.5  # without the rule the wall smears in
+    assert np.max(np.abs(results[0.2] - 1.0)) < 0.05  # with it the band keeps the silage height
+
+
+def test_rising_surface_is_still_learnt_next_to_the_wall():
+    half = SILO.width_m / 2
+    area = (0.5, 4.5, -half, half)
+    band = cells(0.5, 4.5, half - 0.2, half)
+    rng = np.random.default_rng(9)
+    e = ElevationGrid(GRID)
+    for z in [1.0] * 5 + [1.3] * 4:  # a new 30 cm layer, wall visible all along
+        e.update(merge(patch_points(*area, z, 0.01, rng=rng), wall_face_points(z, 3.0, rng)))
+    # the band follows its interior reference cell, which is updated first in each scan
+    assert np.max(np.abs(e.snapshot_arrays()["height_m"][band] - 1.3)) < 0.05

@@ -1,0 +1,61 @@
+"""compute_volume: boxes and wedges on a sloped floor, unobserved area never filled."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from symeterd import geo
+from symeterd.config import SiloConfig
+from symeterd.pipeline.volume import compute_volume
+
+SILO = SiloConfig(length_m=20.0, width_m=8.0, cell_m=0.1, margin_m=2.0, floor_slope_pct=1.5)
+GRID = geo.SiloGrid.from_config(SILO)
+U, V = GRID.cell_centres()
+FLOOR = GRID.floor_z(U)
+INSIDE = GRID.inside_mask()
+A = GRID.cell_area_m2
+
+
+def test_footprint_matches_the_silo():
+    v = compute_volume(np.full((GRID.nu, GRID.nv), np.nan), np.full((GRID.nu, GRID.nv), np.nan), GRID)
+    assert math.isclose(v.footprint_area_m2, 20.0 * 8.0, rel_tol=1e-9)
+    assert v.volume_m3 == 0.0 and v.observed_area_m2 == 0.0 and v.unobserved_area_m2 == v.footprint_area_m2
+    assert v.coverage == 0.0
+
+
+def test_box_on_a_sloped_floor():
+    box = (U > 5.0) & (U < 9.0) & (V > -1.0) & (V < 1.0)
+    h = np.where(box, FLOOR + 1.25, np.nan)
+    P = np.where(box, 1e-4, np.nan)
+    v = compute_volume(h, P, GRID)
+    assert math.isclose(v.volume_m3, 4.0 * 2.0 * 1.25, rel_tol=1e-9)
+    assert math.isclose(v.observed_area_m2, 8.0, rel_tol=1e-9)
+    assert math.isclose(v.unobserved_area_m2, 160.0 - 8.0, rel_tol=1e-9)
+    n = int(box.sum())
+    assert math.isclose(v.std_m3, A * math.sqrt(n * 1e-4), rel_tol=1e-9)  # independent cells
+
+
+def test_wedge_over_the_whole_footprint():
+    """h − floor = 0.1·u over 0 ≤ u ≤ 20, |v| ≤ 4: V = 0.1 · L²/2 · W = 160 m³ (midpoint rule exact)."""
+    h = FLOOR + 0.1 * U
+    v = compute_volume(h, np.full_like(h, 4e-4), GRID)
+    assert math.isclose(v.volume_m3, 0.1 * 20.0**2 / 2 * 8.0, rel_tol=1e-9)
+    assert v.unobserved_area_m2 < 1e-9 and math.isclose(v.coverage, 1.0)
+
+
+def test_outside_cells_and_below_floor_do_not_count():
+    h = np.where(INSIDE, FLOOR - 0.2, FLOOR + 3.0)  # walls and apron high, inside below the floor
+    v = compute_volume(h, np.full_like(h, 1e-4), GRID)
+    assert v.volume_m3 == 0.0 and v.std_m3 == 0.0
+    assert math.isclose(v.observed_area_m2, 160.0, rel_tol=1e-9)
+
+
+def test_unobserved_cells_are_not_filled():
+    h = FLOOR + 2.0
+    hole = (U > 10.0) & (U < 12.0) & (V > 0.0) & (V < 4.0)
+    h = np.where(hole, np.nan, h)
+    v = compute_volume(h, np.full_like(h, 1e-4), GRID)
+    assert math.isclose(v.volume_m3, 2.0 * (160.0 - 8.0), rel_tol=1e-9)
+    assert math.isclose(v.unobserved_area_m2, 8.0, rel_tol=1e-9)

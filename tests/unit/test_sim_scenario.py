@@ -1,0 +1,130 @@
+"""Simulation: determinism, due-time order and rates, truth (passes, volume), end-to-end frames."""
+
+import numpy as np
+import pytest
+
+from symeterd.config import Config
+from symeterd.geo import quat_to_matrix
+from symeterd.sim.measurements import SimGnssEpoch, SimImuSample, SimLidarScan
+from symeterd.sim.scenario import TICK_NS, Simulation
+from symeterd.sim.truth import TyreTraversal
+
+S = 1_000_000_000
+
+
+def arrays(ms):
+    out = []
+    for m in ms:
+        if isinstance(m, SimLidarScan):
+            out.append(("L", m.t_ns, m.range_mm.tobytes(), m.intensity.tobytes()))
+        elif isinstance(m, SimImuSample):
+            out.append(("I", m.t_ns, m.acc_mps2.tobytes(), m.gyro_radps.tobytes(), m.quat_nwu_wxyz.tobytes(), m.mag.tobytes()))
+        else:
+            out.append(("G", m.t_ns, m.lat_deg, m.lon_deg, m.alt_msl_m, m.speed_mps, m.course_deg))
+    return out
+
+
+def test_same_seed_same_measurements_for_any_call_pattern():
+    cfg = Config()
+    a = Simulation(cfg, 7)
+    ma = a.step_until(a.t0_ns + 3 * S)
+    b = Simulation(cfg, 7)
+    mb = []
+    t = b.t0_ns
+    while t < b.t0_ns + 3 * S:
+        t += 7_300_000
+        mb += b.step_until(min(t, b.t0_ns + 3 * S))
+    assert arrays(ma) == arrays(mb)
+    c = Simulation(cfg, 8)
+    assert arrays(c.step_until(c.t0_ns + 3 * S)) != arrays(ma)
+
+
+def test_rates_order_and_due_times():
+    cfg = Config()
+    sim = Simulation(cfg, 1)
+    timed = sim.step_until_timed(sim.t0_ns + 10 * S)
+    due = [d for d, _ in timed]
+    assert due == sorted(due) and due[-1] <= sim.t0_ns + 10 * S
+    imu = [m for _, m in timed if isinstance(m, SimImuSample)]
+    gnss = [m for _, m in timed if isinstance(m, SimGnssEpoch)]
+    lidar = [(d, m) for d, m in timed if isinstance(m, SimLidarScan)]
+    assert len(imu) == 10 * cfg.imu.rate_hz + 1
+    assert np.all(np.diff([m.t_ns for m in imu]) == S // cfg.imu.rate_hz)
+    assert len(gnss) == int(10 * cfg.gnss.rate_hz) + 1
+    assert np.all(np.diff([m.t_ns for m in lidar and [m for _, m in lidar]]) == 25_000_000)
+    assert 398 <= len(lidar) <= 400
+    for d, m in lidar:
+        assert d - m.t_ns == sim.lidar.sweep_ns  # sent when the sweep has completed
+    # nothing is returned twice, nothing is lost
+    rest = sim.step_until(sim.t0_ns + 11 * S)
+    assert all(m.t_ns > sim.t0_ns + 10 * S - 30_000_000 for m in rest)
+    assert sum(isinstance(m, SimImuSample) for m in rest) == cfg.imu.rate_hz
+
+
+def test_lidar_points_land_on_the_true_surface():
+    """Ranges + truth poses + the lidar mount reproduce the world: the whole frame chain."""
+    cfg = Config().replace(sim={"lidar_range_noise_m": 0.0})
+    sim = Simulation(cfg, 3)
+    scans = [m for m in sim.step_until(sim.t0_ns + 25 * S) if isinstance(m, SimLidarScan)][-5:]
+    lid = sim.lidar
+    w = sim.world
+    n_checked = 0
+    for sc in scans:
+        k = sim.tractor.kinematics(lid.beam_times_s(sim.sim_s(sc.t_ns)))
+        o, d = lid.rays_site(k["pos_enu"], k["rot"])
+        ok = sc.range_mm >= 23
+        p = o[ok] + (sc.range_mm[ok] * 1e-3)[:, None] * d[ok]
+        uvz = w.silo_from_site(p)
+        inside = (np.abs(uvz[:, 1]) < cfg.silo.width_m / 2 - 0.05) & (uvz[:, 0] < cfg.silo.length_m - 0.05)
+        gap = uvz[inside, 2] - w.surface_z(uvz[inside, 0], uvz[inside, 1])
+        assert np.percentile(np.abs(gap), 99) < 0.003  # mm rounding at grazing angles; dust is rare
+        n_checked += inside.sum()
+    assert n_checked > 1000
+
+
+def test_tyre_traversal_counts_entries():
+    tt = TyreTraversal(1)
+    assert tt.update([np.array([1, 2, 3])])[0].tolist() == [1, 2, 3]
+    assert tt.update([np.array([2, 3, 4])])[0].tolist() == [4]
+    assert tt.update([np.array([], dtype=np.int64)])[0].tolist() == []
+    assert tt.update([np.array([2])])[0].tolist() == [2]
+
+
+def test_truth_passes_poses_and_compaction():
+    cfg = Config()
+    sim = Simulation(cfg, 1)
+    v0 = sim.truth.volume_m3()
+    m0 = sim.truth.mass_kg()
+    sim.step_until(sim.t0_ns + 45 * S)
+    p = sim.truth.passes
+    assert p.shape == (sim.grid.nu, sim.grid.nv)
+    assert p.max() >= 2 and (p > 0).sum() > 1000
+    assert p[~sim.grid.inside_mask() & (sim.grid.cell_centres()[0] > 0)].sum() == 0  # never on the walls
+    # the packed top 0.25 m sinks under the wheels while the mass stays (no layer before 60 s)
+    assert sim.truth.volume_m3() < v0 - 1.0
+    assert sim.truth.mass_kg() == pytest.approx(m0, rel=1e-12)
+    h = sim.truth.pose_history()
+    assert len(h["t_ns"]) == 45 * S // TICK_NS + 1
+    np.testing.assert_allclose(np.linalg.norm(h["quat_wxyz"], axis=1), 1.0)
+    st = sim.vehicle_state_ns(sim.t0_ns + 44 * S)
+    np.testing.assert_allclose(st.rot, quat_to_matrix(st.quat_wxyz), atol=1e-12)
+    assert sim.truth.surface_z_grid().shape == (sim.grid.nu, sim.grid.nv)
+
+
+def test_filling_day_lays_layers_and_empty_survey_has_no_heap():
+    cfg = Config()
+    sim = Simulation(cfg, 1)
+    assert sim.scenario == "filling-day" and sim.spec.layers
+    job = sim.spec.layers[0]
+    sim.step_until(sim.t0_ns + int((job.t_start_s - 1) * S))
+    m1 = sim.truth.mass_kg()
+    sim.step_until(sim.t0_ns + int((job.t_start_s + job.duration_s + 1) * S))
+    added = sim.truth.mass_kg() - m1
+    full = cfg.silo.width_m * job.thickness_m * (job.u1_m - job.u0_m - 1.0) * sim.world.rho_0
+    assert added == pytest.approx(full, rel=0.08)
+    empty = Simulation(cfg, 1, scenario="empty-silo-survey")
+    assert empty.truth.volume_m3() == 0.0
+    empty.step_until(empty.t0_ns + 2 * S)
+    assert empty.truth.volume_m3() == 0.0
+    with pytest.raises(ValueError):
+        Simulation(cfg, 1, scenario="no-such")

@@ -1,0 +1,228 @@
+"""Sensor models: gravity and mounts, NWU/magnetic orientation, GNSS geodesy, lidar geometry,
+noise statistics."""
+
+import math
+
+import numpy as np
+import pytest
+
+from symeterd.config import Config
+from symeterd.geo import R_ENU_FROM_NWU, SiteFrame, euler_to_quat, quat_rotate, quat_to_euler, quat_to_matrix, wrap_deg
+from symeterd.sim.sensors import GRAVITY_MPS2, GnssModel, ImuModel, LidarModel
+from symeterd.sim.tractor import Tractor
+from symeterd.sim.world import SiloWorld
+
+QUIET = {"imu_gyro_noise_dps": 0.0, "imu_acc_noise_mps2": 0.0, "imu_att_noise_deg": 0.0, "imu_heading_noise_deg": 0.0,
+         "lidar_range_noise_m": 0.0, "gnss_rtk_std_m": 0.0}
+
+
+def quiet_imu(cfg, **kw):
+    return ImuModel(cfg, np.random.default_rng(0), gyro_bias_sigma_dps=0.0, gyro_bias_rw_dps_rts=0.0,
+                    acc_bias_sigma_mps2=0.0, acc_bias_rw_mps2_rts=0.0, mag_noise=0.0, **kw)
+
+
+def static(imu, n=3, roll=0.0, pitch=0.0, yaw=0.0):
+    q = np.tile(euler_to_quat(roll, pitch, yaw), (n, 1))
+    z = np.zeros((n, 3))
+    return imu.measure_truth(np.arange(n) * 10_000_000, q, z, z, z)
+
+
+def test_gravity_static_level_is_plus_g_on_z():
+    cfg = Config().replace(sim=QUIET)
+    s = static(quiet_imu(cfg))[0]
+    np.testing.assert_allclose(s.acc_mps2, [0.0, 0.0, GRAVITY_MPS2], atol=1e-12)
+    # only the Earth's rotation on the gyro: Omega (0, cos lat, sin lat) seen from a level IMU facing east
+    lat = math.radians(cfg.silo.datum_lat_deg)
+    np.testing.assert_allclose(s.gyro_radps, 7.292115e-5 * np.array([0.0, math.cos(lat), math.sin(lat)]), atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "mount, expect",
+    [
+        ({"roll_deg": 90.0}, [0.0, GRAVITY_MPS2, 0.0]),  # sensor y is up
+        ({"roll_deg": -90.0}, [0.0, -GRAVITY_MPS2, 0.0]),
+        ({"pitch_deg": 90.0}, [-GRAVITY_MPS2, 0.0, 0.0]),  # positive pitch tilts x down
+        ({"pitch_deg": -90.0}, [GRAVITY_MPS2, 0.0, 0.0]),
+        ({"roll_deg": 180.0}, [0.0, 0.0, -GRAVITY_MPS2]),  # upside down
+        ({"yaw_deg": 90.0}, [0.0, 0.0, GRAVITY_MPS2]),
+    ],
+)
+def test_gravity_with_rotated_mounts(mount, expect):
+    cfg = Config().replace(sim=QUIET).replace(mounts={"imu": Config().mounts.imu.__class__(x_m=1.0, z_m=1.2, **mount)})
+    s = static(quiet_imu(cfg))[0]
+    np.testing.assert_allclose(s.acc_mps2, expect, atol=1e-9)
+
+
+def test_gravity_when_vehicle_is_pitched():
+    cfg = Config().replace(sim=QUIET)
+    th = math.radians(10.0)  # nose down 10 deg
+    s = static(quiet_imu(cfg), pitch=th)[0]
+    np.testing.assert_allclose(s.acc_mps2, GRAVITY_MPS2 * np.array([-math.sin(th), 0.0, math.cos(th)]), atol=1e-9)
+
+
+@pytest.mark.parametrize("decl_deg", [0.0, 3.5, -12.0])
+@pytest.mark.parametrize("yaw_enu_deg", [0.0, 90.0, 180.0, -45.0, 200.0])
+def test_orientation_output_is_nwu_with_magnetic_north(decl_deg, yaw_enu_deg):
+    cfg = Config().replace(sim=QUIET, imu={"magnetic_declination_deg": decl_deg})
+    s = static(quiet_imu(cfg), yaw=math.radians(yaw_enu_deg), roll=0.05, pitch=-0.08)[0]
+    roll, pitch, yaw = quat_to_euler(s.quat_nwu_wxyz)
+    # ENU yaw 90 deg = true north = NWU yaw 0; magnetic north lies D east (clockwise), so the
+    # magnetic NWU yaw is larger by D
+    assert float(wrap_deg(math.degrees(yaw) - (yaw_enu_deg - 90.0 + decl_deg))) == pytest.approx(0.0, abs=1e-9)
+    # compass heading (clockwise from magnetic north) + declination = true heading
+    heading_mag = -math.degrees(yaw)
+    assert float(wrap_deg(heading_mag + decl_deg - (90.0 - yaw_enu_deg))) == pytest.approx(0.0, abs=1e-9)
+    # undoing it as the driver must: R_ENU_S = R_ENU_FROM_NWU Rz(-D) R_GS
+    D = math.radians(decl_deg)
+    Rz = np.array([[math.cos(-D), -math.sin(-D), 0], [math.sin(-D), math.cos(-D), 0], [0, 0, 1]])
+    R_es = R_ENU_FROM_NWU @ Rz @ quat_to_matrix(s.quat_nwu_wxyz)
+    np.testing.assert_allclose(R_es, quat_to_matrix(euler_to_quat(0.05, -0.08, math.radians(yaw_enu_deg))), atol=1e-12)
+    # the magnetometer points at magnetic north (horizontal part), dipping down
+    m_g = quat_rotate(s.quat_nwu_wxyz, s.mag)
+    assert math.degrees(math.atan2(m_g[1], m_g[0])) == pytest.approx(0.0, abs=1e-9)
+    assert m_g[2] < 0
+
+
+def test_imu_specific_force_and_rate_on_the_moving_tractor():
+    """With a lever arm and a rotated mount, f_S is the second derivative of the IMU position
+    minus gravity, and w_S the rate of R_ES (finite differences of the truth)."""
+    from symeterd.config import MountConfig
+
+    cfg = Config().replace(sim={**QUIET, "heap_height_m": 1.5}, mounts={"imu": MountConfig(x_m=1.3, y_m=0.4, z_m=1.5, roll_deg=10, pitch_deg=-20, yaw_deg=30)})
+    w = SiloWorld.from_config(cfg)
+    tr = Tractor(cfg, w, np.random.default_rng(0), vibration=False)
+    imu = quiet_imu(cfg)
+    imu.w_ie_enu = np.zeros(3)
+    tr.advance_to(40.0)
+    h = 0.005  # the integration step: differences of the stored samples, not of interpolants
+    for t in (9.0, 11.5, 14.0, 17.0, 30.0):
+        ts = np.array([t - h, t, t + h])
+        k = tr.kinematics(ts)
+        q = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
+        s = imu.measure_truth(np.zeros(3, dtype=np.int64), q, k["acc_enu"], k["omega_body"], k["alpha_body"])[1]
+        R_es = k["rot"] @ imu.R_m
+        p = k["pos_enu"] + np.einsum("nij,j->ni", k["rot"], imu.r_m)
+        a = (p[2] - 2 * p[1] + p[0]) / h**2
+        f_expect = R_es[1].T @ (a + [0, 0, GRAVITY_MPS2])
+        np.testing.assert_allclose(s.acc_mps2, f_expect, atol=0.03)
+        W = R_es[1].T @ ((R_es[2] - R_es[0]) / (2 * h))
+        np.testing.assert_allclose(s.gyro_radps, [W[2, 1], W[0, 2], W[1, 0]], atol=2e-3)
+
+
+def test_imu_noise_statistics():
+    cfg = Config()
+    imu = ImuModel(cfg, np.random.default_rng(5), gyro_bias_sigma_dps=0.0, gyro_bias_rw_dps_rts=0.0, acc_bias_sigma_mps2=0.0, acc_bias_rw_mps2_rts=0.0)
+    n = 20000
+    out = static(imu, n=n, yaw=0.3)
+    acc = np.array([s.acc_mps2 for s in out])
+    gyro = np.array([s.gyro_radps for s in out])
+    np.testing.assert_allclose(acc.std(axis=0), cfg.sim.imu_acc_noise_mps2, rtol=0.05)
+    np.testing.assert_allclose(gyro.std(axis=0), math.radians(cfg.sim.imu_gyro_noise_dps), rtol=0.05)
+    e = np.array([quat_to_euler(s.quat_nwu_wxyz) for s in out])
+    assert math.degrees(e[:, 0].std()) == pytest.approx(cfg.sim.imu_att_noise_deg, rel=0.05)
+    assert math.degrees(e[:, 1].std()) == pytest.approx(cfg.sim.imu_att_noise_deg, rel=0.05)
+    assert math.degrees(e[:, 2].std()) == pytest.approx(cfg.sim.imu_heading_noise_deg, rel=0.05)
+    # with biases: the turn-on bias is constant plus a slow random walk
+    imu_b = ImuModel(cfg.replace(sim=QUIET), np.random.default_rng(6), gyro_bias_rw_dps_rts=0.0, acc_bias_rw_mps2_rts=0.0)
+    b = np.array([s.gyro_radps for s in static(imu_b, n=10)])
+    np.testing.assert_allclose(b, b[:1].repeat(10, axis=0), atol=1e-15)
+    assert np.abs(b[0] - static(quiet_imu(cfg.replace(sim=QUIET)), n=1)[0].gyro_radps).max() > 1e-5
+
+
+def test_gnss_round_trip_and_fields():
+    cfg = Config().replace(sim=QUIET)
+    g = GnssModel(cfg, np.random.default_rng(0), t0_ns=5_000_000_000, speed_noise_mps=0.0)
+    pos = np.array([[12.3, -4.5, 1.9], [0.0, 0.0, 0.0], [-300.0, 250.0, 20.0]])
+    vel = np.array([[1.0, 1.0, 0.0], [0.0, -1.39, 0.0], [-1.0, 0.0, 0.1]])
+    out = g.measure_truth(np.array([5_000_000_000, 5_100_000_000, 6_000_000_000]), pos, vel)
+    site = SiteFrame(cfg.silo.datum_lat_deg, cfg.silo.datum_lon_deg, cfg.silo.datum_h_m)
+    for e, p, v in zip(out, pos, vel):
+        back = site.geodetic_to_enu(e.lat_deg, e.lon_deg, e.alt_msl_m + e.geoid_sep_m)
+        np.testing.assert_allclose(back, p, atol=1e-6)
+        assert e.gga_quality == 4 and e.station_id == 0 and 0.2 < e.age_s < 1.5
+        assert e.speed_mps == pytest.approx(math.hypot(v[0], v[1]), abs=1e-9)
+    assert out[0].course_deg == pytest.approx(45.0)
+    assert out[1].course_deg == pytest.approx(180.0)
+    assert out[2].course_deg == pytest.approx(270.0)
+    assert out[1].utc_ns - out[0].utc_ns == 100_000_000
+
+
+def test_gnss_noise_statistics_and_sigmas():
+    cfg = Config()
+    g = GnssModel(cfg, np.random.default_rng(1))
+    n = 5000
+    out = g.measure_truth(np.arange(n), np.zeros((n, 3)), np.zeros((n, 3)))
+    site = SiteFrame(cfg.silo.datum_lat_deg, cfg.silo.datum_lon_deg, cfg.silo.datum_h_m)
+    enu = np.array([site.geodetic_to_enu(e.lat_deg, e.lon_deg, e.alt_msl_m + e.geoid_sep_m) for e in out[:2000]])
+    s = cfg.sim.gnss_rtk_std_m
+    np.testing.assert_allclose(enu.std(axis=0), [s, s, 2 * s], rtol=0.07)
+    assert out[0].std_lat_m == s and out[0].std_lon_m == s and out[0].std_alt_m == 2 * s
+
+
+def lidar_setup(noise=0.0, **mount):
+    from symeterd.config import MountConfig
+
+    cfg = Config().replace(silo={"floor_slope_pct": 0.0}, sim={**QUIET, "heap_height_m": 0.0, "lidar_range_noise_m": noise},
+                           mounts={"lidar": MountConfig(**{"x_m": 1.6, "z_m": 3.1, "pitch_deg": 30.0, **mount})})
+    w = SiloWorld.from_config(cfg)
+    lidar = LidarModel(cfg, np.random.default_rng(2), dust_prob=0.0)
+    n = LidarModel.N_STEPS
+    pos = np.tile([8.0, 0.0, 0.0], (n, 1))
+    rot = np.tile(np.eye(3), (n, 1, 1))
+    return cfg, w, lidar, pos, rot
+
+
+def test_lidar_step_angles_and_floor_ranges():
+    cfg, w, lidar, pos, rot = lidar_setup()
+    a = lidar.angles_rad
+    assert a[540] == 0.0 and a[0] == pytest.approx(-3 * math.pi / 4) and a[1080] == pytest.approx(3 * math.pi / 4)
+    scan = lidar.measure_poses(123, pos, rot, w)
+    assert scan.range_mm.dtype == np.int32 and scan.range_mm.shape == (1081,) and scan.t_ns == 123
+    # tilted 30 deg down: beam i hits the floor at range h / sin(elevation), sin(e) = cos(a) sin(30)
+    h = 3.1
+    sin_e = np.cos(a) * math.sin(math.radians(30))
+    expect = np.where(sin_e > 0, h / np.where(sin_e > 0, sin_e, 1), np.inf)
+    # keep beams whose floor point lies inside the walls and within 30 m
+    hit = pos[0] + np.array([1.6, 0, h]) + expect[:, None] * lidar.dirs_vehicle
+    ok = (expect < 30) & (np.abs(hit[:, 1]) < 4.9)
+    assert ok.sum() > 300
+    np.testing.assert_allclose(scan.range_mm[ok], np.rint(expect[ok] * 1000), atol=1)
+    # step 540 looks straight ahead and down: range h / sin(30) = 6.2 m
+    assert scan.range_mm[540] == 6200
+    # upward beams (|a| > 90 deg) see nothing: error code 1
+    assert (scan.range_mm[np.cos(a) < -0.2] == 1).all()
+
+
+def test_lidar_mount_yaw_turns_the_scan_left():
+    cfg, w, lidar, pos, rot = lidar_setup(pitch_deg=0.0, yaw_deg=90.0, z_m=1.0)
+    scan = lidar.measure_poses(0, pos, rot, w)
+    # step 540 looks along vehicle +y: the left wall, W/2 away
+    assert scan.range_mm[540] == int(round(cfg.silo.width_m / 2 * 1000))
+
+
+def test_lidar_noise_statistics_and_dust():
+    cfg, w, lidar, pos, rot = lidar_setup(noise=0.015)
+    true = w.cast_rays_site(*lidar.rays_site(pos, rot))
+    ok = ~np.isnan(true)
+    d = np.concatenate([lidar.measure_poses(0, pos, rot, w).range_mm[ok] * 1e-3 - true[ok] for _ in range(30)])
+    assert d.std() == pytest.approx(0.015, rel=0.05)
+    assert abs(d.mean()) < 0.001
+    dusty = LidarModel(cfg, np.random.default_rng(3), dust_prob=0.05)
+    r = dusty.measure_poses(0, pos, rot, w).range_mm
+    spurious = (r >= 23) & (r < 5000) & (np.abs(r * 1e-3 - np.nan_to_num(true, nan=99)) > 0.1)
+    assert 20 < spurious.sum() < 110
+
+
+def test_lidar_beams_use_their_own_time():
+    """A beam late in the sweep is cast from where the tractor is at that beam's time."""
+    cfg = Config().replace(sim={**QUIET, "heap_height_m": 0.0})
+    w = SiloWorld.from_config(cfg)
+    tr = Tractor(cfg, w, np.random.default_rng(0))
+    lidar = LidarModel(cfg, np.random.default_rng(0), dust_prob=0.0)
+    tr.advance_to(30.0)
+    t0 = 20.0
+    pos, rot = lidar.beam_poses(t0, tr)
+    k = tr.kinematics(lidar.beam_times_s(t0))
+    np.testing.assert_allclose(pos, k["pos_enu"], atol=1e-6)
+    np.testing.assert_allclose(rot, k["rot"], atol=1e-6)
+    assert np.linalg.norm(pos[-1] - pos[0]) == pytest.approx(abs(k["speed"][0]) * 1080 * lidar.step_s, rel=0.02)

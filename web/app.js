@@ -1,0 +1,515 @@
+// Symeter cab dashboard. Plain JS, no build step, no network beyond the appliance itself.
+// Data arrives over one WebSocket (/ws): {"type":"status"} at >= 1 Hz, {"type":"map"} when the
+// mapper publishes a new snapshot. The map encoding is documented in symeterd/api.py encode_map.
+"use strict";
+
+const LOST_AFTER_MS = 3000;        // no message for this long = connection lost (status is >= 1 Hz)
+const RECONNECT_MIN_MS = 500;
+const RECONNECT_MAX_MS = 3000;
+const SESSION_DEBOUNCE_MS = 1500;  // a gloved double tap must not start and immediately stop
+
+const PASS_COLOURS = ["#d7191c", "#fdae61", "#ffff8c", "#7fcf4a", "#0b7a2e"]; // 0,1,2,3,>=4
+const PASS_LABELS = ["0", "1", "2", "3", "≥4"];
+// cividis-like ramp: readable for colour-blind drivers and monotonic in lightness
+const HEIGHT_STOPS = [[0, 32, 77], [49, 68, 107], [102, 104, 112], [149, 143, 120], [204, 186, 105], [255, 234, 70]];
+const WALL_COLOUR = "#1a1a1a";
+
+const $ = (id) => document.getElementById(id);
+
+const ui = {
+  layer: "passes",
+  status: null,
+  map: null,          // decoded map (see decodeMap)
+  cells: null,        // offscreen canvas: one pixel per cell, coloured for the current layer
+  mask: null,         // offscreen canvas: opaque where the cell was never observed
+  frames: 0,
+  lastMsgMs: Date.now(),
+  ws: null,
+  reconnectMs: RECONNECT_MIN_MS,
+  sessionBusy: false,
+  sessionLockUntil: 0,
+  view3dOpen: false,
+  view3dUrl: null,
+};
+
+// ------------------------------------------------------------------ WebSocket
+
+function connect() {
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  let ws;
+  try {
+    ws = new WebSocket(`${proto}//${location.host}/ws`);
+  } catch (e) {
+    scheduleReconnect();
+    return;
+  }
+  ui.ws = ws;
+  ws.onopen = () => { ui.reconnectMs = RECONNECT_MIN_MS; };
+  ws.onmessage = (ev) => {
+    let msg;
+    try { msg = JSON.parse(ev.data); } catch (e) { return; }
+    ui.lastMsgMs = Date.now();
+    setLost(false);
+    if (msg.type === "status") onStatus(msg);
+    else if (msg.type === "map") onMap(msg);
+  };
+  ws.onclose = () => { if (ui.ws === ws) { ui.ws = null; scheduleReconnect(); } };
+  ws.onerror = () => { try { ws.close(); } catch (e) { /* already closed */ } };
+}
+
+function scheduleReconnect() {
+  const delay = ui.reconnectMs;
+  ui.reconnectMs = Math.min(RECONNECT_MAX_MS, ui.reconnectMs * 2);
+  setTimeout(connect, delay);
+}
+
+function watchdog() {
+  const silentMs = Date.now() - ui.lastMsgMs;
+  if (silentMs > LOST_AFTER_MS) {
+    setLost(true, silentMs);
+    // A half-open TCP link (Wi-Fi gone without a FIN) never fires onclose: force it.
+    if (ui.ws && ui.ws.readyState === WebSocket.OPEN) ui.ws.close();
+  }
+}
+
+function setLost(lost, silentMs) {
+  const wasLost = !$("lost").hidden;
+  $("lost").hidden = !lost;
+  document.body.classList.toggle("offline", lost);
+  if (!lost) return;
+  $("lost-age").textContent = `(${Math.floor(silentMs / 1000)} s)`;
+  if (wasLost) return;
+  // Nothing on screen may look live when it is not: badges go grey, the button is locked.
+  for (const name of ["lidar", "imu", "gnss"]) {
+    const el = $(`badge-${name}`);
+    el.dataset.state = "unknown";
+    el.querySelector(".b-state").textContent = "?";
+    el.querySelector(".b-detail").textContent = "no data";
+  }
+  $("session").disabled = true;
+  $("sensor-alerts").hidden = true;
+}
+
+// ------------------------------------------------------------------ status
+
+function fmt(x, digits) {
+  return (x === null || x === undefined || !isFinite(x)) ? "–" : Number(x).toFixed(digits);
+}
+
+function clockTime(iso) {
+  const d = new Date(iso);
+  return isNaN(d) ? String(iso || "") : d.toLocaleTimeString([], { hour: "2-digit", minute: "2-digit", second: "2-digit", hour12: false });
+}
+
+function onStatus(s) {
+  ui.status = s;
+  $("silo-name").textContent = (s.silo && s.silo.name) || "Symeter";
+  renderBadges(s.sensors || {});
+  renderSession(s.session);
+  renderVolume(s.volume);
+  renderEvents(s.events || []);
+  renderView3d(s.view3d_url);
+  drawMap();
+}
+
+const LEVEL_TEXT = { ok: "OK", warn: "WARN", error: "FAULT" };
+
+function renderBadges(sensors) {
+  for (const name of ["lidar", "imu", "gnss"]) {
+    const el = $(`badge-${name}`);
+    const s = sensors[name] || {};
+    const level = s.level || "error";
+    el.dataset.state = level;
+    el.querySelector(".b-state").textContent = LEVEL_TEXT[level] || level.toUpperCase();
+    let detail;
+    if (name === "gnss" && s.fix) detail = s.fix;
+    else if (level === "ok" && isFinite(s.rate_hz) && s.rate_hz !== null) detail = `${fmt(s.rate_hz, 0)} Hz`;
+    else detail = s.state || "";
+    el.querySelector(".b-detail").textContent = detail;
+    el.title = s.detail || "";
+  }
+  // A badge has room for one word; what to do about a fault needs the whole sentence.
+  const alerts = $("sensor-alerts");
+  const rows = ["lidar", "imu", "gnss"].filter((n) => sensors[n] && sensors[n].level !== "ok" && sensors[n].detail);
+  alerts.hidden = rows.length === 0;
+  alerts.replaceChildren(...rows.map((n) => {
+    const div = document.createElement("div");
+    div.className = `alert ${sensors[n].level}`;
+    const b = document.createElement("b");
+    b.textContent = `${n.toUpperCase()}: `;
+    div.append(b, document.createTextNode(sensors[n].detail));
+    return div;
+  }));
+}
+
+function renderSession(session) {
+  const running = !!(session && session.running);
+  const info = $("session-info");
+  info.textContent = session
+    ? `Session ${session.id} · ${running ? "running since" : "started"} ${clockTime(session.started_utc)}`
+    : "no session";
+  if (ui.sessionBusy) return; // the pending request's answer decides the button
+  setSessionButton(running);
+}
+
+function setSessionButton(running) {
+  const btn = $("session");
+  btn.dataset.running = String(running);
+  btn.querySelector(".s-label").textContent = running ? "STOP" : "START";
+  btn.querySelector(".s-sub").textContent = running ? "tap to end the session" : "tap to start measuring";
+  btn.disabled = false;
+}
+
+async function onSessionClick() {
+  const now = Date.now();
+  if (ui.sessionBusy || now < ui.sessionLockUntil) return;
+  const btn = $("session");
+  const wantStart = btn.dataset.running !== "true";
+  ui.sessionBusy = true;
+  ui.sessionLockUntil = now + SESSION_DEBOUNCE_MS;
+  btn.classList.add("busy");
+  try {
+    const r = await fetch(wantStart ? "/api/session/start" : "/api/session/stop", { method: "POST" });
+    let body = {};
+    try { body = await r.json(); } catch (e) { /* non-JSON error page */ }
+    if (!r.ok || body.ok === false) throw new Error(body.error || `HTTP ${r.status}`);
+    setSessionButton(!!(body.session && body.session.running));
+    showSessionError(null);
+  } catch (e) {
+    showSessionError(`Could not ${wantStart ? "start" : "stop"}: ${e.message}`);
+  } finally {
+    ui.sessionBusy = false;
+    btn.classList.remove("busy");
+  }
+}
+
+let sessionErrorTimer = null;
+function showSessionError(text) {
+  const el = $("session-error");
+  el.hidden = !text;
+  el.textContent = text || "";
+  clearTimeout(sessionErrorTimer);
+  if (text) sessionErrorTimer = setTimeout(() => { el.hidden = true; }, 8000);
+}
+
+function renderVolume(v) {
+  $("vol").textContent = v ? fmt(v.volume_m3, 1) : "–";
+  $("vol-std").textContent = v ? `± ${fmt(v.std_m3, 1)} m³` : "± –";
+  $("coverage").textContent = v && isFinite(v.coverage) && v.coverage !== null ? `${Math.round(v.coverage * 100)} %` : "–";
+  $("mass").textContent = v && v.mass_t !== null && v.mass_t !== undefined ? `${fmt(v.mass_t, 1)} t` : "–";
+  $("unobserved").textContent = v ? `${fmt(v.unobserved_area_m2, 1)} m²` : "–";
+}
+
+function renderEvents(events) {
+  const list = $("events");
+  const key = events.map((e) => e.t_utc + e.message).join("|");
+  if (list.dataset.key === key) return; // unchanged: keep the driver's scroll position
+  list.dataset.key = key;
+  list.replaceChildren(...events.slice().reverse().map((e) => {
+    const li = document.createElement("li");
+    const sev = document.createElement("span");
+    sev.className = `sev ${e.severity}`;
+    sev.textContent = e.severity === "error" ? "ERR" : e.severity === "warning" ? "WARN" : "INFO";
+    const text = document.createElement("span");
+    const when = document.createElement("span");
+    when.className = "when";
+    when.textContent = `${clockTime(e.t_utc)} ${e.source} `;
+    text.append(when, document.createTextNode(e.message));
+    li.append(sev, text);
+    return li;
+  }));
+}
+
+// ------------------------------------------------------------------ 3D view
+
+function resolveView3dUrl(url) {
+  if (!url) return null;
+  // ":8081/" = the viser port on whatever address the tablet reached the dashboard by
+  return url.startsWith(":") ? `${location.protocol}//${location.hostname}${url}` : url;
+}
+
+function renderView3d(url) {
+  const resolved = resolveView3dUrl(url);
+  if (resolved === ui.view3dUrl) return;
+  ui.view3dUrl = resolved;
+  $("view3d-toggle").disabled = !resolved;
+  const link = $("view3d-link");
+  link.hidden = !resolved;
+  if (resolved) link.href = resolved;
+  if (!resolved && ui.view3dOpen) toggleView3d();
+}
+
+function toggleView3d() {
+  ui.view3dOpen = !ui.view3dOpen && !!ui.view3dUrl;
+  const frame = $("view3d");
+  // The 3D client is heavy (WebGL): load it only while it is shown.
+  if (ui.view3dOpen) frame.src = ui.view3dUrl; else frame.removeAttribute("src");
+  frame.hidden = !ui.view3dOpen;
+  $("view3d-toggle").setAttribute("aria-pressed", String(ui.view3dOpen));
+  drawMap();
+}
+
+// ------------------------------------------------------------------ map
+
+function b64bytes(b64) {
+  const bin = atob(b64);
+  const out = new Uint8Array(bin.length);
+  for (let i = 0; i < bin.length; i++) out[i] = bin.charCodeAt(i);
+  return out;
+}
+
+function decodeMap(m) {
+  const g = m.geometry;
+  const n = g.nu * g.nv;
+  const hb = b64bytes(m.height.data);
+  const dv = new DataView(hb.buffer);
+  const above = new Float32Array(n); // height above the floor, NaN = never observed
+  let maxAbove = 0;
+  for (let iu = 0; iu < g.nu; iu++) {
+    const u = g.u0_m + (iu + 0.5) * g.cell_m;
+    const floor = g.floor_slope * Math.min(Math.max(u, 0), g.length_m);
+    for (let iv = 0; iv < g.nv; iv++) {
+      const i = iu * g.nv + iv;
+      const q = dv.getUint16(2 * i, true);
+      if (q === m.height.nan) { above[i] = NaN; continue; }
+      const h = m.height.ref_m + q / 1000 - floor;
+      above[i] = h;
+      if (h > maxAbove) maxAbove = h;
+    }
+  }
+  return { seq: m.seq, g, above, passes: b64bytes(m.passes.data), maxAbove };
+}
+
+function onMap(m) {
+  try {
+    ui.map = decodeMap(m);
+  } catch (e) {
+    return; // a malformed frame must not take the last good map away
+  }
+  buildCells();
+  ui.frames += 1;
+  const canvas = $("map");
+  canvas.dataset.frames = String(ui.frames);
+  canvas.dataset.seq = String(m.seq);
+  $("map-empty").hidden = true;
+  drawMap();
+}
+
+function heightRange() {
+  const g = ui.map.g;
+  // Fixed to the wall height (or the heap top, in half metres) so colours do not shift as the map fills.
+  return Math.max(g.wall_height_m, Math.ceil(ui.map.maxAbove * 2) / 2);
+}
+
+function rampColour(t) {
+  t = Math.min(1, Math.max(0, t)) * (HEIGHT_STOPS.length - 1);
+  const i = Math.min(HEIGHT_STOPS.length - 2, Math.floor(t));
+  const f = t - i, a = HEIGHT_STOPS[i], b = HEIGHT_STOPS[i + 1];
+  return [0, 1, 2].map((k) => Math.round(a[k] + (b[k] - a[k]) * f));
+}
+
+function hexRgb(hex) {
+  return [1, 3, 5].map((i) => parseInt(hex.slice(i, i + 2), 16));
+}
+
+function buildCells() {
+  const { g, above, passes } = ui.map;
+  const mk = (w, h) => { const c = document.createElement("canvas"); c.width = w; c.height = h; return c; };
+  if (!ui.cells || ui.cells.width !== g.nu || ui.cells.height !== g.nv) {
+    ui.cells = mk(g.nu, g.nv);
+    ui.mask = mk(g.nu, g.nv);
+  }
+  const img = new ImageData(g.nu, g.nv);
+  const msk = new ImageData(g.nu, g.nv);
+  const hmax = heightRange();
+  const passRgb = PASS_COLOURS.map(hexRgb);
+  for (let iu = 0; iu < g.nu; iu++) {
+    for (let iv = 0; iv < g.nv; iv++) {
+      const i = iu * g.nv + iv;
+      const p = 4 * ((g.nv - 1 - iv) * g.nu + iu); // image x = u, image y = -v (left is up)
+      const h = above[i];
+      const seen = !isNaN(h);
+      let rgb = null;
+      if (ui.layer === "height") {
+        if (seen) rgb = rampColour(h / hmax);
+      } else if (seen || passes[i] > 0) {
+        rgb = passRgb[Math.min(4, passes[i])];
+      }
+      if (rgb) {
+        img.data[p] = rgb[0]; img.data[p + 1] = rgb[1]; img.data[p + 2] = rgb[2]; img.data[p + 3] = 255;
+      } else {
+        msk.data[p + 3] = 255;
+      }
+    }
+  }
+  ui.cells.getContext("2d").putImageData(img, 0, 0);
+  ui.mask.getContext("2d").putImageData(msk, 0, 0);
+  renderLegend();
+}
+
+function renderLegend() {
+  const el = $("legend");
+  const hatch = `<span class="sw"><span class="chip hatch"></span>not seen</span>`;
+  if (ui.layer === "passes") {
+    el.innerHTML = `<span class="title">TYRE PASSES</span>` +
+      PASS_LABELS.map((l, i) => `<span class="sw"><span class="chip" style="background:${PASS_COLOURS[i]}"></span>${l}</span>`).join("") + hatch;
+  } else {
+    const hmax = ui.map ? heightRange() : 3;
+    const stops = HEIGHT_STOPS.map((c, i) => `rgb(${c}) ${(100 * i) / (HEIGHT_STOPS.length - 1)}%`).join(",");
+    el.innerHTML = `<span class="title">HEIGHT above floor</span><span>0 m</span>` +
+      `<span class="ramp" style="background:linear-gradient(to right,${stops})"></span>` +
+      `<span>${fmt(hmax, 1)} m</span><span style="width:16px"></span>${hatch}`;
+  }
+}
+
+function setLayer(layer) {
+  ui.layer = layer;
+  for (const b of document.querySelectorAll(".tab[data-layer]")) b.setAttribute("aria-pressed", String(b.dataset.layer === layer));
+  if (ui.map) { buildCells(); drawMap(); } else renderLegend();
+}
+
+let hatchPattern = null;
+function getHatch(ctx, dpr) {
+  if (hatchPattern) return hatchPattern;
+  const s = Math.round(10 * dpr);
+  const c = document.createElement("canvas");
+  c.width = c.height = s;
+  const x = c.getContext("2d");
+  x.fillStyle = "#e6e6e6"; x.fillRect(0, 0, s, s);
+  x.strokeStyle = "#8a8a8a"; x.lineWidth = 2.5 * dpr;
+  x.beginPath(); x.moveTo(-1, s + 1); x.lineTo(s + 1, -1); x.moveTo(-1, 1); x.lineTo(1, -1); x.moveTo(s - 1, s + 1); x.lineTo(s + 1, s - 1); x.stroke();
+  hatchPattern = ctx.createPattern(c, "repeat");
+  return hatchPattern;
+}
+
+function drawMap() {
+  const canvas = $("map");
+  const wrap = $("map-wrap");
+  const dpr = window.devicePixelRatio || 1;
+  const W = Math.max(1, Math.round(wrap.clientWidth * dpr)), H = Math.max(1, Math.round(wrap.clientHeight * dpr));
+  if (canvas.width !== W || canvas.height !== H) { canvas.width = W; canvas.height = H; }
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(1, 0, 0, 1, 0, 0);
+  ctx.fillStyle = "#ffffff";
+  ctx.fillRect(0, 0, W, H);
+  if (!ui.map || ui.view3dOpen) return;
+  const g = ui.map.g;
+  const uMin = g.u0_m, uMax = g.u0_m + g.nu * g.cell_m, vMin = g.v0_m, vMax = g.v0_m + g.nv * g.cell_m;
+  // Landscape: u to the right, v (left of the silo axis) up. Portrait: u up, v to the left.
+  // Both are the true top view (not mirrored), turned to use the screen best.
+  const pad = 34 * dpr;
+  const sLand = Math.min((W - 2 * pad) / (uMax - uMin), (H - 2 * pad) / (vMax - vMin));
+  const sPort = Math.min((W - 2 * pad) / (vMax - vMin), (H - 2 * pad) / (uMax - uMin));
+  const portrait = sPort > sLand * 1.05; // whichever draws the silo bigger; prefer landscape
+  const s = portrait ? sPort : sLand;
+  const cx = W / 2, cy = H / 2, uc = (uMin + uMax) / 2, vc = (vMin + vMax) / 2;
+  const world = portrait
+    ? [0, -s, -s, 0, cx + s * vc, cy + s * uc]
+    : [s, 0, 0, -s, cx - s * uc, cy + s * vc];
+  const toScreen = (u, v) => [world[0] * u + world[2] * v + world[4], world[1] * u + world[3] * v + world[5]];
+
+  // cells
+  ctx.setTransform(...world);
+  ctx.imageSmoothingEnabled = false;
+  ctx.save();
+  ctx.translate(g.u0_m, g.v0_m + g.nv * g.cell_m);
+  ctx.scale(g.cell_m, -g.cell_m);
+  ctx.drawImage(ui.cells, 0, 0);
+  ctx.restore();
+
+  // never-observed cells: hatched, so "no data" is never mistaken for "low" or "0 passes"
+  const tmp = document.createElement("canvas");
+  tmp.width = W; tmp.height = H;
+  const t = tmp.getContext("2d");
+  t.imageSmoothingEnabled = false;
+  t.setTransform(...world);
+  t.translate(g.u0_m, g.v0_m + g.nv * g.cell_m);
+  t.scale(g.cell_m, -g.cell_m);
+  t.drawImage(ui.mask, 0, 0);
+  t.setTransform(1, 0, 0, 1, 0, 0);
+  t.globalCompositeOperation = "source-in";
+  t.fillStyle = getHatch(t, dpr);
+  t.fillRect(0, 0, W, H);
+  ctx.setTransform(1, 0, 0, 1, 0, 0);
+  ctx.drawImage(tmp, 0, 0);
+
+  // walls (and the footprint outline) in world units
+  ctx.setTransform(...world);
+  const hw = g.width_m / 2, th = g.wall_thickness_m;
+  const wallEnd = g.length_m + (g.back_wall ? th : 0);
+  ctx.fillStyle = WALL_COLOUR;
+  ctx.fillRect(0, hw, wallEnd, th);
+  ctx.fillRect(0, -hw - th, wallEnd, th);
+  if (g.back_wall) ctx.fillRect(g.length_m, -hw - th, th, g.width_m + 2 * th);
+  ctx.lineWidth = 1.5 * dpr / s;
+  ctx.strokeStyle = "#000";
+  ctx.setLineDash([6 * dpr / s, 4 * dpr / s]);
+  ctx.strokeRect(0, -hw, g.length_m, g.width_m); // footprint of the volume
+  ctx.setLineDash([]);
+
+  drawTractor(ctx, g, s, dpr);
+
+  // labels in screen space so they stay upright in both orientations
+  ctx.setTransform(1, 0, 0, 1, 0, 0);
+  ctx.font = `700 ${Math.round(15 * dpr)}px system-ui, sans-serif`;
+  ctx.fillStyle = "#000";
+  ctx.textAlign = "center";
+  ctx.textBaseline = "middle";
+  const step = g.length_m > 60 ? 10 : 5;
+  for (let u = step; u < g.length_m; u += step) {
+    const [x, y] = toScreen(u, -hw - th - (portrait ? 24 : 12) * dpr / s);
+    ctx.fillText(`${u} m`, x, y);
+  }
+  // in the padding beyond the open end, upright text along the short side
+  const [ox, oy] = toScreen(uMin - (pad / 2) / s, 0);
+  ctx.save();
+  ctx.translate(ox, oy);
+  if (!portrait) ctx.rotate(-Math.PI / 2);
+  ctx.font = `800 ${Math.round(16 * dpr)}px system-ui, sans-serif`;
+  ctx.fillText("OPEN END", 0, 0);
+  ctx.restore();
+}
+
+function drawTractor(ctx, g, s, dpr) {
+  const pose = ui.status && ui.status.pose;
+  if (!pose || pose.u_m === null || pose.v_m === null) return;
+  // heading_deg is a compass heading; in the silo frame the angle from +u towards +v (left) is
+  // axis_azimuth - heading.
+  const a = ((g.axis_azimuth_deg - (pose.heading_deg || 0)) * Math.PI) / 180;
+  ctx.save();
+  ctx.translate(pose.u_m, pose.v_m);
+  ctx.rotate(a);
+  // vehicle frame: x forward from the rear axle, y left. A 4.5 m x 2.4 m tractor with a nose.
+  ctx.beginPath();
+  ctx.moveTo(-1.0, -1.2); ctx.lineTo(2.6, -1.2); ctx.lineTo(3.6, 0); ctx.lineTo(2.6, 1.2); ctx.lineTo(-1.0, 1.2);
+  ctx.closePath();
+  ctx.lineJoin = "round";
+  ctx.lineWidth = 6 * dpr / s;
+  ctx.strokeStyle = "#ffffff";
+  ctx.stroke();
+  ctx.fillStyle = "#000000";
+  ctx.fill();
+  ctx.lineWidth = 2 * dpr / s;
+  ctx.strokeStyle = "#ff00ff"; // magenta: appears in neither colour scale
+  ctx.stroke();
+  // rear-axle centre: where the measurement origin is
+  ctx.beginPath();
+  ctx.arc(0, 0, 0.35, 0, 2 * Math.PI);
+  ctx.fillStyle = "#ff00ff";
+  ctx.fill();
+  ctx.restore();
+}
+
+// ------------------------------------------------------------------ start
+
+function init() {
+  $("session").addEventListener("click", onSessionClick);
+  for (const b of document.querySelectorAll(".tab[data-layer]")) b.addEventListener("click", () => setLayer(b.dataset.layer));
+  $("view3d-toggle").addEventListener("click", toggleView3d);
+  new ResizeObserver(() => drawMap()).observe($("map-wrap"));
+  renderLegend();
+  setInterval(watchdog, 250);
+  connect();
+}
+
+document.addEventListener("DOMContentLoaded", init);
