@@ -65,21 +65,25 @@ def test_lidar_points_land_on_the_true_surface():
     """Ranges + truth poses + the lidar mount reproduce the world: the whole frame chain."""
     cfg = Config().replace(sim={"lidar_range_noise_m": 0.0})
     sim = Simulation(cfg, 3)
-    scans = [m for m in sim.step_until(sim.t0_ns + 25 * S) if isinstance(m, SimLidarScan)][-5:]
+    sim.lidar.dust_prob = 0.0
+    # check each scan against the world as it was when measured (the tyres keep packing it)
+    for t in range(6, 20, 2):
+        batch = [m for m in sim.step_until(sim.t0_ns + t * S) if isinstance(m, SimLidarScan)]
+        _check_scan_on_surface(sim, cfg, batch[-1])
+
+
+def _check_scan_on_surface(sim, cfg, sc):
     lid = sim.lidar
     w = sim.world
-    n_checked = 0
-    for sc in scans:
-        k = sim.tractor.kinematics(lid.beam_times_s(sim.sim_s(sc.t_ns)))
-        o, d = lid.rays_site(k["pos_enu"], k["rot"])
-        ok = sc.range_mm >= 23
-        p = o[ok] + (sc.range_mm[ok] * 1e-3)[:, None] * d[ok]
-        uvz = w.silo_from_site(p)
-        inside = (np.abs(uvz[:, 1]) < cfg.silo.width_m / 2 - 0.05) & (uvz[:, 0] < cfg.silo.length_m - 0.05)
-        gap = uvz[inside, 2] - w.surface_z(uvz[inside, 0], uvz[inside, 1])
-        assert np.percentile(np.abs(gap), 99) < 0.003  # mm rounding at grazing angles; dust is rare
-        n_checked += inside.sum()
-    assert n_checked > 1000
+    k = sim.tractor.kinematics(lid.beam_times_s(sim.sim_s(sc.t_ns)))
+    o, d = lid.rays_site(k["pos_enu"], k["rot"])
+    ok = sc.range_mm >= 23
+    p = o[ok] + (sc.range_mm[ok] * 1e-3)[:, None] * d[ok]
+    uvz = w.silo_from_site(p)
+    inside = (np.abs(uvz[:, 1]) < cfg.silo.width_m / 2 - 0.05) & (uvz[:, 0] < cfg.silo.length_m - 0.05)
+    gap = uvz[inside, 2] - w.surface_z(uvz[inside, 0], uvz[inside, 1])
+    assert inside.sum() > 100
+    assert np.abs(gap).max() < 0.002  # mm rounding of the range
 
 
 def test_tyre_traversal_counts_entries():

@@ -1,0 +1,94 @@
+"""The real appliance in the browser: `symeterd demo` (daemon + fake devices + simulator,
+live pacing) serving the dashboard on a real uvicorn, driven in headless Debian Chromium."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+import urllib.request
+
+import pytest
+from playwright.sync_api import expect, sync_playwright
+
+from tests.e2e.test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, free_port
+
+pytestmark = pytest.mark.e2e
+
+
+def _get_json(url: str) -> dict:
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return json.loads(r.read())
+
+
+@pytest.fixture
+def demo(tmp_path):
+    web, view3d = free_port(), free_port()
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(f'[web]\nhost = "127.0.0.1"\nport = {web}\nview3d_port = {view3d}\n')
+    data = tmp_path / "data"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "symeterd", "demo", "--config", str(cfg), "--data-dir", str(data)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    base = f"http://127.0.0.1:{web}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            _get_json(base + "/api/health")
+            break
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                out = proc.stdout.read() if proc.poll() is not None else ""
+                proc.kill()
+                raise RuntimeError(f"symeterd demo did not serve the dashboard: {out[-2000:]}")
+            time.sleep(0.2)
+    yield base, data / "symeter.sqlite", proc
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+
+
+def test_dashboard_of_the_live_demo(demo):
+    base, db, proc = demo
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(base + "/")
+        # all three sensors report OK through the real drivers, GNSS with its RTK state
+        for name in ("lidar", "imu", "gnss"):
+            expect(page.get_by_test_id(f"badge-{name}")).to_have_attribute("data-state", "ok", timeout=30_000)
+        expect(page.get_by_test_id("badge-gnss")).to_contain_text("RTK fixed")
+        # the map is drawn from real snapshots
+        canvas = page.get_by_test_id("map-canvas")
+        page.wait_for_function("() => Number(document.querySelector('[data-testid=map-canvas]').dataset.frames) > 1",
+                               timeout=30_000)
+        assert int(canvas.get_attribute("data-seq")) > 0
+        expect(page.get_by_test_id("volume")).to_contain_text("m³", timeout=10_000)
+        # start and stop a session with the big button
+        button = page.get_by_test_id("session-button")
+        expect(button).to_have_attribute("data-running", "false")
+        button.click()
+        expect(button).to_have_attribute("data-running", "true", timeout=10_000)
+        status = _get_json(base + "/api/status")
+        assert status["session"]["running"] is True
+        session_id = status["session"]["id"]
+        page.wait_for_timeout(1600)  # the button ignores a second tap within 1.5 s (gloves)
+        button.click()
+        expect(button).to_have_attribute("data-running", "false", timeout=10_000)
+        assert _get_json(base + "/api/status")["session"] is None
+        page.screenshot(path=str(db.parent / "dashboard.png"))
+        browser.close()
+    # the session landed in the real SQLite file, with its final snapshot
+    conn = sqlite3.connect(db)
+    row = conn.execute("select state, stopped_utc from sessions where id = ?", (session_id,)).fetchone()
+    assert row[0] == "stopped" and row[1]
+    assert conn.execute("select count(*) from snapshots where session_id = ?", (session_id,)).fetchone()[0] >= 1
+    assert proc.poll() is None  # the daemon is still running

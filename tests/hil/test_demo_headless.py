@@ -1,0 +1,63 @@
+"""The whole appliance against the fake devices: `symeterd demo --headless` runs the real
+drivers over loopback TCP and ptys, the pipeline threads, and SQLite; scored against the
+simulator's ground truth."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.hil
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    data = tmp_path_factory.mktemp("demo")
+    r = subprocess.run(
+        [sys.executable, "-m", "symeterd", "demo", "--headless", "--duration", "40", "--data-dir", str(data)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    return summary
+
+
+def test_summary_has_the_documented_keys(demo_run):
+    for key in ("session_id", "scans", "imu_samples", "gnss_fixes", "cells_observed", "volume_m3",
+                "truth_volume_m3", "db"):
+        assert key in demo_run, key
+
+
+def test_sensor_rates_are_40_100_and_the_gnss_rate(demo_run):
+    s = demo_run
+    seconds = s["sim_seconds"]
+    assert s["scans"] == pytest.approx(40 * seconds, rel=0.02)
+    assert s["imu_samples"] == pytest.approx(100 * seconds, rel=0.02)
+    assert s["gnss_fixes"] == pytest.approx(s["gnss_rate_hz"] * seconds, rel=0.03)
+    assert s["queue_drops"] == 0
+
+
+def test_map_and_volume_against_truth(demo_run):
+    s = demo_run
+    assert s["cells_observed"] > 10_000
+    assert s["scans_fused"] >= 0.95 * s["scans"]
+    assert abs(s["volume_m3"] - s["truth_volume_m3"]) <= 0.10 * s["truth_volume_m3"]
+
+
+def test_session_and_snapshots_are_in_sqlite(demo_run):
+    conn = sqlite3.connect(demo_run["db"])
+    assert conn.execute("pragma journal_mode").fetchone()[0] == "wal"
+    state, started, stopped = conn.execute(
+        "select state, started_utc, stopped_utc from sessions where id = ?", (demo_run["session_id"],)).fetchone()
+    assert state == "stopped" and started and stopped
+    assert conn.execute("select count(*) from silos").fetchone()[0] == 1
+    n_snap = conn.execute("select count(*) from snapshots where session_id = ?", (demo_run["session_id"],)).fetchone()[0]
+    assert n_snap >= 4  # every 10 s of the 40 s run, plus the final one
+    n_ts = conn.execute("select count(*) from timeseries where session_id = ?", (demo_run["session_id"],)).fetchone()[0]
+    assert n_ts >= 30
+    kinds = {r[0] for r in conn.execute("select source || ':' || kind from events")}
+    assert {"session:start", "session:stop", "lidar:connected", "imu:connected"} <= kinds
