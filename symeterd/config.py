@@ -47,6 +47,7 @@ class DaemonConfig:
 
 @dataclass(frozen=True)
 class LidarConfig:
+    enabled: bool = _f(True, "this lidar is fitted (lidar2: a second lidar, off by default)")
     host: str = _f("192.168.0.10", "Hokuyo IP address (factory default 192.168.0.10)")
     port: int = _f(10940, "Hokuyo TCP port (SCIP 2.0 over Ethernet uses 10940)", lo=1, hi=65535)
     mode: str = _f("MD", "MD = distances, ME = distances + intensities", choices=("MD", "ME"))
@@ -122,6 +123,7 @@ class MountsConfig:
     lidar: MountConfig = field(default_factory=lambda: MountConfig(x_m=1.6, y_m=0.0, z_m=3.1, pitch_deg=30.0))
     imu: MountConfig = field(default_factory=lambda: MountConfig(x_m=1.0, y_m=0.0, z_m=1.2))
     gnss: MountConfig = field(default_factory=lambda: MountConfig(x_m=1.0, y_m=0.0, z_m=3.2))
+    lidar2: MountConfig = field(default_factory=lambda: MountConfig(x_m=-0.6, y_m=0.0, z_m=3.1, pitch_deg=30.0, yaw_deg=180.0))
 
 
 @dataclass(frozen=True)
@@ -182,10 +184,14 @@ class SimConfig:
     imu_heading_noise_deg: float = _f(0.3, "1-sigma heading noise of the IMU orientation output", lo=0, hi=30)
 
 
+LIDAR_NAMES = ("lidar", "lidar2")
+
+
 @dataclass(frozen=True)
 class Config:
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
+    lidar2: LidarConfig = field(default_factory=lambda: LidarConfig(enabled=False, host="192.168.0.11"))
     imu: ImuConfig = field(default_factory=ImuConfig)
     gnss: GnssConfig = field(default_factory=GnssConfig)
     ntrip: NtripConfig = field(default_factory=NtripConfig)
@@ -195,6 +201,11 @@ class Config:
     web: WebConfig = field(default_factory=WebConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     source: str = "<defaults>"  # file the config was read from
+
+    def lidars(self) -> list[tuple[str, LidarConfig, MountConfig]]:
+        """(name, lidar, mount) of every fitted lidar; the name is also its [mounts.NAME]."""
+        return [(name, getattr(self, name), getattr(self.mounts, name))
+                for name in LIDAR_NAMES if getattr(self, name).enabled]
 
     def replace(self, **sections: Any) -> "Config":
         """A copy with whole sections or section fields replaced: replace(lidar={"port": 1})."""
@@ -285,6 +296,8 @@ def _cross_checks(cfg: Config, file: str) -> None:
         raise ConfigError(file, "lidar.end_step", str(cfg.lidar.end_step), f"a step greater than lidar.start_step ({cfg.lidar.start_step})")
     if cfg.lidar.max_range_m <= cfg.lidar.min_range_m:
         raise ConfigError(file, "lidar.max_range_m", str(cfg.lidar.max_range_m), f"more than lidar.min_range_m ({cfg.lidar.min_range_m})")
+    if not cfg.lidar.enabled:
+        raise ConfigError(file, "lidar.enabled", "false", "true: the primary lidar is needed to map")
     if cfg.ntrip.enabled:
         for key in ("host", "mountpoint"):
             if not getattr(cfg.ntrip, key):

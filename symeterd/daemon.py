@@ -146,7 +146,8 @@ class Daemon:
         self.localizer = Localizer(cfg.mounts, self.site)
         self.mapper = Mapper(cfg)
 
-        self.lidar = HokuyoDriver(cfg.lidar, self.clock, self._emit, name="lidar")
+        self.lidars = {name: HokuyoDriver(lcfg, self.clock, self._emit, name=name) for name, lcfg, _ in cfg.lidars()}
+        self.lidar = self.lidars["lidar"]
         self.imu = XsensDriver(cfg.imu, self.clock, self._emit, name="imu")
         self.gnss = GnssDriver(cfg.gnss, self.clock, self._emit, name="gnss")
         self.rtcm_relay = self._build_rtcm_relay()
@@ -290,7 +291,8 @@ class Daemon:
                 "wall_height_m": self.cfg.silo.wall_height_m, "wall_thickness_m": self.cfg.silo.wall_thickness_m,
             },
             "session": session,
-            "sensors": {"lidar": self.lidar.status(), "imu": self.imu.status(), "gnss": self.gnss.status()},
+            "sensors": {**{name: d.status() for name, d in self.lidars.items()},
+                        "imu": self.imu.status(), "gnss": self.gnss.status()},
             "pose": pose,
             "volume": volume,
             "corrections": self.rtcm_relay.status() if self.rtcm_relay is not None else None,
@@ -433,7 +435,7 @@ class Daemon:
             w.start()
         spawn = asyncio.get_running_loop().create_task
         self._tasks += [
-            spawn(self._supervise("lidar", self.lidar.run), name="lidar"),
+            *(spawn(self._supervise(name, d.run), name=name) for name, d in self.lidars.items()),
             spawn(self._supervise("imu", self.imu.run), name="imu"),
             spawn(self._supervise("gnss", self.gnss.run), name="gnss"),
             spawn(self._every(self.cfg.daemon.snapshot_interval_s, self._store_snapshot), name="snapshots"),

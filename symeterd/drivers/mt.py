@@ -1,6 +1,6 @@
 """Xsens legacy "MT" binary protocol codec (MTi-28A53G35), pure: bytes <-> values, no I/O.
 
-Everything here follows /work/shared/PROTOCOLS.md §2 (sources cited there: [mt0100p] the
+Everything here follows ../shared/PROTOCOLS.md §2 (sources cited there: [mt0100p] the
 MTi/MTx user manual, [cmt] the Xsens CMT SDK ``cmtdef.h``, [ethz] ethzasl_xsens_driver):
 
 * framing ``FA FF MID LEN DATA CS`` with the extended length form (§2.2): :func:`encode_frame`,

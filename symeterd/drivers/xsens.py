@@ -1,6 +1,6 @@
 """Xsens MTi-28A driver: serial transport, configuration, MTData -> :class:`ImuSample`.
 
-Wire facts are in /work/shared/PROTOCOLS.md §2 and are encoded in :mod:`symeterd.drivers.mt`;
+Wire facts are in ../shared/PROTOCOLS.md §2 and are encoded in :mod:`symeterd.drivers.mt`;
 this module owns the I/O and the two conversions DESIGN.md assigns to the adapter:
 
 * **Frames (DESIGN §5, PROTOCOLS §2.8).** The MTi-28A reports q_GS with G = NWU (x magnetic

@@ -130,7 +130,8 @@ class Mapper:
             self._ev.make(int(scan.t_ns), "unknown_lidar", Severity.ERROR,
                           f"Scan from lidar '{scan.lidar}' has no [mounts.{scan.lidar}] in the config; ignored", out)
             return
-        pts = scan_to_points(scan, self.poses, mount, self.cfg.lidar.min_range_m, self.cfg.lidar.max_range_m)
+        lidar = getattr(self.cfg, scan.lidar, self.cfg.lidar)
+        pts = scan_to_points(scan, self.poses, mount, lidar.min_range_m, lidar.max_range_m)
         if pts is None:  # older than the history or across a pose gap
             self._drop(scan, out, "the pose history does not cover them")
             return

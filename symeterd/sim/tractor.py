@@ -19,7 +19,7 @@ linkage turn by (track ``b``)::
 Terrain following: the target height is the mean of the two rear contacts, the target
 pitch ``-atan((z_front - z_rear) / L)`` (front axle centre = pendulum pivot), the target roll
 ``atan((z_rear_left - z_rear_right) / b_rear)`` (rigid rear axle, pendulum front axle). Body
-z, pitch and roll follow their targets through critically damped-ish second-order filters
+z, pitch and roll follow their targets through second-order filters
 (tyre and seat suspension, 3 Hz, zeta 0.7, with target-rate feed-forward so a steady ramp
 gives no lag), which makes velocity and acceleration continuous for the IMU. Engine
 vibration adds small sinusoids with exact derivatives.
@@ -214,11 +214,14 @@ _VIB = {
 }
 
 
-def _vibration(name: str, t: np.ndarray):
+def _vibration(name: str, t: np.ndarray, phase_offsets=None):
+    """Sum of sines and its exact first and second time derivatives."""
     x = np.zeros_like(t)
     xd = np.zeros_like(t)
     xdd = np.zeros_like(t)
-    for a, f, ph in _VIB[name]:
+    for i, (a, f, ph) in enumerate(_VIB[name]):
+        if phase_offsets is not None:
+            ph = ph + phase_offsets[i]
         w = 2 * math.pi * f
         s, c = np.sin(w * t + ph), np.cos(w * t + ph)
         x += a * s
@@ -248,6 +251,8 @@ class Tractor:
         self._pause_until = standstill_s
         self.pause_s = pause_s
         self.vibration = vibration
+        # the engine's phases differ from seed to seed
+        self._vib_phase = {k: self.rng.uniform(0.0, 2 * math.pi, len(v)) for k, v in _VIB.items()}
         self.max_steer = math.radians(min(35.0, self.tc.max_steer_deg))
         self.steer_rate = math.radians(30.0)  # rad/s, hydraulic steering
         self.acc_max = 0.5
@@ -398,9 +403,9 @@ class Tractor:
         p, pd, pdd = h[:, C["p"]], h[:, C["pd"]], h[:, C["pdd"]]
         r, rd, rdd = h[:, C["r"]], h[:, C["rd"]], h[:, C["rdd"]]
         if self.vibration:
-            vz = _vibration("z", t_s)
-            vp = _vibration("p", t_s)
-            vr = _vibration("r", t_s)
+            vz = _vibration("z", t_s, self._vib_phase["z"])
+            vp = _vibration("p", t_s, self._vib_phase["p"])
+            vr = _vibration("r", t_s, self._vib_phase["r"])
             z, zd, zdd = z + vz[0], zd + vz[1], zdd + vz[2]
             p, pd, pdd = p + vp[0], pd + vp[1], pdd + vp[2]
             r, rd, rdd = r + vr[0], rd + vr[1], rdd + vr[2]

@@ -15,9 +15,9 @@ from symeterd.drivers.ntrip import dechunk
 from symeterd.drivers.rtcm import decode_base_position, parse_frame, scan_frames, RtcmFrameScanner
 from symeterd.messages import FixType
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "gnss"
-if not DATA.is_dir():
-    DATA = Path("/work/shared/data/gnss")
+from tests.conftest import SHARED_DATA
+
+DATA = SHARED_DATA / "gnss"
 
 
 def _read(rel: str) -> bytes:

@@ -17,9 +17,9 @@ import pytest
 
 from symeterd.drivers import mt
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "xsens" / "xsens-go"
-if not DATA.is_dir():
-    DATA = Path("/work/shared/data/xsens/xsens-go")
+from tests.conftest import SHARED_DATA
+
+DATA = SHARED_DATA / "xsens" / "xsens-go"
 
 
 @pytest.fixture(scope="module")

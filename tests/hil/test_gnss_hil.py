@@ -17,10 +17,11 @@ from symeterd.sim.devices.fake_gnss import FakeGnss
 from symeterd.sim.devices.fake_ntrip import FakeNtripCaster
 from symeterd.sim.measurements import SimGnssEpoch
 from symeterd.timebase import MonotonicClock
+from tests.conftest import SHARED_DATA
 
 pytestmark = pytest.mark.hil
 
-CAPTURE = Path("/work/shared/data/gnss/gpsd/ublox-zed-f9t-rtcm3.log")
+CAPTURE = SHARED_DATA / "gnss" / "gpsd" / "ublox-zed-f9t-rtcm3.log"
 
 
 class Rig:
@@ -209,7 +210,7 @@ async def test_serial_base_radio_source_relays_valid_frames_only():
 
     master, slave = os.openpty()
     tty.setraw(slave)
-    data = Path("/work/shared/data/gnss/pyrtcm/pygpsdata-MIXED-RTCM3BADCRC.log").read_bytes()
+    data = (SHARED_DATA / "gnss" / "pyrtcm" / "pygpsdata-MIXED-RTCM3BADCRC.log").read_bytes()
 
     class Sink:
         frames: list[bytes] = []

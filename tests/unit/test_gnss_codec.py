@@ -245,9 +245,9 @@ def test_ntrip_response_classification(head, kind, chunked):
 
 
 def test_sourcetable_capture_parses():
-    from pathlib import Path
+    from tests.conftest import SHARED_DATA
 
-    text = Path("/work/shared/data/gnss/gpsd/ntrip_sourcetable.log").read_bytes()
+    text = (SHARED_DATA / "gnss" / "gpsd" / "ntrip_sourcetable.log").read_bytes()
     body = text.split(b"\r\n\r\n", 1)[1] if b"\r\n\r\n" in text else text.split(b"\n\n", 1)[1]
     recs = parse_sourcetable(body)
     assert recs and all(r["mountpoint"] for r in recs)

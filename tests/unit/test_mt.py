@@ -1,6 +1,6 @@
 """Legacy Xsens MT codec (symeterd/drivers/mt.py) and the NWU -> ENU adapter (drivers/xsens.py).
 
-Expected values come from /work/shared/PROTOCOLS.md §2 (worked frames §2.2, layouts §2.7,
+Expected values come from ../shared/PROTOCOLS.md §2 (worked frames §2.2, layouts §2.7,
 Configuration §2.6) and from the frame contract of DESIGN.md §5.
 """
 
