@@ -33,7 +33,9 @@ test: setup
 	$(PY) -m pytest -q
 
 bench: setup
+	$(PY) -m pip install --quiet -e '.[test,bench]'
 	$(PY) bench/sim.py
+	$(PY) bench/mapping.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

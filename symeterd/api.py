@@ -13,6 +13,13 @@ Routes
 ``POST /api/session/start``  ``{"ok": true, "session": status()["session"]}``; 409 on SessionError
 ``POST /api/session/stop``   ``{"ok": true, "session": status()["session"] or null}``
 ``GET /api/health``          ``{"ok": true}`` (503 when ``status()`` fails)
+``POST /api/loads``          ``{"mass_t": 12.4}`` or ``{"count": 3, "nominal_t": 10}`` (nominal from
+                             status()["inputs"] when omitted) -> ``{"ok": true, ...add_load()}``
+``POST /api/inputs``         ``{"dm_fraction": 0.33, "ballast_kg": 1500}`` (either) -> ``{"ok": true, "inputs"}``
+``POST /api/alerts/{id}/ack`` acknowledge an active alert -> ``{"ok": true, "alert": {...}}``
+
+Operator inputs are validated here: a bad value is HTTP 422 with a sentence naming the field,
+the value and the accepted range; a refusal by the daemon (no session running) is 409.
 ``WS /ws``                   ``{"type": "status", ...}`` at ``ws_hz``; ``{"type": "map", ...}``
                              whenever a new snapshot ``seq`` appears (at most ``map_hz``)
 
@@ -91,6 +98,74 @@ class DashboardState(Protocol):
     async def start_session(self) -> dict: ...
 
     async def stop_session(self) -> dict: ...
+
+
+# Optional DashboardState methods for compaction (docs/compaction.md); a state without them
+# answers 501 on the matching routes:
+#   async add_load(mass_kg: float, count: int, nominal_t: float | None) -> dict
+#   async set_inputs(dm_fraction: float | None, ballast_kg: float | None) -> dict
+#   ack_alert(alert_id: str) -> dict            (raise SessionError when unknown: 409)
+#   map_extras() -> {"loose_density_kg_m3": float | None}   (density layer of /api/map)
+# status() may carry "alerts": [{"id", "kind", "severity", "message", "acked", ...}],
+# "compaction": {...} and "inputs": {"dm_fraction", "ballast_kg", "nominal_load_t", ...}.
+
+LOAD_MAX_T = 100.0  # one entry: a big forage wagon carries ~40 t; 100 t catches a slipped digit
+LOAD_COUNT_MAX = 50
+DM_RANGE = (0.10, 0.90)
+BALLAST_MAX_KG = 30000.0
+
+
+class InputError(ValueError):
+    """An operator input outside its accepted range (HTTP 422, message shown as is)."""
+
+
+def _number(body: dict, key: str, lo: float, hi: float, what: str, *, integer: bool = False) -> float | None:
+    if key not in body or body[key] is None or body[key] == "":
+        return None
+    v = body[key]
+    if isinstance(v, str):
+        try:
+            v = float(v.replace(",", "."))
+        except ValueError:
+            raise InputError(f"{what} must be a number; got {body[key]!r}.") from None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise InputError(f"{what} must be a number; got {body[key]!r}.")
+    if integer and float(v) != int(v):
+        raise InputError(f"{what} must be a whole number; got {v}.")
+    if not lo <= v <= hi:
+        raise InputError(f"{what} must be from {lo:g} to {hi:g}; got {v:g}.")
+    return int(v) if integer else float(v)
+
+
+def validate_load(body: dict, nominal_default_t: float | None) -> tuple[float, int, float | None]:
+    """(mass_kg, count, nominal_t) of a load entry, or InputError with the reason."""
+    if not isinstance(body, dict):
+        raise InputError("Send a JSON object, e.g. {\"mass_t\": 12.5} or {\"count\": 2}.")
+    mass_t = _number(body, "mass_t", 0.0, LOAD_MAX_T, "Load mass (t)")
+    count = _number(body, "count", 1, LOAD_COUNT_MAX, "Number of loads", integer=True)
+    nominal = _number(body, "nominal_t", 0.1, LOAD_MAX_T, "Nominal load mass (t)")
+    if mass_t is not None and count is not None:
+        raise InputError("Enter either a load mass or a number of loads, not both.")
+    if mass_t is not None:
+        if mass_t <= 0:
+            raise InputError("Load mass (t) must be more than 0.")
+        return mass_t * 1000.0, 1, None
+    if count is not None:
+        nominal = nominal if nominal is not None else nominal_default_t
+        if not nominal:
+            raise InputError("Number of loads needs a nominal load mass (t).")
+        return count * nominal * 1000.0, int(count), float(nominal)
+    raise InputError("Enter a load mass (t) or a number of loads.")
+
+
+def validate_inputs(body: dict) -> tuple[float | None, float | None]:
+    if not isinstance(body, dict):
+        raise InputError("Send a JSON object, e.g. {\"dm_fraction\": 0.33}.")
+    dm = _number(body, "dm_fraction", DM_RANGE[0], DM_RANGE[1], "Dry-matter fraction (e.g. 0.33 for 33 %)")
+    ballast = _number(body, "ballast_kg", 0.0, BALLAST_MAX_KG, "Ballast (kg)")
+    if dm is None and ballast is None:
+        raise InputError("Enter a dry-matter fraction or a ballast mass.")
+    return dm, ballast
 
 
 # ------------------------------------------------------------------ status helpers
@@ -188,6 +263,7 @@ def build_status(state: DashboardState) -> dict:
     for name, sensor in sensors.items():
         sensor["level"] = sensor_level(name, sensor)
     status["sensors"] = sensors
+    status.setdefault("alerts", [])
     return status
 
 
@@ -202,7 +278,66 @@ def _block_reduce(a: np.ndarray, k: int, fill, func) -> np.ndarray:
     return func(b, axis=(1, 3))
 
 
-def encode_map(snapshot: MapSnapshot, max_cells: int = MAP_MAX_CELLS) -> dict:
+def _u16_mm(a: np.ndarray, scale: float = 1000.0) -> str:
+    out = np.full(a.shape, HEIGHT_NAN_U16, dtype="<u2")
+    ok = np.isfinite(a)
+    out[ok] = np.clip(np.rint(a[ok] * scale), 0, HEIGHT_NAN_U16 - 1)
+    return base64.b64encode(out.tobytes()).decode("ascii")
+
+
+def _reduce_nan(a: np.ndarray, k: int, func) -> np.ndarray:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _block_reduce(a.astype(np.float32), k, np.nan, func).astype(np.float32)
+
+
+def cell_density(thickness_m: np.ndarray, settlement_m: np.ndarray, loose_density_kg_m3: float | None) -> np.ndarray:
+    """Estimated bulk density of the current layer per cell, kg/m3: mass per area is conserved
+    under the tyres, so ρ = ρ_loose · L / (L − s) (L loose thickness, s settlement; ρ_loose =
+    load mass ÷ loose volume of this session's layers). NaN without loads or a known layer."""
+    out = np.full(np.shape(thickness_m), np.nan, dtype=np.float32)
+    if not loose_density_kg_m3:
+        return out
+    L = np.asarray(thickness_m, dtype=float)
+    sv = np.nan_to_num(np.asarray(settlement_m, dtype=float), nan=0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ok = np.isfinite(L) & (L > 0.02) & (L - sv > 0.005)
+        out[ok] = np.minimum(1500.0, loose_density_kg_m3 * L[ok] / (L[ok] - sv[ok]))
+    return out
+
+
+def _compaction_layers(snapshot: MapSnapshot, k: int, extras: dict | None) -> dict:
+    """The compaction layers of /api/map (see encode_map)."""
+    if snapshot.advice is None:
+        return {}
+    advice = np.asarray(snapshot.advice, dtype=np.int32)
+    lp = np.asarray(snapshot.layer_passes, dtype=np.int32)
+    th = np.asarray(snapshot.layer_thickness_m, dtype=np.float32)
+    st = np.asarray(snapshot.settlement_m, dtype=np.float32)
+    li = np.asarray(snapshot.layer_index, dtype=np.int32)
+    rho = cell_density(th, st, (extras or {}).get("loose_density_kg_m3"))
+    if k > 1:
+        advice = _block_reduce(advice, k, 0, np.max)
+        lp = _block_reduce(np.where(li >= 0, lp, np.iinfo(np.int32).max), k, np.iinfo(np.int32).max, np.min)
+        lp[lp == np.iinfo(np.int32).max] = 0
+        li = _block_reduce(li, k, -1, np.max)
+        th = _reduce_nan(th, k, np.nanmax)
+        st = _reduce_nan(st, k, np.nanmean)
+        rho = _reduce_nan(rho, k, np.nanmin)
+    b64 = lambda a: base64.b64encode(a.tobytes()).decode("ascii")  # noqa: E731
+    return {
+        "advice": {"encoding": "u8", "codes": {"0": "no data", "1": "done", "2": "needs passes", "3": "layer too thick"},
+                   "data": b64(np.clip(advice, 0, 255).astype(np.uint8))},
+        "layer_passes": {"encoding": "u8", "data": b64(np.clip(lp, 0, 255).astype(np.uint8))},
+        "thickness": {"encoding": "u16le-mm", "nan": HEIGHT_NAN_U16, "data": _u16_mm(th)},
+        "settlement": {"encoding": "u16le-mm", "nan": HEIGHT_NAN_U16, "data": _u16_mm(st)},
+        "density": {"encoding": "u16le-kg_m3", "nan": HEIGHT_NAN_U16, "data": _u16_mm(rho, 1.0)},
+        "layer_index": {"encoding": "u8", "nan": 255,
+                        "data": b64(np.where(li < 0, 255, np.clip(li, 0, 254)).astype(np.uint8))},
+    }
+
+
+def encode_map(snapshot: MapSnapshot, max_cells: int = MAP_MAX_CELLS, extras: dict | None = None) -> dict:
     """The map snapshot as compact JSON.
 
     ::
@@ -223,6 +358,18 @@ def encode_map(snapshot: MapSnapshot, max_cells: int = MAP_MAX_CELLS) -> dict:
     A grid with more than ``max_cells`` cells is block-reduced by an integer ``decimation``
     factor (``nu``, ``nv``, ``cell_m`` describe the reduced grid): mean height of the observed
     cells in a block, and the *fewest* passes in it, so an under-packed patch is never hidden.
+
+    Compaction layers (present when the snapshot has them, docs/compaction.md)::
+
+         "advice":       {"encoding": "u8", "codes": {...}, "data"}   0 no data, 1 done,
+                         2 needs passes, 3 layer too thick (block: the worst)
+         "layer_passes": {"encoding": "u8", "data"}    passes on the current layer (block: fewest)
+         "thickness":    {"encoding": "u16le-mm", "nan": 65535, "data"}  loose thickness of the
+                         current layer, mm (block: thickest)
+         "settlement":   {"encoding": "u16le-mm", "nan": 65535, "data"}  mm (block: mean)
+         "density":      {"encoding": "u16le-kg_m3", "nan": 65535, "data"}  estimated bulk
+                         density of the current layer, kg/m3 (:func:`cell_density`; block: lowest)
+         "layer_index":  {"encoding": "u8", "nan": 255, "data"}  0 = surface found at start
     """
     g: SiloGrid = snapshot.grid
     height = np.asarray(snapshot.height_m, dtype=np.float32)
@@ -261,6 +408,7 @@ def encode_map(snapshot: MapSnapshot, max_cells: int = MAP_MAX_CELLS) -> dict:
         "passes": {"encoding": "u8", "data": base64.b64encode(p8.tobytes()).decode("ascii")},
         "volume": jsonable(volume_status(snapshot.volume)),
         "pose": jsonable(pose_status(snapshot.pose, g)) if snapshot.pose is not None else None,
+        **_compaction_layers(snapshot, k, extras),
     }
 
 
@@ -276,9 +424,11 @@ class _MapCache:
         snap = self._state.map_snapshot()
         if snap is None:
             return None
-        key = (id(snap), int(snap.seq))
+        extras_fn = getattr(self._state, "map_extras", None)
+        extras = extras_fn() if callable(extras_fn) else None
+        key = (id(snap), int(snap.seq), repr(extras))
         if key != self._key:
-            self._encoded = encode_map(snap)
+            self._encoded = encode_map(snap, extras=extras)
             self._key = key
         return self._encoded
 
@@ -366,6 +516,54 @@ def create_app(state: DashboardState, web_dir: Path, *, ws_hz: float = 2.0, map_
     async def session_stop():
         return await _session("stop", state.stop_session)
 
+    async def _body(request: Request) -> Any:
+        try:
+            return await request.json()
+        except Exception:
+            raise InputError("The request body is not JSON.") from None
+
+    async def _operator(name: str, call):
+        fn = getattr(state, name, None)
+        if fn is None:
+            return _error(501, f"this appliance does not take {name.replace('_', ' ')} inputs")
+        try:
+            out = call(fn)
+            if asyncio.iscoroutine(out):
+                out = await out
+        except InputError as exc:
+            return _error(422, str(exc))
+        except SessionError as exc:
+            return _error(409, str(exc))
+        except Exception as exc:
+            log.exception("%s failed", name)
+            return _error(500, f"{name.replace('_', ' ')} failed: {_describe(exc)}")
+        return JSONResponse({"ok": True, **jsonable(out if isinstance(out, dict) else {"result": out})})
+
+    @app.post("/api/loads")
+    async def post_load(request: Request):
+        try:
+            body = await _body(request)
+            try:
+                nominal = (build_status(state).get("inputs") or {}).get("nominal_load_t")
+            except Exception:
+                nominal = None
+            mass_kg, count, nominal_t = validate_load(body, nominal)
+        except InputError as exc:
+            return _error(422, str(exc))
+        return await _operator("add_load", lambda fn: fn(mass_kg, count, nominal_t))
+
+    @app.post("/api/inputs")
+    async def post_inputs(request: Request):
+        try:
+            dm, ballast = validate_inputs(await _body(request))
+        except InputError as exc:
+            return _error(422, str(exc))
+        return await _operator("set_inputs", lambda fn: _wrap("inputs", fn(dm, ballast)))
+
+    @app.post("/api/alerts/{alert_id}/ack")
+    async def ack(alert_id: str):
+        return await _operator("ack_alert", lambda fn: _wrap("alert", fn(alert_id)))
+
     @app.get("/api/health")
     async def health():
         try:
@@ -395,6 +593,12 @@ def create_app(state: DashboardState, web_dir: Path, *, ws_hz: float = 2.0, map_
                 pass
 
     return app
+
+
+async def _wrap(key: str, value):
+    if asyncio.iscoroutine(value):
+        value = await value
+    return {key: value}
 
 
 async def _push(websocket: WebSocket, state: DashboardState, maps: _MapCache,

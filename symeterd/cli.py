@@ -80,6 +80,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    cfg = _load(args.config)
+    from .pipeline.calibrate import calibrate
+    from .store.recorder import read
+
+    try:
+        cal = calibrate(cfg, read(args.file))
+    except (ValueError, OSError) as exc:
+        print(f"symeterd calibrate: {exc}", file=sys.stderr)
+        return 1
+    i = cfg.mounts.imu
+    print(f"# symeterd calibrate {args.file}: {cal.static_samples} standstill IMU samples, "
+          f"{cal.straight_epochs} straight-driving GNSS epochs; 1-sigma after '#'")
+    for note in cal.notes:
+        print(f"# note: {note}")
+    print(cal.toml((i.x_m, i.y_m, i.z_m)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="symeterd", description="Symeter: live silo compaction and volume from a packing tractor.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -104,6 +123,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--data-dir", help="where the SQLite file goes (default: a new temporary directory)")
     d.add_argument("--port", type=int, help="dashboard port (default: web.port)")
     d.set_defaults(func=cmd_demo)
+
+    k = sub.add_parser("calibrate", help="estimate the IMU mount and antenna lever arm from a recorded drive",
+                       description="Estimate the IMU-to-vehicle rotation and the GNSS antenna lever arm from a drive "
+                                   "recorded with [localization] record = true (or `symeterd demo --headless --record "
+                                   "FILE`): stand still 20 s, drive straight, then turn both ways, on level open "
+                                   "ground. Prints [mounts.imu] and [mounts.gnss] lines for config.toml with their "
+                                   "1-sigma uncertainties.")
+    k.add_argument("file", help="recording (drive-*.jsonl.gz)")
+    k.add_argument("--config", "-c", help="config file the drive was recorded with (default: ./config.toml)")
+    k.set_defaults(func=cmd_calibrate)
 
     c = sub.add_parser("check-config", help="validate a config file",
                        description="Validate a config file: exit 0 if valid, 2 with the file, key, found and "

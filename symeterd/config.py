@@ -153,10 +153,53 @@ class SiloConfig:
     wall_thickness_m: float = _f(0.25, "wall thickness", lo=0.05, hi=2)
     floor_slope_pct: float = _f(1.0, "floor rise per metre inwards from the open end, percent", lo=-10, hi=10)
     back_wall: bool = _f(True, "closed at the far end")
-    cell_m: float = _f(0.1, "elevation grid cell size", lo=0.02, hi=1.0)
+    cell_m: float = _f(0.05, "elevation grid cell size", lo=0.02, hi=1.0)
     margin_m: float = _f(3.0, "grid extends this far beyond the open end (ramp)", lo=0, hi=30)
     crop: str = _f("maize", "crop")
     density_kg_m3: float = _f(700.0, "bulk (fresh) density used for mass = volume x density", lo=100, hi=1500)
+
+
+@dataclass(frozen=True)
+class CompactionConfig:
+    """Compaction advice, layers, density (docs/compaction.md). Extension guidance: layers
+    <= 15 cm, >= 4 passes per layer, >= 240 kg DM/m3 for maize, porosity < 0.40."""
+
+    target_passes: int = _f(4, "tractor passes wanted on every layer (advice 'needs passes' below it)", lo=1, hi=50)
+    max_layer_m: float = _f(0.15, "largest loose layer thickness before 'layer too thick', m", lo=0.02, hi=2.0)
+    new_layer_threshold_m: float = _f(0.06, "surface rise above the last compacted surface that starts a new layer, m", lo=0.01, hi=1.0)
+    not_packed_alert_min: float = _f(10.0, "alert when a spread area has had no pass for this many minutes", lo=0.5, hi=600)
+    alert_min_area_m2: float = _f(1.0, "smallest area that raises a thick-layer or not-packed alert, m2", lo=0.01, hi=1000)
+    layer_growth_window_s: float = _f(60.0, "a layer still grows when its surface rises again within this many s", lo=1, hi=3600)
+    dm_fraction: float = _f(0.33, "crop dry-matter fraction until the operator enters one (maize silage ~0.30-0.38)", lo=0.1, hi=0.9)
+    solids_density_kg_m3: float = _f(1500.0, "particle density of forage dry matter for porosity, kg/m3", lo=800, hi=2500)
+    target_dm_density_kg_m3: float = _f(240.0, "target dry-matter density (maize), kg DM/m3", lo=50, hi=600)
+    max_porosity: float = _f(0.40, "porosity above which the silage is flagged", lo=0.05, hi=0.95)
+    nominal_load_t: float = _f(10.0, "nominal fresh mass of one load (count x nominal entry), t", lo=0.1, hi=100)
+    ballast_kg: float = _f(0.0, "ballast added to tractor.mass_kg until the operator enters one, kg", lo=0, hi=30000)
+    model_enabled: bool = _f(False, "show the modelled density (Muck & Holmes 2000 form); off until calibrated")
+    model_a_kg_m3: float = _f(0.0, "model density = a + b*PF + c*H: intercept a, kg DM/m3 (calibrated, not published)", lo=-10000, hi=10000)
+    model_b: float = _f(0.0, "slope b on PF, kg DM/m3 per PF unit (PF = W[kg]*sqrt(T[h/t]*D)/L[m])", lo=-1e6, hi=1e6)
+    model_c_kg_m4: float = _f(0.0, "slope c on silage height H, kg DM/m3 per m", lo=-10000, hi=10000)
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Scans -> points -> elevation grid -> volume (docs/mapping.md)."""
+
+    k_sigma: float = _f(3.0, "a scan departing from a cell by more than this many sigma is a change candidate", lo=1.0, hi=20)
+    confirm_scans: int = _f(2, "agreeing departing scans (this cell or a neighbour) that re-learn a cell", lo=1, hi=50)
+    process_noise_m2_per_s: float = _f(1e-5, "random-walk variance added to each cell per second (a changing surface)", lo=0, hi=1)
+    max_pose_std_up_m: float = _f(0.08, "scans whose pose vertical 1-sigma exceeds this are refused", lo=0.001, hi=10)
+    max_pose_att_std_deg: float = _f(1.0, "scans whose roll/pitch 1-sigma exceeds this are refused", lo=0.001, hi=45)
+    dust_jump_m: float = _f(0.5, "a return nearer than both neighbours by this much is dust and dropped (0 = off)", lo=0, hi=30)
+    body_x_min_m: float = _f(-1.0, "tractor body mask: returns inside this vehicle-frame box are dropped (rear)", lo=-20, hi=20)
+    body_x_max_m: float = _f(4.0, "tractor body mask: front", lo=-20, hi=20)
+    body_half_width_m: float = _f(1.3, "tractor body mask: half width (0 = no mask)", lo=0, hi=10)
+    body_z_min_m: float = _f(0.3, "tractor body mask: bottom (above the ground under the tractor)", lo=-2, hi=10)
+    body_z_max_m: float = _f(3.5, "tractor body mask: top", lo=-2, hi=10)
+    wall_margin_m: float = _f(0.2, "band inside the walls where only the lower envelope of points counts", lo=0, hi=2)
+    wall_tol_m: float = _f(0.15, "wall band: points above the nearest interior cell by more than this are wall", lo=0, hi=2)
+    gap_fill_m: float = _f(0.15, "volume: unhit gaps up to about twice this wide are interpolated from neighbours (reported)", lo=0, hi=2)
 
 
 @dataclass(frozen=True)
@@ -182,6 +225,56 @@ class SimConfig:
     imu_acc_noise_mps2: float = _f(0.02, "1-sigma accelerometer noise per sample", lo=0, hi=10)
     imu_att_noise_deg: float = _f(0.05, "1-sigma roll/pitch noise of the IMU orientation output", lo=0, hi=10)
     imu_heading_noise_deg: float = _f(0.3, "1-sigma heading noise of the IMU orientation output", lo=0, hi=30)
+    lidar_range_noise_far_m: float = _f(0.025, "1-sigma lidar range noise beyond 10 m", lo=0, hi=1)
+    lidar_grazing_max_deg: float = _f(85.0, "beams hitting more obliquely than this from the surface normal return nothing", lo=45, hi=90)
+    lidar_dust_prob: float = _f(2e-4, "probability per beam of a spurious return from dust", lo=0, hi=0.5)
+    gnss_float_std_m: float = _f(0.15, "1-sigma horizontal error of RTK float (correlated, 10 s)", lo=0, hi=10)
+    gnss_single_std_m: float = _f(1.5, "1-sigma horizontal error of a single-point fix (correlated, 30 s)", lo=0, hi=50)
+    multipath_zone_m: float = _f(1.5, "GNSS antenna closer than this to a wall: RTK float (multipath)", lo=0, hi=10)
+    gnss_float_after_s: float = _f(5.0, "correction age after which the rover falls back to RTK float", lo=0.5, hi=120)
+    gnss_single_after_s: float = _f(15.0, "correction age after which the rover falls back to single", lo=1, hi=600)
+    gnss_refix_s: float = _f(3.0, "RTK float time after corrections return before the fix is regained", lo=0, hi=120)
+    gnss_jumps_per_h: float = _f(1.0, "rate of position jumps (wrong ambiguity fix)", lo=0, hi=3600)
+    imu_mag_disturbance_deg: float = _f(6.0, "magnetic heading error at a steel-reinforced wall face", lo=0, hi=90)
+    imu_mag_disturbance_range_m: float = _f(2.0, "e-folding distance of that disturbance from the wall", lo=0.1, hi=20)
+    imu_dynamic_tilt_gain: float = _f(0.3, "roll/pitch output error per unit of horizontal acceleration / g (low-passed 2 s)", lo=0, hi=2)
+    truth_surface_interval_s: float = _f(30.0, "ground truth: true surface saved this often", lo=1, hi=3600)
+    truth_pose_hz: float = _f(100.0, "ground truth: vehicle pose rate", lo=100, hi=1000)
+    rtcm_capture: str = _f("gnss/gpsd/ublox-zed-f9t-rtcm3.log", "real RTCM capture replayed by the demo's NTRIP caster (relative to the shared data dir)")
+
+
+@dataclass(frozen=True)
+class LocalizationConfig:
+    """Error-state Kalman filter (docs/localization.md): noise densities, gates, ZUPT, self-tests."""
+
+    estimator: str = _f("simple", "simple = IMU attitude + GNSS position (default until the ESKF is tuned, docs/localization.md); eskf = error-state Kalman filter", choices=("eskf", "simple"))
+    gravity_mps2: float = _f(9.81, "local gravity magnitude used to remove gravity from the accelerometer", lo=9.7, hi=9.9)
+    earth_rate: bool = _f(True, "include the Earth's rotation in the attitude propagation")
+    gyro_noise_dps_rthz: float = _f(0.01, "gyro white-noise density (deg/s/sqrt(Hz)); includes vibration", lo=1e-5, hi=10, lo_open=True)
+    acc_noise_mps2_rthz: float = _f(0.03, "accelerometer white-noise density (m/s^2/sqrt(Hz)); includes vibration", lo=1e-5, hi=10, lo_open=True)
+    gyro_bias_rw_dps_rts: float = _f(0.004, "gyro bias random walk (deg/s/sqrt(s))", lo=0, hi=10)
+    acc_bias_rw_mps2_rts: float = _f(0.0002, "accelerometer bias random walk (m/s^2/sqrt(s))", lo=0, hi=10)
+    init_gyro_bias_std_dps: float = _f(0.2, "initial 1-sigma of the gyro bias", lo=1e-4, hi=10)
+    init_acc_bias_std_mps2: float = _f(0.05, "initial 1-sigma of the accelerometer bias", lo=1e-4, hi=10)
+    init_heading_std_deg: float = _f(5.0, "initial 1-sigma of the heading taken from the IMU orientation", lo=0.01, hi=180)
+    init_static_s: float = _f(1.0, "standstill needed to level from gravity at start-up", lo=0.1, hi=30)
+    fuse_imu_orientation: bool = _f(True, "fuse the MTi's own orientation output as a measurement")
+    imu_orientation_hz: float = _f(10.0, "rate at which the IMU orientation output is fused", lo=0.1, hi=100)
+    imu_tilt_std_deg: float = _f(0.5, "1-sigma of the IMU's roll/pitch output as a measurement", lo=0.001, hi=30)
+    imu_heading_std_deg: float = _f(3.0, "1-sigma of the IMU's (magnetic) heading as a measurement", lo=0.001, hi=180)
+    gnss_chi2_gate: float = _f(16.27, "chi-square gate of a 3-D GNSS position innovation (16.27 = 99.9 %)", lo=1, hi=1000)
+    gnss_confirm_count: int = _f(10, "consecutive consistent rejected fixes that confirm a persistent offset", lo=2, hi=1000)
+    gnss_max_age_s: float = _f(0.5, "fixes older than this relative to the IMU are dropped", lo=0.01, hi=10)
+    nhc_std_mps: float = _f(0.05, "non-holonomic constraint 1-sigma (lateral/vertical speed of the rear axle); 0 = off", lo=0, hi=10)
+    cog_min_speed_mps: float = _f(0.8, "course over ground refines the heading above this speed", lo=0.1, hi=20)
+    zupt_speed_mps: float = _f(0.05, "standstill when GNSS speed and filter speed are below this", lo=0, hi=2)
+    zupt_gyro_dps: float = _f(1.0, "and the mean angular rate over 0.25 s is below this", lo=0, hi=30)
+    zupt_acc_std_mps2: float = _f(0.5, "and the accelerometer spread over 0.25 s is below this", lo=0, hi=10)
+    zupt_std_mps: float = _f(0.01, "1-sigma of a zero-velocity update", lo=1e-4, hi=1)
+    max_dead_reckoning_s: float = _f(15.0, "GNSS outage longer than this: poses are marked 'no fix'", lo=0.1, hi=600)
+    estimate_lever_arm: bool = _f(False, "estimate the antenna lever arm online (3 extra states)")
+    selftests: bool = _f(True, "run the start-up self-tests on live data")
+    record: bool = _f(False, "record decoded IMU and GNSS messages to daemon.data_dir/recordings (for calibrate)")
 
 
 LIDAR_NAMES = ("lidar", "lidar2")
@@ -200,6 +293,9 @@ class Config:
     silo: SiloConfig = field(default_factory=SiloConfig)
     web: WebConfig = field(default_factory=WebConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    compaction: CompactionConfig = field(default_factory=CompactionConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
     source: str = "<defaults>"  # file the config was read from
 
     def lidars(self) -> list[tuple[str, LidarConfig, MountConfig]]:
@@ -351,12 +447,15 @@ def describe_schema() -> list[tuple[str, str, Any]]:
 
 
 __all__ = [
+    "CompactionConfig",
     "Config",
     "ConfigError",
     "DaemonConfig",
     "GnssConfig",
     "ImuConfig",
     "LidarConfig",
+    "LocalizationConfig",
+    "MappingConfig",
     "MountConfig",
     "MountsConfig",
     "NtripConfig",

@@ -27,8 +27,10 @@ from .drivers.gnss import GnssDriver
 from .drivers.hokuyo import HokuyoDriver
 from .drivers.xsens import XsensDriver
 from .messages import Event, GnssFix, ImuSample, LidarScan, MapSnapshot, Pose, RtcmChunk, Severity
-from .pipeline.localization import Localizer
+from .pipeline import density
+from .pipeline.localization import make_localizer
 from .pipeline.mapper import Mapper
+from .pipeline.volume import FloorModel
 from .sdnotify import Notifier
 from .store.db import Store
 from .timebase import Clock, MonotonicClock
@@ -89,6 +91,14 @@ class _ResetPasses:
     """Control message to the mapping worker: a new session starts counting passes."""
 
 
+@dataclass(frozen=True)
+class _ResetMap:
+    """Control message to the mapping worker: an empty-silo survey starts from an empty map."""
+
+
+SURVEY = "empty-silo-survey"  # session kind whose final surface is stored as the silo's floor
+
+
 class _Worker(threading.Thread):
     """Runs ``handle(item)`` for every item of a queue until stopped; never dies of a bad item."""
 
@@ -143,7 +153,12 @@ class Daemon:
 
         self.loc_queue = DropOldestQueue(cfg.daemon.queue_size, "localization")
         self.map_queue = DropOldestQueue(cfg.daemon.queue_size, "mapping")
-        self.localizer = Localizer(cfg.mounts, self.site)
+        self.localizer = make_localizer(cfg)
+        self.recorder = None
+        if cfg.localization.record:
+            from .store.recorder import Recorder
+
+            self.recorder = Recorder.in_dir(Path(cfg.daemon.data_dir) / "recordings")
         self.mapper = Mapper(cfg)
 
         self.lidars = {name: HokuyoDriver(lcfg, self.clock, self._emit, name=name) for name, lcfg, _ in cfg.lidars()}
@@ -171,6 +186,15 @@ class Daemon:
         self.view3d = None
         self.web_server = None
         self.started = asyncio.Event()
+        # operator inputs and alerts (docs/compaction.md)
+        self.inputs = {"dm_fraction": cfg.compaction.dm_fraction, "ballast_kg": cfg.compaction.ballast_kg}
+        self.loads: list[dict] = []
+        self._session_t0_ns: int | None = None
+        self._alerts: dict[str, dict] = {}
+        self._alert_seq = 0
+        self.model: dict | None = (
+            {"a": cfg.compaction.model_a_kg_m3, "b": cfg.compaction.model_b, "c": cfg.compaction.model_c_kg_m4,
+             "source": "config"} if cfg.compaction.model_enabled else None)
 
     def _build_rtcm_relay(self):
         """Corrections for the receiver, from the source the config names (or none)."""
@@ -195,9 +219,13 @@ class Daemon:
         elif isinstance(msg, ImuSample):
             self.counts["imu_samples"] += 1
             self.loc_queue.put(msg)
+            if self.recorder is not None:
+                self.recorder.add(msg)
         elif isinstance(msg, GnssFix):
             self.counts["gnss_fixes"] += 1
             self.loc_queue.put(msg)
+            if self.recorder is not None:
+                self.recorder.add(msg)
         elif isinstance(msg, Event):
             self._record_event(msg)
         elif isinstance(msg, RtcmChunk):
@@ -231,6 +259,8 @@ class Daemon:
     def _handle_mapping(self, msg: Any) -> None:
         if isinstance(msg, _ResetPasses):
             self.mapper.reset_passes()
+        elif isinstance(msg, _ResetMap):
+            self.mapper.reset_map()
         else:
             for ev in self.mapper.update(msg) or ():
                 self._event_from_thread(ev)
@@ -276,6 +306,9 @@ class Daemon:
             v = snap.volume
             volume = {
                 "volume_m3": v.volume_m3, "std_m3": v.std_m3, "coverage": v.coverage,
+                "std_independent_m3": v.std_independent_m3, "std_common_m3": v.std_common_m3,
+                "floor": snap.floor_source, "scans_refused_pose": snap.scans_refused,
+                "session_volume_m3": snap.volume_session.volume_m3 if snap.volume_session is not None else None,
                 "observed_area_m2": v.observed_area_m2, "unobserved_area_m2": v.unobserved_area_m2,
                 "mass_t": v.volume_m3 * self.cfg.silo.density_kg_m3 / 1000.0,
             }
@@ -307,20 +340,142 @@ class Daemon:
                 for e in list(self.events)[-20:]
             ],
             "view3d_url": view3d_url,
+            "localization": {k: v for k, v in self.localizer.status().items() if k != "selftests"},
+            "selftests": self.localizer.status().get("selftests", []),
+            "compaction": self.compaction_status(snap),
+            "alerts": self.alert_status(snap),
+            "inputs": {**self.inputs, "loads": len(self.loads), "loads_t": sum(ld["mass_kg"] for ld in self.loads) / 1000.0,
+                       "nominal_load_t": self.cfg.compaction.nominal_load_t},
         }
+
+    # -------------------------------------------------------------- compaction: figures, alerts, operator inputs
+
+    def _session_figures(self, snap: MapSnapshot | None) -> dict | None:
+        if snap is None or snap.compaction is None:
+            return None
+        c = snap.compaction
+        now = self.clock.now_ns()
+        elapsed = (now - self._session_t0_ns) * 1e-9 if self._session_t0_ns is not None else 0.0
+        obs = snap.volume.observed_area_m2
+        return density.session_figures(
+            loads_kg=sum(ld["mass_kg"] for ld in self.loads), volume_gain_m3=c.get("volume_gain_m3") or 0.0,
+            dm_fraction=self.inputs["dm_fraction"], packing_s=c.get("packing_s") or 0.0, elapsed_s=elapsed,
+            tractor_kg=self.cfg.tractor.mass_kg + self.inputs["ballast_kg"], mean_layer_m=c.get("mean_layer_thickness_m"),
+            mean_height_m=snap.volume.volume_m3 / obs if obs > 0 else None,
+            solids_density_kg_m3=self.cfg.compaction.solids_density_kg_m3, model=self.model)
+
+    def compaction_status(self, snap: MapSnapshot | None) -> dict | None:
+        if snap is None or snap.compaction is None:
+            return None
+        c = {k: v for k, v in snap.compaction.items() if k != "alerts"}
+        c["figures"] = self._session_figures(snap)
+        c["model"] = None if self.model is None else {
+            "source": self.model["source"], "n": self.model.get("n"), "r2": self.model.get("r2")}
+        c["target_dm_density_kg_m3"] = self.cfg.compaction.target_dm_density_kg_m3
+        c["max_porosity"] = self.cfg.compaction.max_porosity
+        t = self.cfg.tractor
+        c["tractor"] = {"wheelbase_m": t.wheelbase_m, "front_track_m": t.front_track_m, "rear_track_m": t.rear_track_m,
+                        "front_tyre_width_m": t.front_tyre_width_m, "rear_tyre_width_m": t.rear_tyre_width_m}
+        return c
+
+    def map_extras(self) -> dict:
+        """Input of the dashboard's density layer: loose density of this session's layers."""
+        snap = self.map_snapshot()
+        loads = sum(ld["mass_kg"] for ld in self.loads)
+        lv = (snap.compaction or {}).get("loose_volume_m3") if snap is not None else None
+        return {"loose_density_kg_m3": loads / lv if loads > 0 and lv and lv > 1.0 else None}
+
+    def _conditions(self, snap: MapSnapshot | None) -> list[dict]:
+        out = list((snap.compaction or {}).get("alerts", [])) if snap is not None else []
+        bad = []
+        for name, d in [*self.lidars.items(), ("imu", self.imu), ("gnss", self.gnss)]:
+            st = d.status()
+            if not st.get("ok"):
+                bad.append(f"{name} {st.get('state', 'fault')}")
+            elif name == "gnss" and st.get("fix") not in (None, "RTK fixed"):
+                bad.append(f"GNSS {st.get('fix')}")
+        if bad and self.session_id is not None:
+            out.append({"kind": "map_unreliable", "severity": "error",
+                        "message": f"Map unreliable: {', '.join(bad)}. Passes and heights cannot be trusted until it clears."})
+        return out
+
+    def alert_status(self, snap: MapSnapshot | None) -> list[dict]:
+        """Active alerts, each with a stable ``id`` for acknowledgement (a condition that clears
+        and comes back is a new alert)."""
+        active = {c["kind"]: c for c in self._conditions(snap)}
+        for kind in list(self._alerts):
+            if kind not in active:
+                del self._alerts[kind]
+        out = []
+        for kind, c in active.items():
+            a = self._alerts.get(kind)
+            if a is None:
+                self._alert_seq += 1
+                a = self._alerts[kind] = {"id": f"{kind}-{self._alert_seq}", "kind": kind, "acked": False}
+                self.event("compaction" if kind != "map_unreliable" else "map", f"alert_{kind}",
+                           Severity.ERROR if c["severity"] == "error" else Severity.WARNING, c["message"], alert_id=a["id"])
+            a.update(severity=c["severity"], message=c["message"])
+            out.append({**a, **{k: c[k] for k in ("area_m2", "u_m", "v_m") if k in c}})
+        return out
+
+    def ack_alert(self, alert_id: str) -> dict:
+        from .api import SessionError
+
+        for a in self._alerts.values():
+            if a["id"] == alert_id:
+                if not a["acked"]:
+                    a["acked"] = True
+                    self.event("operator", "alert_ack", Severity.INFO, f"Alert acknowledged: {a['message']}",
+                               alert_id=alert_id, alert_kind=a["kind"])
+                return dict(a)
+        raise SessionError(f"No active alert {alert_id!r} (it may have cleared already).")
+
+    async def add_load(self, mass_kg: float, count: int = 1, nominal_t: float | None = None) -> dict:
+        from .api import SessionError
+
+        if self.session_id is None:
+            raise SessionError("Start a session before entering loads.")
+        t = self.clock.now_ns()
+        load_id = await self._db(self.store.add_load, self.session_id, t, mass_kg, count, nominal_t)
+        row = {"id": load_id, "t_ns": t, "mass_kg": float(mass_kg), "count": int(count), "nominal_t": nominal_t}
+        self.loads.append(row)
+        text = f"{mass_kg / 1000.0:.1f} t ({count} x {nominal_t:.1f} t)" if nominal_t else f"{mass_kg / 1000.0:.1f} t"
+        self.event("operator", "load", Severity.INFO, f"Load entered: {text}.", session_id=self.session_id, mass_kg=mass_kg)
+        return {"load": row, "loads": len(self.loads), "loads_t": sum(ld["mass_kg"] for ld in self.loads) / 1000.0}
+
+    async def set_inputs(self, dm_fraction: float | None = None, ballast_kg: float | None = None) -> dict:
+        if dm_fraction is not None:
+            self.inputs["dm_fraction"] = float(dm_fraction)
+        if ballast_kg is not None:
+            self.inputs["ballast_kg"] = float(ballast_kg)
+        if self.session_id is not None:
+            await self._db(self.store.set_session_inputs, self.session_id, self.clock.now_ns(),
+                           self.inputs["dm_fraction"], self.inputs["ballast_kg"])
+        self.event("operator", "inputs", Severity.INFO,
+                   f"Inputs set: DM {self.inputs['dm_fraction'] * 100:.0f} %, ballast {self.inputs['ballast_kg']:.0f} kg.",
+                   **self.inputs)
+        return dict(self.inputs)
 
     async def _db(self, fn: Callable, *args: Any) -> Any:
         return await asyncio.get_running_loop().run_in_executor(self._db_executor, fn, *args)
 
-    async def start_session(self) -> dict:
+    async def start_session(self, kind: str = "packing") -> dict:
+        """Start a session; ``kind`` = "packing" or "empty-silo-survey" (its surface becomes the floor)."""
         if self.session_id is not None:
             return {"ok": True, "session_id": self.session_id, "message": "session already running"}
         t = self.clock.now_ns()
         settings = {"tractor_mass_kg": self.cfg.tractor.mass_kg, "cell_m": self.cfg.silo.cell_m,
-                    "density_kg_m3": self.cfg.silo.density_kg_m3}
+                    "density_kg_m3": self.cfg.silo.density_kg_m3, "kind": kind}
+        self.session_kind = kind
+        if kind == SURVEY:
+            self.map_queue.put(_ResetMap())
         self.session_id = await self._db(self.store.start_session, self.silo_id, self.cfg.tractor.name,
                                          self.cfg.silo.crop, settings, t)
         self.session_started_utc = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        self._session_t0_ns = t
+        self.loads = []
+        await self._db(self.store.set_session_inputs, self.session_id, t, self.inputs["dm_fraction"],
+                       self.inputs["ballast_kg"])
         self.map_queue.put(_ResetPasses())
         self.event("session", "start", Severity.INFO, f"Session {self.session_id} started on {self.cfg.silo.name}.",
                    session_id=self.session_id)
@@ -333,6 +488,17 @@ class Daemon:
         snap = self.map_snapshot()
         if snap is not None:
             await self._db(self.store.add_snapshot, sid, snap)
+            fig = self._session_figures(snap)
+            if fig is not None:
+                obs = snap.volume.observed_area_m2
+                await self._db(self.store.set_session_result, sid, fig.get("dm_density_kg_m3"), fig.get("packing_factor"),
+                               snap.volume.volume_m3 / obs if obs > 0 else None, fig)
+        if getattr(self, "session_kind", "packing") == SURVEY and snap is not None:
+            await self._db(self.store.save_floor, self.silo_id, sid, self.grid, snap.height_m)
+            self.mapper.set_floor(FloorModel.from_survey(self.grid, snap.height_m))
+            self.event("session", "floor_stored", Severity.INFO,
+                       f"Empty-silo survey {sid} stored as the floor of {self.cfg.silo.name}.", session_id=sid)
+        self.session_kind = "packing"
         await self._db(self.store.stop_session, sid, self.clock.now_ns())
         self.session_id = None
         self.session_started_utc = None
@@ -423,6 +589,13 @@ class Daemon:
         self._stop = asyncio.Event()
         self.store = await self._db(Store, self.db_path)
         self.silo_id = await self._db(self.store.ensure_silo, self.cfg.silo)
+        if self.model is None:
+            cal = density.calibrate(await self._db(self.store.calibration_samples))
+            if cal is not None:
+                self.model = {"a": cal.a, "b": cal.b, "c": cal.c, "source": "calibrated", "n": cal.n, "r2": cal.r2}
+        floor = await self._db(self.store.latest_floor, self.silo_id, self.grid)
+        if floor is not None:
+            self.mapper.set_floor(FloorModel.from_survey(self.grid, floor))
         for row in await self._db(self.store.running_sessions):
             await self._db(self.store.stop_session, row["id"], self.clock.now_ns(), "interrupted")
             self.event("session", "interrupted", Severity.WARNING,
@@ -494,6 +667,8 @@ class Daemon:
             await asyncio.to_thread(w.join, 2.0)
         if self.view3d is not None:
             await asyncio.to_thread(self.view3d.stop)
+        if self.recorder is not None:
+            await asyncio.to_thread(self.recorder.close)
         if self.store is not None:
             await self._db(self.store.close)
         self._db_executor.shutdown(wait=True)

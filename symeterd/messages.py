@@ -182,11 +182,15 @@ Message = LidarScan | ImuSample | GnssFix | RtcmChunk | Pose | Event
 class VolumeEstimate:
     """Silage volume above the floor inside the walls."""
 
-    volume_m3: float  # over observed cells only
+    volume_m3: float  # over observed cells and interpolated small gaps (reported separately)
     std_m3: float
     observed_area_m2: float
     unobserved_area_m2: float  # inside the walls, never seen: reported, never filled
     footprint_area_m2: float
+    std_independent_m3: float = 0.0  # part of std_m3 from independent cell errors
+    std_common_m3: float = 0.0  # part of std_m3 from a height error shared by all cells (pose)
+    interpolated_area_m2: float = 0.0  # small gaps between scan lines, filled from their neighbours
+    interpolated_volume_m3: float = 0.0  # the part of volume_m3 standing on interpolated cells
 
     @property
     def coverage(self) -> float:
@@ -212,3 +216,18 @@ class MapSnapshot:
     pose: Pose | None = None
     scans: int = 0  # scans fused so far
     points: int = 0  # points fused so far
+    # compaction (symeterd.pipeline.compaction.CompactionState; None from older producers)
+    layer_thickness_m: np.ndarray | None = None  # float32, loose thickness of the current layer, NaN unknown
+    settlement_m: np.ndarray | None = None  # float32, sinking of the current layer since its peak
+    layer_passes: np.ndarray | None = None  # int16, passes on the current layer (this session)
+    advice: np.ndarray | None = None  # int8, 0 no data, 1 done, 2 needs passes, 3 layer too thick
+    layer_index: np.ndarray | None = None  # int16, -1 never seen, 0 surface found at start, k >= 1 layers since
+    last_pass_ns: np.ndarray | None = None  # int64, time of the last pass this session, 0 = none
+    compaction: dict | None = None  # CompactionState.summary(): coverage, most in need, alerts, ...
+    # mapping (symeterd.pipeline.mapper; None from older producers)
+    min_m: np.ndarray | None = None  # float32 (nu, nv), lowest point fused into the estimate
+    max_m: np.ndarray | None = None  # float32 (nu, nv), highest point fused into the estimate
+    floor_m: np.ndarray | None = None  # float32 (nu, nv), floor model used for the volume
+    floor_source: str = "plane"  # "plane" (config) or "survey" (empty-silo survey of the silo)
+    volume_session: VolumeEstimate | None = None  # volume above the surface found at session start
+    scans_refused: int = 0  # scans refused for poor pose quality

@@ -22,6 +22,7 @@ class Notifier:
         ok_pid = pid is None or pid == str(os.getpid())
         self.watchdog_interval_s: float | None = (int(usec) / 1e6 / 2) if (usec and ok_pid) else None
         self.sent: list[str] = []
+        self._stopping = False
 
     @property
     def enabled(self) -> bool:
@@ -32,8 +33,9 @@ class Notifier:
             return False
         try:
             with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+                sock.setblocking(False)  # a full notify queue must never stall the daemon
                 sock.sendto(state.encode(), self._addr)
-        except OSError:
+        except OSError:  # includes BlockingIOError: systemd is not reading; try again next time
             return False
         self.sent.append(state)
         return True
@@ -42,9 +44,12 @@ class Notifier:
         return self.notify("READY=1" + (f"\nSTATUS={status}" if status else ""))
 
     def watchdog(self) -> bool:
+        if self._stopping:  # no keep-alives once we said we are going
+            return False
         return self.notify("WATCHDOG=1")
 
     def stopping(self) -> bool:
+        self._stopping = True
         return self.notify("STOPPING=1")
 
     def status(self, text: str) -> bool:

@@ -13,11 +13,18 @@ const PASS_LABELS = ["0", "1", "2", "3", "≥4"];
 // cividis-like ramp: readable for colour-blind drivers and monotonic in lightness
 const HEIGHT_STOPS = [[0, 32, 77], [49, 68, 107], [102, 104, 112], [149, 143, 120], [204, 186, 105], [255, 234, 70]];
 const WALL_COLOUR = "#1a1a1a";
+// advice codes of /api/map (symeterd/api.py encode_map): 1 done, 2 needs passes, 3 layer too thick
+const ADVICE_COLOURS = { 1: "#0b7a2e", 2: "#ffd400", 3: "#d7191c" };
+const ADVICE_LABELS = { 1: "DONE", 2: "NEEDS PASSES", 3: "TOO THICK" };
+// layer thickness: green up to the maximum, amber just above, red far above (limit from status)
+const THICK_STOPS = [[0.05, "#c7e9c0"], [0.10, "#74c476"], [0.15, "#238b45"], [0.20, "#fd8d3c"], [1e9, "#d7191c"]];
+const TRAIL_POSES = 240; // ~2 min of tyre tracks at 2 Hz status
 
 const $ = (id) => document.getElementById(id);
 
 const ui = {
-  layer: "passes",
+  layer: "advice",
+  trail: [],          // recent tractor poses (u, v, heading) for the tyre tracks
   status: null,
   map: null,          // decoded map (see decodeMap)
   cells: null,        // offscreen canvas: one pixel per cell, coloured for the current layer
@@ -109,7 +116,122 @@ function onStatus(s) {
   renderVolume(s.volume);
   renderEvents(s.events || []);
   renderView3d(s.view3d_url);
+  renderCompaction(s.compaction, s.inputs);
+  renderAlerts(s.alerts || []);
+  if (s.pose && s.pose.u_m !== null) {
+    const last = ui.trail[ui.trail.length - 1];
+    if (!last || Math.hypot(last.u_m - s.pose.u_m, last.v_m - s.pose.v_m) > 0.2) ui.trail.push(s.pose);
+    if (ui.trail.length > TRAIL_POSES) ui.trail.shift();
+  }
   drawMap();
+}
+
+// ------------------------------------------------------------------ compaction figures, alerts, inputs
+
+function renderCompaction(c, inputs) {
+  const f = (c && c.figures) || {};
+  $("cov-target").textContent = c && c.coverage_target !== null && c.coverage_target !== undefined
+    ? `${Math.round(c.coverage_target * 100)} %` : "–";
+  $("dens-meas").textContent = f.bulk_density_kg_m3
+    ? `${fmt(f.bulk_density_kg_m3, 0)} kg/m³ · ${fmt(f.dm_density_kg_m3, 0)} DM` : "enter loads";
+  $("dens-model").textContent = c && c.model
+    ? (f.model_dm_density_kg_m3 ? `${fmt(f.model_dm_density_kg_m3, 0)} kg DM/m³ (${c.model.source})` : "–")
+    : "off (not calibrated)";
+  $("pack-per-t").textContent = f.packing_min_per_t ? `${fmt(f.packing_min_per_t, 1)} min/t` : "–";
+  $("loads-total").textContent = inputs ? `${fmt(inputs.loads_t, 1)} t · ${inputs.loads} loads` : "–";
+  $("porosity").textContent = f.porosity !== null && f.porosity !== undefined ? fmt(f.porosity, 2) : "–";
+  $("dm-loss").textContent = f.dm_loss_pct ? `${fmt(f.dm_loss_pct, 1)} %` : "–";
+  if (inputs) {
+    $("nominal-t").textContent = fmt(inputs.nominal_load_t, 1);
+    ui.inputs = inputs;
+  }
+  if (c) ui.compaction = c;
+}
+
+function renderAlerts(alerts) {
+  const el = $("alerts");
+  const open = alerts.filter((a) => !a.acked);
+  const key = open.map((a) => a.id + a.message).join("|");
+  if (el.dataset.key === key) return;
+  el.dataset.key = key;
+  el.hidden = open.length === 0;
+  el.replaceChildren(...open.map((a) => {
+    const row = document.createElement("div");
+    row.className = `alert ${a.severity}`;
+    row.dataset.kind = a.kind;
+    row.dataset.testid = `alert-${a.kind}`;
+    row.setAttribute("data-testid", `alert-${a.kind}`);
+    const msg = document.createElement("span");
+    msg.className = "msg";
+    msg.textContent = a.message;
+    const btn = document.createElement("button");
+    btn.type = "button";
+    btn.className = "ack";
+    btn.textContent = "OK, SEEN";
+    btn.setAttribute("data-testid", "alert-ack");
+    btn.addEventListener("click", () => ackAlert(a.id, row));
+    row.append(msg, btn);
+    return row;
+  }));
+}
+
+async function ackAlert(id, row) {
+  try {
+    const r = await fetch(`/api/alerts/${encodeURIComponent(id)}/ack`, { method: "POST" });
+    if (r.ok) { row.remove(); if (!$("alerts").children.length) $("alerts").hidden = true; }
+  } catch (e) { /* the next status push shows it again */ }
+}
+
+function showInputMsg(text, ok) {
+  const el = $("input-msg");
+  el.textContent = text;
+  el.className = `input-msg ${ok ? "ok" : "error"}`;
+}
+
+async function postJson(url, body) {
+  const r = await fetch(url, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  let out = {};
+  try { out = await r.json(); } catch (e) { /* not JSON */ }
+  if (!r.ok || out.ok === false) throw new Error(out.error || `HTTP ${r.status}`);
+  return out;
+}
+
+async function addLoad(body, clear) {
+  try {
+    const out = await postJson("/api/loads", body);
+    showInputMsg(`Stored: ${fmt(out.load.mass_kg / 1000, 1)} t. Total ${fmt(out.loads_t, 1)} t in ${out.loads} entries.`, true);
+    clear.value = "";
+  } catch (e) {
+    showInputMsg(e.message, false);
+  }
+}
+
+async function saveInputs() {
+  const body = {};
+  const dm = $("in-dm").value.trim().replace(",", ".");
+  const ballast = $("in-ballast").value.trim();
+  if (dm !== "") {
+    const pct = Number(dm);
+    body.dm_fraction = isFinite(pct) ? pct / 100 : dm; // the driver types percent; the API checks the range
+  }
+  if (ballast !== "") body.ballast_kg = ballast;
+  try {
+    const out = await postJson("/api/inputs", body);
+    showInputMsg(`Saved: DM ${fmt(out.inputs.dm_fraction * 100, 0)} %, ballast ${fmt(out.inputs.ballast_kg, 0)} kg.`, true);
+  } catch (e) {
+    showInputMsg(e.message, false);
+  }
+}
+
+function openInputs(open) {
+  $("inputs").hidden = !open;
+  if (open) {
+    showInputMsg("", true);
+    if (ui.inputs) {
+      $("in-dm").placeholder = fmt(ui.inputs.dm_fraction * 100, 0);
+      $("in-ballast").placeholder = fmt(ui.inputs.ballast_kg, 0);
+    }
+  }
 }
 
 const LEVEL_TEXT = { ok: "OK", warn: "WARN", error: "FAULT" };
@@ -277,7 +399,18 @@ function decodeMap(m) {
       if (h > maxAbove) maxAbove = h;
     }
   }
-  return { seq: m.seq, g, above, passes: b64bytes(m.passes.data), maxAbove };
+  const u16 = (layer, scale) => {
+    if (!layer) return null;
+    const b = b64bytes(layer.data), d = new DataView(b.buffer), out = new Float32Array(n);
+    for (let i = 0; i < n; i++) { const q = d.getUint16(2 * i, true); out[i] = q === layer.nan ? NaN : q / scale; }
+    return out;
+  };
+  return {
+    seq: m.seq, g, above, passes: b64bytes(m.passes.data), maxAbove,
+    advice: m.advice ? b64bytes(m.advice.data) : null,
+    layerPasses: m.layer_passes ? b64bytes(m.layer_passes.data) : null,
+    thickness: u16(m.thickness, 1000), settlement: u16(m.settlement, 1000), density: u16(m.density, 1),
+  };
 }
 
 function onMap(m) {
@@ -313,7 +446,7 @@ function hexRgb(hex) {
 }
 
 function buildCells() {
-  const { g, above, passes } = ui.map;
+  const { g, above, passes, advice, layerPasses, thickness, settlement, density } = ui.map;
   const mk = (w, h) => { const c = document.createElement("canvas"); c.width = w; c.height = h; return c; };
   if (!ui.cells || ui.cells.width !== g.nu || ui.cells.height !== g.nv) {
     ui.cells = mk(g.nu, g.nv);
@@ -330,8 +463,24 @@ function buildCells() {
       const h = above[i];
       const seen = !isNaN(h);
       let rgb = null;
-      if (ui.layer === "height") {
+      const layer = effectiveLayer();
+      if (layer === "height") {
         if (seen) rgb = rampColour(h / hmax);
+      } else if (layer === "advice") {
+        if (advice[i] > 0) rgb = hexRgb(ADVICE_COLOURS[advice[i]]);
+      } else if (layer === "layer_passes") {
+        if (seen) rgb = passRgb[Math.min(4, layerPasses[i])];
+      } else if (layer === "thickness") {
+        const t = thickness[i];
+        if (!isNaN(t)) rgb = hexRgb(THICK_STOPS.find((st) => t <= st[0] * maxLayerScale())[1]);
+        else if (seen) rgb = [215, 215, 215]; // surface found at start: thickness unknown
+      } else if (layer === "settlement") {
+        const st = settlement[i];
+        if (!isNaN(st)) rgb = rampColour(st / 0.10);
+      } else if (layer === "density") {
+        const d = density[i];
+        if (!isNaN(d)) rgb = rampColour((d - 300) / 600);
+        else if (seen) rgb = [215, 215, 215];
       } else if (seen || passes[i] > 0) {
         rgb = passRgb[Math.min(4, passes[i])];
       }
@@ -347,10 +496,51 @@ function buildCells() {
   renderLegend();
 }
 
+function maxLayerScale() {
+  // THICK_STOPS are written for a 0.15 m maximum; scale them to the configured one
+  const m = ui.compaction && ui.compaction.max_layer_m;
+  return m ? m / 0.15 : 1;
+}
+
+function effectiveLayer() {
+  // the passes layer stands in for the compaction layers when the daemon sends none
+  const m = ui.map;
+  if (!m) return ui.layer;
+  if (ui.layer === "advice" && !m.advice) return "passes";
+  if (ui.layer === "passes" && m.layerPasses) return "layer_passes";
+  if (["thickness", "settlement", "density"].includes(ui.layer) && !m.thickness) return "passes";
+  return ui.layer;
+}
+
+function rampLegend(title, lo, hi) {
+  const stops = HEIGHT_STOPS.map((c, i) => `rgb(${c}) ${(100 * i) / (HEIGHT_STOPS.length - 1)}%`).join(",");
+  return `<span class="title">${title}</span><span>${lo}</span>` +
+    `<span class="ramp" style="background:linear-gradient(to right,${stops})"></span><span>${hi}</span><span style="width:16px"></span>`;
+}
+
 function renderLegend() {
   const el = $("legend");
   const hatch = `<span class="sw"><span class="chip hatch"></span>not seen</span>`;
-  if (ui.layer === "passes") {
+  const chip = (c, l) => `<span class="sw"><span class="chip" style="background:${c}"></span>${l}</span>`;
+  const layer = effectiveLayer();
+  const target = (ui.compaction && ui.compaction.target_passes) || 4;
+  const maxL = ((ui.compaction && ui.compaction.max_layer_m) || 0.15) * 100;
+  if (layer === "advice") {
+    el.innerHTML = `<span class="title">ADVICE (target ${target} passes, layer ≤ ${fmt(maxL, 0)} cm)</span>` +
+      [1, 2, 3].map((k) => chip(ADVICE_COLOURS[k], ADVICE_LABELS[k])).join("") + hatch;
+  } else if (layer === "thickness") {
+    const s = maxLayerScale();
+    el.innerHTML = `<span class="title">LAYER loose thickness</span>` +
+      THICK_STOPS.map((st, i) => chip(st[1], i === THICK_STOPS.length - 1 ? `> ${fmt(THICK_STOPS[i - 1][0] * s * 100, 0)} cm`
+        : `≤ ${fmt(st[0] * s * 100, 0)} cm`)).join("") + chip("#d7d7d7", "unknown") + hatch;
+  } else if (layer === "settlement") {
+    el.innerHTML = rampLegend("SETTLEMENT of the layer", "0 cm", "≥ 10 cm") + hatch;
+  } else if (layer === "density") {
+    el.innerHTML = rampLegend("DENSITY est. (fresh)", "300", "≥ 900 kg/m³") + chip("#d7d7d7", "enter loads / no layer") + hatch;
+  } else if (layer === "layer_passes") {
+    el.innerHTML = `<span class="title">PASSES on this layer</span>` +
+      PASS_LABELS.map((l, i) => chip(PASS_COLOURS[i], l)).join("") + hatch;
+  } else if (layer === "passes") {
     el.innerHTML = `<span class="title">TYRE PASSES</span>` +
       PASS_LABELS.map((l, i) => `<span class="sw"><span class="chip" style="background:${PASS_COLOURS[i]}"></span>${l}</span>`).join("") + hatch;
   } else {
@@ -470,9 +660,29 @@ function drawMap() {
   ctx.restore();
 }
 
+function drawTrail(ctx, g, s, dpr) {
+  // recent tyre tracks: left and right wheel lines behind the tractor (rear track)
+  const tr = (ui.compaction && ui.compaction.tractor) || { rear_track_m: 1.9 };
+  if (ui.trail.length < 2) return;
+  ctx.lineWidth = 3 * dpr / s;
+  ctx.strokeStyle = "#ff00ff";
+  ctx.setLineDash([4 * dpr / s, 3 * dpr / s]);
+  for (const side of [1, -1]) {
+    ctx.beginPath();
+    ui.trail.forEach((p, i) => {
+      const a = ((g.axis_azimuth_deg - (p.heading_deg || 0)) * Math.PI) / 180;
+      const u = p.u_m - Math.sin(a) * side * tr.rear_track_m / 2, v = p.v_m + Math.cos(a) * side * tr.rear_track_m / 2;
+      if (i === 0) ctx.moveTo(u, v); else ctx.lineTo(u, v);
+    });
+    ctx.stroke();
+  }
+  ctx.setLineDash([]);
+}
+
 function drawTractor(ctx, g, s, dpr) {
   const pose = ui.status && ui.status.pose;
   if (!pose || pose.u_m === null || pose.v_m === null) return;
+  drawTrail(ctx, g, s, dpr);
   // heading_deg is a compass heading; in the silo frame the angle from +u towards +v (left) is
   // axis_azimuth - heading.
   const a = ((g.axis_azimuth_deg - (pose.heading_deg || 0)) * Math.PI) / 180;
@@ -492,6 +702,15 @@ function drawTractor(ctx, g, s, dpr) {
   ctx.lineWidth = 2 * dpr / s;
   ctx.strokeStyle = "#ff00ff"; // magenta: appears in neither colour scale
   ctx.stroke();
+  // tyres (contact patches) from the tractor geometry
+  const tr = (ui.compaction && ui.compaction.tractor) || null;
+  if (tr) {
+    ctx.fillStyle = "#ff00ff";
+    for (const [x, y, w] of [[0, tr.rear_track_m / 2, tr.rear_tyre_width_m], [0, -tr.rear_track_m / 2, tr.rear_tyre_width_m],
+      [tr.wheelbase_m, tr.front_track_m / 2, tr.front_tyre_width_m], [tr.wheelbase_m, -tr.front_track_m / 2, tr.front_tyre_width_m]]) {
+      ctx.fillRect(x - 0.6, y - w / 2, 1.2, w);
+    }
+  }
   // rear-axle centre: where the measurement origin is
   ctx.beginPath();
   ctx.arc(0, 0, 0.35, 0, 2 * Math.PI);
@@ -506,6 +725,11 @@ function init() {
   $("session").addEventListener("click", onSessionClick);
   for (const b of document.querySelectorAll(".tab[data-layer]")) b.addEventListener("click", () => setLayer(b.dataset.layer));
   $("view3d-toggle").addEventListener("click", toggleView3d);
+  $("inputs-open").addEventListener("click", () => openInputs(true));
+  $("inputs-close").addEventListener("click", () => openInputs(false));
+  $("add-mass").addEventListener("click", () => addLoad({ mass_t: $("in-mass").value.trim().replace(",", ".") }, $("in-mass")));
+  $("add-count").addEventListener("click", () => addLoad({ count: $("in-count").value.trim() || 1 }, $("in-count")));
+  $("save-inputs").addEventListener("click", saveInputs);
   new ResizeObserver(() => drawMap()).observe($("map-wrap"));
   renderLegend();
   setInterval(watchdog, 250);

@@ -40,6 +40,7 @@ from pynmeagps import NMEAMessage
 from pynmeagps.nmeatypes_core import GET, VALNONE
 
 from symeterd.config import GnssConfig
+from symeterd.drivers._report import DataErrorReporter
 from symeterd.drivers.serialio import SerialStream
 from symeterd.messages import Event, FixType, GnssFix, Message, Severity
 from symeterd.timebase import Clock, OffsetEstimator
@@ -511,7 +512,11 @@ class GnssDriver:
         self._fix_times: deque[int] = deque(maxlen=50)
         self.detail = "not started"
         self.counters = {"opens": 0, "open_failures": 0, "disconnects": 0, "stalls": 0, "fixes": 0,
-                         "fix_changes": 0, "rtcm_frames_out": 0, "rtcm_bytes_out": 0, "rtcm_dropped": 0}
+                         "fix_changes": 0, "rtcm_frames_out": 0, "rtcm_bytes_out": 0, "rtcm_dropped": 0,
+                         "time_jumps": 0}
+        # UBX/RTCM on the same port is normal (INFO); bad checksums and broken sentences are not
+        self._resyncs_seen = 0
+        self._damage = DataErrorReporter(clock, emit, name, "GNSS receiver", info_only=frozenset({"other_bytes"}))
 
     # ---------------------------------------------------------------- public
     def write_rtcm(self, frame: bytes) -> bool:
@@ -642,6 +647,9 @@ class GnssDriver:
                 self._last_gga_ns = now
             for fix in fixes:
                 self._publish(fix)
+            nm = dec.nmea
+            self._damage.check({"bad_checksum": nm.bad_checksum, "malformed": nm.malformed,
+                                "undecoded": nm.undecoded, "other_bytes": nm.other_bytes})
 
     async def _watchdog(self) -> None:
         hold_ns = int(self.hold_s * 1e9)
@@ -657,6 +665,14 @@ class GnssDriver:
                 return
 
     def _publish(self, fix: GnssFix) -> None:
+        resyncs = self.decoder.assembler.resyncs
+        if resyncs != self._resyncs_seen:  # the epoch just built restarted the UTC -> host mapping
+            self._resyncs_seen = resyncs
+            self.counters["time_jumps"] += 1
+            self._event("time_jump", Severity.WARNING,
+                        "The GNSS receiver's UTC time jumped by more than "
+                        f"{EpochAssembler.RESYNC_NS / 1e9:g} s; its time mapping was restarted.",
+                        utc_ns=fix.utc_ns)
         prev = self.last_fix
         self.last_fix = fix
         self.counters["fixes"] += 1

@@ -30,6 +30,7 @@ import numpy as np
 
 from symeterd.config import LidarConfig
 from symeterd.drivers import scip
+from symeterd.drivers._report import DataErrorReporter
 from symeterd.messages import Event, LidarScan, Message, Severity
 from symeterd.timebase import Clock, OffsetEstimator
 
@@ -190,6 +191,7 @@ class HokuyoDriver:
         self._outage_kinds: set[str] = set()  # fault kinds already reported in this outage
         self._geometry: dict[str, Any] = {}
         self._tm_rtt_ns = 0
+        self._damage = DataErrorReporter(clock, emit, name, "lidar", info_only=frozenset({"skipped_blocks"}))
 
     # ---------------------------------------------------------------- public
 
@@ -400,6 +402,12 @@ class HokuyoDriver:
     async def _read_scans(self, link: _Link) -> None:
         while True:
             self._on_block(await link.next_reply())
+            self._report_damage()
+
+    def _report_damage(self) -> None:
+        d, c = self._decoder, self._counters
+        self._damage.check({"bad_checksum": d.bad_checksum, "malformed_blocks": d.malformed + d.oversize,
+                            "decode_errors": c["decode_errors"], "skipped_blocks": c["skipped_blocks"]})
 
     # ---------------------------------------------------------------- per block
 

@@ -25,6 +25,7 @@ from typing import Callable, Iterable, Protocol
 from pyrtcm import RTCMReader
 
 from symeterd.config import GnssConfig
+from symeterd.drivers._report import DataErrorReporter
 from symeterd.drivers.serialio import SerialStream
 from symeterd.geo import ecef_to_geodetic
 from symeterd.messages import Event, Message, RtcmChunk, Severity
@@ -377,6 +378,7 @@ class RtcmRelay:
         self.dropped = 0  # valid frames the receiver port could not take (port closed)
         self._stale = True
         self._started_ns = clock.now_ns()
+        self._damage = DataErrorReporter(clock, emit, name, "RTCM corrections", info_only=frozenset({"skipped_bytes"}))
 
     def add_source(self, source: RtcmSource) -> None:
         self.sources.append(source)
@@ -390,6 +392,8 @@ class RtcmRelay:
         now = self.clock.now_ns()
         for fr in frames:
             self._forward(fr, now)
+        self._damage.check({"crc_errors": sum(sc.crc_errors for sc in self.scanners.values()),
+                            "skipped_bytes": sum(sc.skipped_bytes for sc in self.scanners.values())})
         return frames
 
     def _forward(self, fr: RtcmFrame, now: int) -> None:

@@ -401,6 +401,9 @@ class ScipReader:
         if status is None:
             self.bad_checksum += 1
             return None
+        if not status.isalnum() or not status.isascii():  # statuses are 2 ASCII letters/digits (§1.2)
+            self.malformed += 1
+            return None
         cmd = find_command(lines[0])
         kv = cmd is not None and cmd.name in KV_COMMANDS
         data = []

@@ -44,6 +44,7 @@ import numpy as np
 from symeterd import geo
 from symeterd.config import ImuConfig
 from symeterd.drivers import mt
+from symeterd.drivers._report import DataErrorReporter
 from symeterd.drivers.serialio import SerialStream
 from symeterd.messages import Event, ImuSample, Message, Severity
 from symeterd.timebase import Clock, OffsetEstimator
@@ -174,6 +175,7 @@ class XsensDriver:
         self._last_sample_rx_ns = 0
         self._rate_hz = 0.0
         self._rate_times: deque[int] = deque()
+        self._damage = DataErrorReporter(clock, emit, name, "IMU", info_only=frozenset({"resyncs", "garbage_bytes"}))
 
     # -------------------------------------------------------------- public
 
@@ -251,6 +253,14 @@ class XsensDriver:
             arrival = self.clock.now_ns()
             for frame in self._reader.feed(chunk):
                 self._dispatch(frame, arrival)
+            if self._streaming:
+                self._damage.check(self._damage_counts())
+
+    def _damage_counts(self) -> dict[str, int]:
+        rc = self._reader.counters
+        return {"bad_checksum": rc.bad_checksum, "bad_length": self.counters["bad_length"],
+                "lost_samples": self.counters["gaps"], "oversize": rc.oversize, "resyncs": rc.resyncs,
+                "garbage_bytes": rc.garbage_bytes}
 
     def _dispatch(self, frame: mt.Frame, arrival_ns: int) -> None:
         mid = frame.mid
@@ -373,6 +383,7 @@ class XsensDriver:
             raise ConfigStepError("ReqConfiguration", f"the device kept output skip factor {conf.output_skip_factor} instead of 0")
 
         self._start_timing()
+        self._damage.rebase(self._damage_counts())  # what configuration skipped is not stream damage
         self._streaming = True  # MTData may follow the ack in the same chunk
         try:
             await self._command("GoToMeasurement", mt.Mid.GO_TO_MEASUREMENT)
@@ -551,9 +562,19 @@ def _os_reason(exc: OSError) -> str:
 
 
 def nwu_quat_to_enu_fast(q_adapt: np.ndarray, q_nwu_wxyz) -> np.ndarray:
-    """:func:`nwu_quat_to_enu` with the constant factor precomputed (per-sample path)."""
-    q = geo.quat_mul(q_adapt, np.asarray(q_nwu_wxyz, dtype=float))
-    n = float(np.linalg.norm(q))
+    """:func:`nwu_quat_to_enu` with the constant factor precomputed (per-sample path).
+
+    The Hamilton product q_adapt * q is written out in plain floats: at 100 Hz the numpy
+    call overhead on 4-vectors was the largest part of the IMU driver's CPU time."""
+    aw, ax, ay, az = (float(v) for v in q_adapt)
+    bw, bx, by, bz = (float(v) for v in q_nwu_wxyz)
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    n = math.sqrt(w * w + x * x + y * y + z * z)
     if n > 0:
-        q = q / n
-    return q if q[0] >= 0 else -q
+        w, x, y, z = w / n, x / n, y / n, z / n
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
+    return np.array((w, x, y, z))

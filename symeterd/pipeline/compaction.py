@@ -27,11 +27,19 @@ processed poses by sub-sampling the motion every ≤ half a cell; a cell is cove
 centre lies in a patch. Front-wheel steering angle is neglected (the patch is aligned with the
 vehicle). A jump longer than ``max_step_m`` (outage, re-initialisation) is not swept: the path
 in between is unknown.
+
+Layers and advice (:class:`CompactionState`): each cell follows its surface from the elevation
+grid; a rise of more than ``[compaction] new_layer_threshold_m`` above the last compacted
+surface starts a new layer. Passes are counted per layer; advice per cell is *too thick*
+(loose thickness above ``max_layer_m`` and not yet packed to target), *needs passes*
+(fewer than ``target_passes`` on the current layer) or *done*. docs/compaction.md explains
+every quantity.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -97,9 +105,13 @@ class PassCounter:
         self._last_xy: np.ndarray | None = None
         self._last_heading = 0.0
         self.jumps = 0
+        self.last_new_cells = np.zeros(0, dtype=np.int64)  # flat cells that got a pass in the last update
+        self.last_moved = False  # the last update was processed as motion
 
     def update(self, pose: Pose) -> int:
         """Process one pose; returns the number of cells that got a new pass."""
+        self.last_new_cells = np.zeros(0, dtype=np.int64)
+        self.last_moved = False
         p = np.asarray(pose.position_m, dtype=float)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(pose.quat_wxyz))):
             return 0
@@ -128,6 +140,7 @@ class PassCounter:
             self._direction = direction
         travel = step + self._half_track * abs(turn)
         self.odometer_m += travel
+        self.last_moved = True
         cells = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel)
         self._last_xy, self._last_heading = xy, hd
         if cells.size == 0:
@@ -139,6 +152,7 @@ class PassCounter:
         flat[nc] = np.minimum(flat[nc].astype(np.int32) + 1, np.iinfo(np.int16).max).astype(np.int16)
         self._s_last[cells] = self.odometer_m
         self._trav_last[cells] = self.traversal
+        self.last_new_cells = nc
         return int(nc.size)
 
     def _swept_cells(self, xy0: np.ndarray, h0: float, xy1: np.ndarray, turn: float, travel: float) -> np.ndarray:
@@ -186,4 +200,309 @@ class PassCounter:
         return np.unique(np.concatenate(out))
 
 
-__all__ = ["PassCounter"]
+# ---------------------------------------------------------------------------------- layers
+
+#: Advice codes per cell (``MapSnapshot.advice``); larger = more urgent, so a block of cells
+#: reduced by ``max`` shows its worst cell.
+ADVICE_NONE = 0  # never observed
+ADVICE_DONE = 1  # current layer has the target passes
+ADVICE_NEEDS_PASSES = 2  # fewer passes than the target on the current layer
+ADVICE_TOO_THICK = 3  # current loose layer thicker than the maximum and not yet packed to target
+ADVICE_LABELS = {ADVICE_NONE: "no data", ADVICE_DONE: "done", ADVICE_NEEDS_PASSES: "needs passes",
+                 ADVICE_TOO_THICK: "layer too thick"}
+
+
+@dataclass(frozen=True, eq=False)
+class LayerRecord:
+    """A batch of cells whose layer ``layer`` was closed (covered by a new one) at ``t_ns``."""
+
+    t_ns: int
+    cells: np.ndarray  # flat cell indices
+    layer: np.ndarray  # int16, index of the closed layer in each cell (0 = surface found at start)
+    loose_m: np.ndarray  # loose thickness (peak - base); NaN for layer 0 (base unknown)
+    settlement_m: np.ndarray  # peak - lowest surface before it was covered
+    passes: np.ndarray  # passes it received
+    start_ns: np.ndarray  # when the layer started in the cell
+
+
+class CompactionState:
+    """Per-cell layers, passes per layer and advice (module docstring of this file, and
+    docs/compaction.md).
+
+    Surface history per cell, from the elevation grid, sampled at every snapshot:
+
+    * ``base``: the last compacted surface under the current layer (NaN for layer 0, the
+      surface found when the cell was first seen: its thickness is unknown);
+    * ``peak``: the highest surface of the layer;
+    * ``low``: the lowest surface since the peak, i.e. the surface compacted so far.
+
+    A layer (k >= 1) *grows* while its surface rises above its peak again within
+    ``[compaction] layer_growth_window_s`` of the last rise (a loader spreads it in several goes): peak and low
+    follow. Otherwise a rise below the threshold is settling noise and changes nothing.
+
+    A new layer starts when ``h > low + new_layer_threshold_m``: the closed layer goes to the
+    history, ``base = low``, ``peak = low = h``. Loose thickness of the current layer is
+    ``peak - base``, its settlement ``peak - h`` (>= 0).
+    """
+
+    def __init__(self, grid: geo.SiloGrid, cfg=None):
+        from ..config import CompactionConfig
+
+        self.grid = grid
+        self.cfg = cfg if cfg is not None else CompactionConfig()
+        self.growth_window_ns = int(self.cfg.layer_growth_window_s * 1e9)
+        self._inside = grid.inside_mask().reshape(-1)
+        self.reset_layers()
+
+    def reset_layers(self) -> None:
+        """Forget everything (a new silo): no layers, no passes."""
+        nc = self.grid.nu * self.grid.nv
+        self.layer_index = np.full(nc, -1, dtype=np.int16)
+        self.base = np.full(nc, np.nan)
+        self.peak = np.full(nc, np.nan)
+        self.low = np.full(nc, np.nan)
+        self.peak_ns = np.zeros(nc, dtype=np.int64)
+        self.height = np.full(nc, np.nan)
+        self.layer_start_ns = np.zeros(nc, dtype=np.int64)
+        self.history: list[LayerRecord] = []
+        self.layers_started = 0  # cells x layers started since the reset (layer >= 1)
+        self.layer_epochs: list[tuple[int, int]] = []  # (first t_ns, layer k) when layer k first appeared
+        self.reset_session(0)
+
+    def reset_session(self, t_ns: int) -> None:
+        """A new packing session: passes and the volume baseline restart; layers are kept."""
+        nc = self.grid.nu * self.grid.nv
+        self.layer_passes = np.zeros(nc, dtype=np.int16)
+        self.total_passes = np.zeros(nc, dtype=np.int32)
+        self.last_pass_ns = np.zeros(nc, dtype=np.int64)
+        self.session_base = self.height.copy()  # volume-gain baseline (NaN: first seen later)
+        self.session_t0_ns = int(t_ns)
+        self.packing_s = 0.0
+        self._last_pose_ns: int | None = None
+        self.new_thick_ns = 0  # last time a new layer started thicker than the maximum
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_pose(self, t_ns: int, moved: bool, new_cells: np.ndarray) -> None:
+        """After PassCounter.update: passes of this pose, packing time (tractor moving)."""
+        t_ns = int(t_ns)
+        if moved:
+            if self._last_pose_ns is not None:
+                self.packing_s += min(1.0, max(0.0, (t_ns - self._last_pose_ns) * 1e-9))
+            self._last_pose_ns = t_ns
+        elif self._last_pose_ns is not None and t_ns - self._last_pose_ns > 1_000_000_000:
+            self._last_pose_ns = None  # standing: the time until it moves again is not packing
+        if new_cells.size:
+            lp = self.layer_passes
+            lp[new_cells] = np.minimum(lp[new_cells].astype(np.int32) + 1, 32767).astype(np.int16)
+            self.total_passes[new_cells] += 1
+            self.last_pass_ns[new_cells] = t_ns
+
+    def on_surface(self, height_m: np.ndarray, t_ns: int) -> None:
+        """One sample of the elevation grid (flat or (nu, nv); NaN = unobserved)."""
+        h = np.asarray(height_m, dtype=float).reshape(-1)
+        t_ns = int(t_ns)
+        obs = np.isfinite(h)
+        self.height = np.where(obs, h, self.height)
+        first = obs & (self.layer_index < 0)
+        if first.any():
+            self.layer_index[first] = 0
+            self.peak[first] = self.low[first] = h[first]
+            self.peak_ns[first] = t_ns
+            self.layer_start_ns[first] = t_ns
+            sb = np.isnan(self.session_base) & first
+            self.session_base[sb] = h[sb]
+        known = obs & ~first
+        thr = self.cfg.new_layer_threshold_m
+        growing = known & (self.layer_index >= 1) & (t_ns - self.peak_ns <= self.growth_window_ns) & (h > self.peak)
+        self.peak[growing] = self.low[growing] = h[growing]
+        self.peak_ns[growing] = t_ns
+        known &= ~growing
+        new = known & (h > self.low + thr)
+        if new.any():
+            c = np.flatnonzero(new)
+            self.history.append(LayerRecord(
+                t_ns, c, self.layer_index[c].copy(), (self.peak[c] - self.base[c]),
+                np.maximum(0.0, self.peak[c] - self.low[c]), self.layer_passes[c].copy(),
+                self.layer_start_ns[c].copy()))
+            self.base[c] = self.low[c]
+            self.peak[c] = self.low[c] = h[c]
+            self.peak_ns[c] = t_ns
+            self.layer_index[c] += 1
+            self.layer_passes[c] = 0
+            self.layer_start_ns[c] = t_ns
+            self.layers_started += int(c.size)
+            kmax = int(self.layer_index[c].max())
+            known_k = {k for _, k in self.layer_epochs}
+            for k in range(1, kmax + 1):
+                if k not in known_k:
+                    self.layer_epochs.append((t_ns, k))
+        rest = known & ~new  # below the threshold: settling or noise, the reference stays put
+        self.low[rest] = np.minimum(self.low[rest], h[rest])
+        if self.cfg is not None:
+            thick = (self.layer_index >= 1) & (self.peak - self.base > self.cfg.max_layer_m) & \
+                (self.layer_passes < self.cfg.target_passes)
+            fresh = thick & (self.layer_start_ns >= t_ns - 60_000_000_000)
+            if fresh.any():
+                self.new_thick_ns = t_ns
+
+    # ------------------------------------------------------------------ read-out
+
+    def thickness(self) -> np.ndarray:
+        """Loose thickness of the current layer (m), NaN where unknown (layer 0, unobserved)."""
+        return self.peak - self.base
+
+    def settlement(self) -> np.ndarray:
+        """Sinking of the current layer since its peak (m, >= 0), NaN where unobserved."""
+        with np.errstate(invalid="ignore"):
+            return np.where(np.isfinite(self.height), np.maximum(0.0, self.peak - self.height), np.nan)
+
+    def advice(self) -> np.ndarray:
+        cfg = self.cfg
+        a = np.full(self.layer_index.shape, ADVICE_NONE, dtype=np.int8)
+        seen = self.layer_index >= 0
+        needs = seen & (self.layer_passes < cfg.target_passes)
+        with np.errstate(invalid="ignore"):
+            thick = needs & (self.thickness() > cfg.max_layer_m)
+        a[seen] = ADVICE_DONE
+        a[needs] = ADVICE_NEEDS_PASSES
+        a[thick] = ADVICE_TOO_THICK
+        return a
+
+    def layer_history(self, iu: int, iv: int) -> list[dict]:
+        """Earlier layers of one cell, oldest first, plus the current one (``current``: True)."""
+        c = int(iu) * self.grid.nv + int(iv)
+        out = []
+        for rec in self.history:
+            j = np.flatnonzero(rec.cells == c)
+            if j.size:
+                j = int(j[0])
+                out.append({"layer": int(rec.layer[j]), "loose_m": float(rec.loose_m[j]),
+                            "settlement_m": float(rec.settlement_m[j]), "passes": int(rec.passes[j]),
+                            "start_ns": int(rec.start_ns[j]), "covered_ns": int(rec.t_ns), "current": False})
+        if self.layer_index[c] >= 0:
+            out.append({"layer": int(self.layer_index[c]), "loose_m": float(self.thickness()[c]),
+                        "settlement_m": float(self.settlement()[c]), "passes": int(self.layer_passes[c]),
+                        "start_ns": int(self.layer_start_ns[c]), "covered_ns": None, "current": True})
+        return out
+
+    def volume_gain_m3(self) -> float:
+        """Mapped volume gained this session: sum over cells seen since the session began of
+        (surface now - surface when first seen in the session), inside the walls."""
+        ok = self._inside & np.isfinite(self.session_base) & np.isfinite(self.height)
+        return float((self.height[ok] - self.session_base[ok]).sum() * self.grid.cell_area_m2)
+
+    def loose_volume_m3(self) -> float:
+        """Loose (peak) volume of the layers started this session, inside the walls."""
+        a = self.grid.cell_area_m2
+        cur = self._inside & (self.layer_index >= 1) & (self.layer_start_ns >= self.session_t0_ns)
+        v = float(np.nansum(self.thickness()[cur]))
+        for r in self.history:
+            m = (r.layer >= 1) & (r.start_ns >= self.session_t0_ns) & self._inside[r.cells]
+            v += float(np.nansum(r.loose_m[m]))
+        return v * a
+
+    def alerts(self, t_ns: int) -> list[dict]:
+        """Active compaction conditions: ``thick_layer`` and ``not_packed`` (area, centre)."""
+        cfg = self.cfg
+        g = self.grid
+        out = []
+        area = g.cell_area_m2
+        U, V = g.cell_centres()
+        U, V = U.reshape(-1), V.reshape(-1)
+        inside = self._inside
+        with np.errstate(invalid="ignore"):
+            thick = inside & (self.layer_index >= 1) & (self.thickness() > cfg.max_layer_m) & \
+                (self.layer_passes < cfg.target_passes)
+        n = int(thick.sum())
+        if n * area >= cfg.alert_min_area_m2:
+            out.append({"kind": "thick_layer", "severity": "error", "area_m2": n * area,
+                        "u_m": float(U[thick].mean()), "v_m": float(V[thick].mean()),
+                        "max_m": float(np.nanmax(self.thickness()[thick])),
+                        "message": (f"Layer too thick: {n * area:.0f} m² spread more than "
+                                    f"{cfg.max_layer_m * 100:.0f} cm (up to {np.nanmax(self.thickness()[thick]) * 100:.0f} cm) "
+                                    f"around {U[thick].mean():.0f} m. Spread thinner or pack it extra.")})
+        limit_ns = int(cfg.not_packed_alert_min * 60e9)
+        last = np.maximum(self.last_pass_ns, self.layer_start_ns)
+        stale = inside & (self.layer_index >= 1) & (self.layer_passes < cfg.target_passes) & (t_ns - last > limit_ns)
+        n = int(stale.sum())
+        if n * area >= cfg.alert_min_area_m2:
+            out.append({"kind": "not_packed", "severity": "warning", "area_m2": n * area,
+                        "u_m": float(U[stale].mean()), "v_m": float(V[stale].mean()),
+                        "message": (f"Not packed for {cfg.not_packed_alert_min:.0f} min: {n * area:.0f} m² of fresh "
+                                    f"layer around {U[stale].mean():.0f} m has fewer than {cfg.target_passes} passes.")})
+        return out
+
+    def most_in_need(self, block_m: float = 2.0, n: int = 5) -> list[dict]:
+        """The ``n`` blocks (``block_m`` square) with the largest pass deficit on the current
+        layer, worst first: centre (u, v), mean deficit in passes, and share too thick."""
+        g = self.grid
+        k = max(1, int(round(block_m / g.cell_m)))
+        seen = (self.layer_index >= 0) & self._inside
+        deficit = np.where(seen, np.maximum(0, self.cfg.target_passes - self.layer_passes.astype(np.int32)), 0)
+        with np.errstate(invalid="ignore"):
+            thick = seen & (self.thickness() > self.cfg.max_layer_m)
+        nu, nv = g.nu, g.nv
+        pu, pv = -nu % k, -nv % k
+
+        def red(a):
+            a = np.pad(a.reshape(nu, nv).astype(float), ((0, pu), (0, pv)))
+            return a.reshape((nu + pu) // k, k, (nv + pv) // k, k).sum(axis=(1, 3))
+
+        cnt, dsum, tsum = red(seen), red(deficit), red(thick)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(cnt >= 0.5 * k * k, dsum / cnt, 0.0)
+        order = np.argsort(-mean, axis=None)[:n]
+        out = []
+        for flat in order:
+            bu, bv = np.unravel_index(flat, mean.shape)
+            if mean[bu, bv] <= 0:
+                break
+            out.append({"u_m": float(g.u0_m + (bu + 0.5) * k * g.cell_m), "v_m": float(g.v0_m + (bv + 0.5) * k * g.cell_m),
+                        "deficit_passes": float(mean[bu, bv]), "thick_share": float(tsum[bu, bv] / cnt[bu, bv])})
+        return out
+
+    def summary(self, t_ns: int) -> dict:
+        """Per-silo figures for the dashboard (JSON-ready)."""
+        cfg = self.cfg
+        area = self.grid.cell_area_m2
+        seen = (self.layer_index >= 0) & self._inside
+        a = self.advice()
+        n_seen = int(seen.sum())
+        done = int((seen & (a == ADVICE_DONE)).sum())
+        closed_passes = [r.passes[r.layer >= 1] for r in self.history]
+        cur = self.layer_passes[seen & (self.layer_index >= 1)]
+        allp = np.concatenate([*closed_passes, cur]) if (closed_passes or cur.size) else np.zeros(0)
+        th = self.thickness()[seen & (self.layer_index >= 1)]
+        return {
+            "target_passes": cfg.target_passes, "max_layer_m": cfg.max_layer_m,
+            "coverage_target": done / n_seen if n_seen else None,
+            "area_done_m2": done * area,
+            "area_needs_passes_m2": int((seen & (a == ADVICE_NEEDS_PASSES)).sum()) * area,
+            "area_too_thick_m2": int((seen & (a == ADVICE_TOO_THICK)).sum()) * area,
+            "area_seen_m2": n_seen * area,
+            "mean_passes_per_layer": float(allp.mean()) if allp.size else None,
+            "mean_layer_thickness_m": float(np.nanmean(th)) if th.size and np.isfinite(th).any() else None,
+            "layers_max": int(self.layer_index.max()) if n_seen else 0,
+            "volume_gain_m3": self.volume_gain_m3(),
+            "loose_volume_m3": self.loose_volume_m3(),
+            "packing_s": self.packing_s,
+            "most_in_need": self.most_in_need(),
+            "alerts": self.alerts(t_ns),
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Layers for the snapshot, shaped (nu, nv)."""
+        sh = (self.grid.nu, self.grid.nv)
+        return {
+            "layer_thickness_m": self.thickness().reshape(sh).astype(np.float32),
+            "settlement_m": self.settlement().reshape(sh).astype(np.float32),
+            "layer_passes": self.layer_passes.reshape(sh).copy(),
+            "advice": self.advice().reshape(sh),
+            "layer_index": self.layer_index.reshape(sh).copy(),
+            "last_pass_ns": self.last_pass_ns.reshape(sh).copy(),
+        }
+
+
+__all__ = ["ADVICE_DONE", "ADVICE_LABELS", "ADVICE_NEEDS_PASSES", "ADVICE_NONE", "ADVICE_TOO_THICK",
+           "CompactionState", "LayerRecord", "PassCounter"]

@@ -4,21 +4,30 @@ Per cell: height estimate h, its variance P, points fused, min/max of those poin
 last observation. Unobserved cells hold NaN height (never zero: zero is a real floor height).
 
 Each scan (:class:`~symeterd.pipeline.scan_points.Points`) is first reduced per cell to an
-inverse-variance mean (the points of one scan treated as independent)::
+inverse-variance mean. The range noise of the points is independent, the pose part of their
+variance (``Points.var_pose``) is shared by all points of the scan, so it is *not* averaged
+down over the points::
 
-    w_i = 1/σ_i²,   S = Σ w_i,   m = Σ w_i z_i / S,   σ_m² = 1/S
+    w_i = 1/σ_i²,   S = Σ w_i,   m = Σ w_i z_i / S,   σ_m² = 1/S + Σ w_i σ_pose,i² / S
 
-then compared with the estimate, d = (m − h)/sqrt(P + σ_m²):
+Between observations the surface may change (settling, a layer, feed-out): the estimate's
+variance follows a random walk, P ← P + q·Δt (``process_noise_m2_per_s``, Δt since the cell
+was last seen), so a cell observed for long does not become deaf to new data. The scan mean
+is then compared with the estimate, d = (m − h)/sqrt(P + σ_m²):
 
-* |d| ≤ k (consistent): fuse   P' = 1/(1/P + S),   h' = P' (h/P + Σ w_i z_i)   — so P falls as
-  1/n on a static surface;
+* |d| ≤ k (consistent): Kalman/inverse-variance update  P' = 1/(1/P + 1/σ_m²),
+  h' = P' (h/P + m/σ_m²) — on a static surface with q = 0, P falls as 1/n;
 * |d| > k (departure): the scan is *not* fused but held in a per-cell pending accumulator. A
-  following departing scan that agrees with the pending mean (within k σ) joins it; one that
-  does not restarts it; a consistent scan clears it. After ``confirm_scans`` agreeing departing
-  scans the cell is re-learnt from the pending data alone. A new layer or compaction is thus
-  accepted after ``confirm_scans`` scans, and a single outlier scan never touches the estimate.
-  What can be detected is a departure beyond about k·sqrt(P + σ_m²): with σ_m of a few cm,
-  steps of ~10 cm in a scan or two.
+  following departing scan of the cell that agrees with the pending mean (within k σ) joins
+  it; one that does not restarts it; a consistent scan clears it. The cell is re-learnt from
+  the pending data alone once ``confirm_scans`` agreeing pieces of evidence are in: its own
+  departing scans, plus **support** from a neighbouring cell (8-neighbourhood) that departed,
+  or was re-learnt, by the same step (within k σ) in an *earlier* scan no more than
+  ``support_window_scans`` ago. A moving lidar line sees each 5 cm cell in only one or two
+  scans per pass; with neighbour support a new layer is learnt as a front: the first row
+  after two scans, every following row at its first sight. A single outlier scan (all its
+  cells depart together, in the same scan) and isolated outlier points never touch the
+  estimate; a real change is consistent across points, scans and neighbouring cells.
 
 Wall faces: the lidar sees the inner faces of the concrete walls; points on them land, with
 their horizontal noise, in the interior cells next to the face and would smear wall heights
@@ -29,7 +38,9 @@ where z_min,scan is the lowest point of this scan in the cell and h_ref the esti
 nearest interior cell outside the band (when known; interior cells are updated first in each
 scan, so a new layer reaches the band one scan after the interior). The first term handles a scan that
 sees the wall foot and the face in one cell; the second a scan that sees only the face there
-(a tilted scan plane cuts the face along a slanted line through many band cells). Silage
+(a tilted scan plane cuts the face along a slanted line through many band cells); while the
+reference is unknown the band cell takes no points at all (a scan may see only the wall face
+or top there: the band follows its interior). Silage
 heaped against the wall higher than ``wall_tol_m`` above the surface 0.2 m inwards is clipped
 in the band — a deliberate, bounded bias in a strip whose volume share is small.
 """
@@ -52,8 +63,12 @@ class ElevationGrid:
         wall_margin_m: float = 0.2,
         wall_tol_m: float = 0.15,
         envelope_tol_m: float = 0.02,
+        process_noise_m2_per_s: float = 0.0,
+        support_window_scans: int = 40,
     ):
         self.grid = grid
+        self.q = float(process_noise_m2_per_s)
+        self.support_window_scans = int(support_window_scans)
         self.k_sigma = float(k_sigma)
         self.confirm_scans = max(1, int(confirm_scans))
         self.wall_margin_m = float(wall_margin_m)
@@ -77,6 +92,10 @@ class ElevationGrid:
         self._p_count = np.zeros(nc, dtype=np.int32)
         self._p_min = np.full(nc, np.inf)
         self._p_max = np.full(nc, -np.inf)
+        # latest departure seen in each cell (pending or re-learnt): scan number, step, variance
+        self._dep_scan = np.full(nc, -(1 << 30), dtype=np.int32)
+        self._dep_d = np.zeros(nc, dtype=np.float32)
+        self._dep_var = np.zeros(nc, dtype=np.float32)
         self.scans = 0
         self.points_fused = 0
         self.points_outside = 0
@@ -124,6 +143,8 @@ class ElevationGrid:
             return 0
         g = self.grid
         var = np.asarray(points.var_z, dtype=np.float64)
+        vp = points.var_pose
+        vp = np.zeros(var.shape) if vp is None else np.asarray(vp, dtype=np.float64)
         finite = np.isfinite(xyz).all(axis=1) & np.isfinite(var) & (var > 0)
         if not finite.all():
             xyz = np.where(finite[:, None], xyz, 0.0)  # placeholder, masked out below
@@ -138,15 +159,18 @@ class ElevationGrid:
         flat = flat[order]
         z = z[ok][order]
         var = var[ok][order]
+        vp = vp[ok][order]
         t = np.asarray(points.t_ns, dtype=np.int64)[ok][order]
         starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]])
         band_group = self._band_ref[flat[starts]] >= 0
         fused = 0
         # interior cells first, so the wall band below compares with this scan's interior
-        if not band_group.all():
-            fused += self._reduce_and_fuse(flat, z, var, t, starts, ~band_group, None)
-        if band_group.any():
-            fused += self._reduce_and_fuse(flat, z, var, t, starts, band_group, self._band_keep)
+        if not band_group.any():
+            fused += self._reduce_and_fuse(flat, z, var, vp, t, starts, None, None)
+        else:
+            if not band_group.all():
+                fused += self._reduce_and_fuse(flat, z, var, vp, t, starts, ~band_group, None)
+            fused += self._reduce_and_fuse(flat, z, var, vp, t, starts, band_group, self._band_keep)
         return fused
 
     def _band_keep(self, flat: np.ndarray, z: np.ndarray, var: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -158,21 +182,22 @@ class ElevationGrid:
         href, vref = self._h[r], self._var[r]
         known = np.isfinite(href)
         lim_ref = href + self.wall_tol_m + 3.0 * np.sqrt(var + np.where(known, vref, 0.0))
-        keep = z <= np.where(known, np.minimum(lim, lim_ref), lim)
+        keep = known & (z <= np.minimum(lim, lim_ref))
         self.points_wall += int(keep.size - np.count_nonzero(keep))
         return keep
 
-    def _reduce_and_fuse(self, flat, z, var, t, starts, groups, keep_fn) -> int:
+    def _reduce_and_fuse(self, flat, z, var, vp, t, starts, groups, keep_fn) -> int:
         """Per-cell sums over the selected groups of the sorted points, then the cell update."""
-        if not groups.all():
+        if groups is not None and not groups.all():
             sizes = np.diff(np.r_[starts, flat.size])
             pt = np.repeat(groups, sizes)
-            flat, z, var, t = flat[pt], z[pt], var[pt], t[pt]
+            flat, z, var, vp, t = flat[pt], z[pt], var[pt], vp[pt], t[pt]
             starts = np.r_[0, np.cumsum(sizes[groups])[:-1]]
         keep = keep_fn(flat, z, var, starts) if keep_fn is not None else None
         w = 1.0 / var if keep is None else np.where(keep, 1.0 / var, 0.0)
         sw = np.add.reduceat(w, starts)
         swz = np.add.reduceat(w * z, starts)
+        swp = np.add.reduceat(w * vp, starts)
         tmax = np.maximum.reduceat(t, starts)
         cells = flat[starts]
         if keep is None:
@@ -185,18 +210,23 @@ class ElevationGrid:
             zhi = np.maximum.reduceat(np.where(keep, z, -np.inf), starts)
             sel = sw > 0
             if not sel.all():
-                cells, sw, swz, n, zlo, zhi, tmax = (a[sel] for a in (cells, sw, swz, n, zlo, zhi, tmax))
+                cells, sw, swz, swp, n, zlo, zhi, tmax = (a[sel] for a in (cells, sw, swz, swp, n, zlo, zhi, tmax))
         if cells.size == 0:
             return 0
-        return self._fuse_cells(cells, sw, swz, n, zlo, zhi, tmax)
+        return self._fuse_cells(cells, sw, swz, swp, n, zlo, zhi, tmax)
 
-    def _fuse_cells(self, cells, sw, swz, n, zlo, zhi, tmax) -> int:
+    def _fuse_cells(self, cells, sw, swz, swp, n, zlo, zhi, tmax) -> int:
         k = self.k_sigma
         m = swz / sw
-        vs = 1.0 / sw
+        vs = (1.0 + swp) / sw  # 1/S + the (shared) pose variance
+        wm = 1.0 / vs  # weight of this scan's mean
         h = self._h[cells]
         P = self._var[cells]
         new = np.isnan(h)
+        if self.q > 0:
+            last = self._last[cells]
+            dt = np.maximum(tmax - last, 0) * 1e-9
+            P = P + self.q * np.where(last > 0, dt, 0.0)
         with np.errstate(invalid="ignore"):
             dev = np.abs(m - h) / np.sqrt(P + vs)
         consistent = ~new & (dev <= k)
@@ -215,8 +245,8 @@ class ElevationGrid:
         c = cells[consistent]
         if c.size:
             Pc = P[consistent]
-            Pn = 1.0 / (1.0 / Pc + sw[consistent])
-            self._h[c] = Pn * (h[consistent] / Pc + swz[consistent])
+            Pn = 1.0 / (1.0 / Pc + wm[consistent])
+            self._h[c] = Pn * (h[consistent] / Pc + m[consistent] * wm[consistent])
             self._var[c] = Pn
             self._count[c] += n[consistent]
             self._zmin[c] = np.minimum(self._zmin[c], zlo[consistent])
@@ -224,11 +254,16 @@ class ElevationGrid:
             fused += int(n[consistent].sum())
         pend_clear = cells[new | consistent]
         self._clear_pending(pend_clear)
+        self._dep_scan[pend_clear] = -(1 << 30)
 
         # departure: pending accumulator, re-learn after confirm_scans agreeing scans
         c = cells[depart]
         if c.size:
-            md, vsd, swd, swzd = m[depart], vs[depart], sw[depart], swz[depart]
+            md, vsd = m[depart], vs[depart]
+            swd, swzd = wm[depart], md * wm[depart]
+            d_step = md - h[depart]
+            v_step = vsd + P[depart]
+            support = self._neighbour_support(c, d_step, v_step)
             pn = self._p_n[c]
             psw = self._p_sw[c]
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -240,7 +275,10 @@ class ElevationGrid:
             self._p_min[c] = np.minimum(np.where(agree, self._p_min[c], np.inf), zlo[depart])
             self._p_max[c] = np.maximum(np.where(agree, self._p_max[c], -np.inf), zhi[depart])
             self._p_n[c] = np.where(agree, pn + 1, 1)
-            done = self._p_n[c] >= self.confirm_scans
+            self._dep_scan[c] = self.scans
+            self._dep_d[c] = d_step
+            self._dep_var[c] = v_step
+            done = (self._p_n[c] + support) >= self.confirm_scans
             self.points_pending += int(n[depart][~done].sum())
             r = c[done]
             if r.size:
@@ -254,6 +292,29 @@ class ElevationGrid:
                 self._clear_pending(r)
         self.points_fused += fused
         return fused
+
+    _NB = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+    def _neighbour_support(self, c: np.ndarray, d: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """1 where a neighbour of cell c departed by the same step (within k σ) in an earlier
+        scan of the support window (read before this scan's departures are recorded)."""
+        g = self.grid
+        nv = g.nv
+        iu, iv = np.divmod(c, nv)
+        best = np.zeros(c.size, dtype=bool)
+        lo = self.scans - self.support_window_scans
+        k2 = self.k_sigma ** 2
+        for du, dv in self._NB:
+            ju, jv = iu + du, iv + dv
+            inb = (ju >= 0) & (ju < g.nu) & (jv >= 0) & (jv < nv)
+            j = np.where(inb, ju * nv + jv, 0)
+            s = self._dep_scan[j]
+            ok = inb & (s >= lo) & (s < self.scans)
+            if not ok.any():
+                continue
+            dd = d - self._dep_d[j]
+            best |= ok & (dd * dd <= k2 * (v + self._dep_var[j])) & (np.sign(d) == np.sign(self._dep_d[j]))
+        return best.astype(np.int16)
 
     def _clear_pending(self, c: np.ndarray) -> None:
         if c.size:
@@ -276,6 +337,7 @@ class ElevationGrid:
             "count": self._count.reshape(sh).copy(),
             "min_m": self._zmin.reshape(sh).copy(),
             "max_m": self._zmax.reshape(sh).copy(),
+            "pending": (self._p_n > 0).reshape(sh).copy(),
             "last_seen_ns": self._last.reshape(sh).copy(),
         }
 

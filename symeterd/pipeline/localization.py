@@ -28,7 +28,7 @@ from typing import Protocol
 import numpy as np
 
 from .. import geo
-from ..config import GnssConfig, MountsConfig
+from ..config import GnssConfig, LocalizationConfig, MountsConfig
 from ..messages import Event, FixType, GnssFix, ImuSample, Pose, Severity
 from ._events import EventLimiter
 
@@ -507,4 +507,668 @@ class PoseHistory:
         return s.position_m, s.rotation
 
 
-__all__ = ["Localizer", "PoseEstimator", "PoseHistory", "PoseSamples"]
+# ---------------------------------------------------------------------------- the error-state filter
+
+EARTH_RATE_RADPS = 7.2921150e-5  # WGS84 (NIMA TR8350.2)
+
+
+def _skew(v) -> np.ndarray:
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def _rot(q) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _qexp(th) -> np.ndarray:
+    """Quaternion of the rotation vector th (exact)."""
+    a = math.sqrt(th[0] * th[0] + th[1] * th[1] + th[2] * th[2])
+    if a < 1e-12:
+        return np.array([1.0, 0.5 * th[0], 0.5 * th[1], 0.5 * th[2]])
+    s = math.sin(0.5 * a) / a
+    return np.array([math.cos(0.5 * a), s * th[0], s * th[1], s * th[2]])
+
+
+def _qmul(a, b) -> np.ndarray:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
+def _rotvec_of_matrix(m) -> np.ndarray:
+    """Log map of a rotation matrix (rotation vector), robust away from 180°."""
+    c = max(-1.0, min(1.0, 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)))
+    a = math.acos(c)
+    v = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    if a < 1e-9:
+        return 0.5 * v
+    return v * (a / (2.0 * math.sin(a)))
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+# error-state indices
+IP, IV, ITH, IBG, IBA, IL = 0, 3, 6, 9, 12, 15
+
+
+class EskfLocalizer:
+    """Error-state Kalman filter: IMU-driven local-level ENU mechanisation, GNSS/ZUPT/NHC/
+    course/IMU-orientation corrections (docs/localization.md has the equations and tuning).
+
+    Nominal state: position ``p`` and velocity ``v`` of the IMU point (site ENU), attitude
+    ``q`` vehicle -> site, gyro bias ``bg`` and accelerometer bias ``ba`` (vehicle frame), and
+    with ``estimate_lever_arm`` the antenna lever arm ``l`` (vehicle frame). Error state
+    ``[δp, δv, δθ, δbg, δba(, δl)]`` with the attitude error in the site frame:
+    ``R_true = Exp(δθ) R``. Poses are reported for the vehicle origin, ``p − R r_imu``.
+    """
+
+    def __init__(self, mounts: MountsConfig, site: geo.SiteFrame, *, gnss: GnssConfig | None = None,
+                 loc: LocalizationConfig | None = None):
+        self.mounts = mounts
+        self.site = site
+        self.cfg = c = loc or LocalizationConfig()
+        g = gnss or GnssConfig()
+        self._default_std_h = {FixType.RTK_FIXED: g.std_rtk_fixed_m, FixType.RTK_FLOAT: g.std_rtk_float_m,
+                               FixType.DGPS: g.std_dgps_m, FixType.SINGLE: g.std_single_m}
+        self._vertical_factor = g.vertical_factor
+        q_m = geo.mount_quat(mounts.imu.roll_deg, mounts.imu.pitch_deg, mounts.imu.yaw_deg)
+        self._q_m = q_m  # IMU sensor -> vehicle
+        self._q_m_conj = geo.quat_conj(q_m)
+        self._R_m = geo.quat_to_matrix(q_m)
+        self._r_imu = np.array([mounts.imu.x_m, mounts.imu.y_m, mounts.imu.z_m])
+        self._l_cfg = np.array([mounts.gnss.x_m, mounts.gnss.y_m, mounts.gnss.z_m])
+        lat = math.radians(site.lat_deg)
+        self._w_ie = (EARTH_RATE_RADPS * np.array([0.0, math.cos(lat), math.sin(lat)])) if c.earth_rate else np.zeros(3)
+        self._g = np.array([0.0, 0.0, -c.gravity_mps2])
+        self.n = 18 if c.estimate_lever_arm else 15
+        d2r = math.pi / 180.0
+        self._q_gyro = (c.gyro_noise_dps_rthz * d2r) ** 2
+        self._q_acc = c.acc_noise_mps2_rthz ** 2
+        self._q_bg = (c.gyro_bias_rw_dps_rts * d2r) ** 2
+        self._q_ba = c.acc_bias_rw_mps2_rts ** 2
+        self._I3 = np.eye(3)
+        self._F = np.eye(self.n)
+        self._diag_idx = np.arange(IV, IBA + 3)
+        self._q_diag = np.repeat([self._q_acc, self._q_gyro, self._q_bg, self._q_ba], 3)
+        self._ev = EventLimiter("localization")
+        self.counters: dict[str, int] = {}
+        self.selftest = None
+        self.reset()
+
+    # ------------------------------------------------------------------ public
+
+    def reset(self) -> None:
+        self._init_state()
+        for k in ("imu", "gnss", "poses", "imu_rejected", "gnss_rejected", "gnss_no_fix", "gnss_jumps",
+                  "gnss_offsets_accepted", "gnss_used", "zupt", "nhc", "cog", "imu_att_used", "imu_heading_rejected",
+                  "reinit", "diverged", "dead_reckoning_exceeded"):
+            self.counters[k] = 0
+        self._last_imu_ns: int | None = None
+        self._last_gnss_ns: int | None = None
+
+    def _init_state(self) -> None:
+        n = self.n
+        self.p = np.zeros(3)
+        self.v = np.zeros(3)
+        self.q = np.array([1.0, 0.0, 0.0, 0.0])
+        self.bg = np.zeros(3)
+        self.ba = np.zeros(3)
+        self.lever = self._l_cfg - self._r_imu  # IMU point -> antenna, vehicle frame
+        self.P = np.zeros((n, n))
+        self._Phi = np.eye(n)
+        self._Phi_dt = 0.0
+        self._std_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._att_ready = False
+        self._initialised = False
+        self._t: int | None = None  # filter time
+        self._prev_w: np.ndarray | None = None
+        self._prev_f: np.ndarray | None = None
+        self._win_w: list[np.ndarray] = []
+        self._win_f: list[np.ndarray] = []
+        self._static_n = 0
+        self._static_sum_f = np.zeros(3)
+        self._static_sum_w = np.zeros(3)
+        self._first_imu_ns: int | None = None
+        self._q_imu_vehicle: np.ndarray | None = None  # latest IMU orientation output, vehicle -> site
+        self._pending: list[GnssFix] = []
+        self._last_fix_ns: int | None = None
+        self._last_fix: GnssFix | None = None
+        self._fix_type = FixType.NONE
+        self._rejects: list[np.ndarray] = []
+        self._in_outage = False
+        self._n_imu_since = 0
+        self._next_att_ns = 0
+        self._w_last = np.zeros(3)
+        self._nis_recent: list[float] = []
+
+    @property
+    def initialised(self) -> bool:
+        return self._initialised
+
+    def status(self) -> dict:
+        st = "tracking" if self._initialised and not self._in_outage else (
+            "dead_reckoning" if self._initialised else ("levelled" if self._att_ready else "waiting"))
+        out = {"state": st, "ok": self._initialised and not self._in_outage, "fix": self._fix_type.label,
+               "counters": dict(self.counters)}
+        if self._initialised:
+            sd = np.sqrt(np.maximum(np.diag(self.P), 0.0))
+            out["pos_std_m"] = [round(float(x), 4) for x in sd[0:3]]
+            out["att_std_deg"] = [round(math.degrees(float(x)), 3) for x in sd[6:9]]
+            out["gyro_bias_dps"] = [round(math.degrees(float(x)), 4) for x in self.bg]
+            out["acc_bias_mps2"] = [round(float(x), 4) for x in self.ba]
+            if self.n > 15:
+                out["lever_arm_m"] = [round(float(x), 4) for x in self.lever + self._r_imu]
+                out["lever_arm_std_m"] = [round(float(x), 4) for x in sd[15:18]]
+        if self.selftest is not None:
+            out["selftests"] = self.selftest.results()
+        return out
+
+    def update(self, msg: object) -> list[Pose | Event]:
+        out: list[Pose | Event] = []
+        if isinstance(msg, ImuSample):
+            self._on_imu(msg, out)
+        elif isinstance(msg, GnssFix):
+            self._on_gnss(msg, out)
+        if self.selftest is not None:
+            self.selftest.update(msg, self, out)
+        return out
+
+    # ------------------------------------------------------------------ IMU
+
+    def _reject_imu(self, t: int, out: list, kind: str, message: str, **data) -> None:
+        self.counters["imu_rejected"] += 1
+        self._ev.make(t, kind, Severity.WARNING, message, out, **data)
+
+    def _on_imu(self, s: ImuSample, out: list) -> None:
+        self.counters["imu"] += 1
+        t = int(s.t_ns)
+        if self._last_imu_ns is not None and t <= self._last_imu_ns:
+            self._reject_imu(t, out, "imu_time_backwards",
+                             f"IMU sample time went backwards by {(self._last_imu_ns - t) * 1e-6:.1f} ms; sample ignored")
+            return
+        if s.acc_mps2 is None or s.gyro_radps is None:
+            self._reject_imu(t, out, "imu_no_inertial",
+                             "IMU samples carry no calibrated acc/gyro; configure the MTi output to calibrated data")
+            return
+        acc = np.asarray(s.acc_mps2, dtype=float)
+        gyr = np.asarray(s.gyro_radps, dtype=float)
+        q = None if s.quat_enu_wxyz is None else np.asarray(s.quat_enu_wxyz, dtype=float)
+        if not (_finite_vec(acc, 3) and _finite_vec(gyr, 3)) or (q is not None and not _finite_vec(q, 4)):
+            self._reject_imu(t, out, "imu_invalid", "IMU sample with NaN/inf values ignored (check the serial link)")
+            return
+        if float(np.max(np.abs(acc))) > 100.0 or float(np.max(np.abs(gyr))) > 20.0:
+            self._reject_imu(t, out, "imu_invalid", "IMU sample with absurd acc/gyro values ignored",
+                             acc=acc.tolist(), gyro=gyr.tolist())
+            return
+        if q is not None:
+            nq = float(np.linalg.norm(q))
+            if abs(nq - 1.0) > 0.05:
+                self._reject_imu(t, out, "imu_invalid", f"IMU orientation is not a unit quaternion (norm {nq:.3f}); ignored")
+                return
+            self._q_imu_vehicle = geo.quat_normalize(_qmul(q / nq, self._q_m_conj))
+        self._last_imu_ns = t
+        R_m = self._R_m
+        w = R_m @ gyr
+        f = R_m @ acc
+        self._win_w.append(w)
+        self._win_f.append(f)
+        if len(self._win_w) > 25:
+            del self._win_w[0], self._win_f[0]
+        if not self._att_ready:
+            self._try_level(t, w, f, out)
+            self._prev_w, self._prev_f = w, f
+            return
+        dt = (t - self._t) * _NS
+        if dt > 0.5:  # IMU gap: integrating across it would be fiction
+            self._ev.always(t, "imu_gap", Severity.WARNING,
+                            f"No IMU data for {dt:.1f} s; localization re-initialised", gap_s=dt)
+            self._reinit(t, out, count=False)
+            self._prev_w, self._prev_f = w, f
+            return
+        self._propagate(dt, 0.5 * (w + self._prev_w), 0.5 * (f + self._prev_f))
+        self._prev_w, self._prev_f = w, f
+        self._t = t
+        self._n_imu_since += 1
+        # pending GNSS fixes whose time the IMU has now reached
+        while self._pending and self._pending[0].t_ns <= t:
+            self._apply_fix(self._pending.pop(0), out)
+        if not self._initialised:
+            return
+        if self._n_imu_since % 10 == 0:
+            self._zupt_or_nhc()
+        if self.cfg.fuse_imu_orientation and self._q_imu_vehicle is not None and t >= self._next_att_ns:
+            self._next_att_ns = t + int(1e9 / self.cfg.imu_orientation_hz)
+            self._imu_attitude_update(t, out)
+        if self._n_imu_since % 10 == 5 and self._check_divergence(t, out):
+            return
+        self._emit_pose(t, out)
+
+    def _try_level(self, t: int, w: np.ndarray, f: np.ndarray, out: list) -> None:
+        """Roll/pitch from gravity while static (heading from the IMU orientation output)."""
+        c = self.cfg
+        if self._first_imu_ns is None:
+            self._first_imu_ns = t
+        still = (len(self._win_f) >= 10 and float(np.max(np.std(np.array(self._win_f), axis=0))) < c.zupt_acc_std_mps2
+                 and float(np.linalg.norm(np.mean(np.array(self._win_w), axis=0))) < math.radians(max(c.zupt_gyro_dps, 0.5))
+                 and abs(float(np.linalg.norm(f)) - c.gravity_mps2) < 0.5)
+        if still:
+            self._static_n += 1
+            self._static_sum_f += f
+            self._static_sum_w += w
+        else:
+            self._static_n = 0
+            self._static_sum_f[:] = 0.0
+            self._static_sum_w[:] = 0.0
+        need = max(10, int(c.init_static_s * 100))
+        d2r = math.pi / 180
+        if self._static_n >= need:
+            fm = self._static_sum_f / self._static_n
+            roll = math.atan2(fm[1], fm[2])
+            pitch = math.atan2(-fm[0], math.hypot(fm[1], fm[2]))
+            if self._q_imu_vehicle is not None:
+                _, _, yaw = geo.quat_to_euler(self._q_imu_vehicle)
+                yaw, yaw_std = float(yaw), c.init_heading_std_deg * d2r
+            else:
+                yaw, yaw_std = 0.0, math.pi  # heading comes from the course over ground
+            self.q = geo.euler_to_quat(roll, pitch, yaw)
+            R = _rot(self.q)
+            self.bg = self._static_sum_w / self._static_n - R.T @ self._w_ie
+            tilt_std = max(c.init_acc_bias_std_mps2 / c.gravity_mps2, 1e-4)
+            bg_std = max(c.gyro_noise_dps_rthz * d2r / math.sqrt(c.init_static_s), 0.02 * d2r)
+            self._set_att_cov(tilt_std, yaw_std, bg_std)
+        elif t - self._first_imu_ns > 3e9 and self._q_imu_vehicle is not None:
+            self.q = self._q_imu_vehicle.copy()  # moving at start-up: take the IMU's own attitude
+            self._set_att_cov(math.radians(c.imu_tilt_std_deg), c.init_heading_std_deg * d2r,
+                              c.init_gyro_bias_std_dps * d2r)
+        else:
+            return
+        self._att_ready = True
+        self._t = t
+        self._yaw_known = self._q_imu_vehicle is not None
+
+    def _set_att_cov(self, tilt_std: float, yaw_std: float, bg_std: float) -> None:
+        c = self.cfg
+        P = np.zeros((self.n, self.n))
+        P[ITH, ITH] = P[ITH + 1, ITH + 1] = tilt_std ** 2
+        P[ITH + 2, ITH + 2] = yaw_std ** 2
+        P[IBG:IBG + 3, IBG:IBG + 3] = np.eye(3) * bg_std ** 2
+        P[IBA:IBA + 3, IBA:IBA + 3] = np.eye(3) * c.init_acc_bias_std_mps2 ** 2
+        P[IP:IP + 3, IP:IP + 3] = np.eye(3) * 100.0
+        P[IV:IV + 3, IV:IV + 3] = np.eye(3) * 1.0
+        if self.n > 15:
+            P[IL:IL + 3, IL:IL + 3] = np.eye(3) * 0.5 ** 2
+        self.P = P
+
+    def _propagate(self, dt: float, w: np.ndarray, f: np.ndarray) -> None:
+        R = _rot(self.q)
+        w_ie = self._w_ie
+        wb = w - self.bg - R.T @ w_ie
+        fb = f - self.ba
+        fn = R @ fb
+        a = fn + self._g - 2.0 * np.cross(w_ie, self.v)
+        self.p = self.p + self.v * dt + 0.5 * dt * dt * a
+        self.v = self.v + a * dt
+        q = _qmul(self.q, _qexp(wb * dt))
+        self.q = q / math.sqrt(float(q @ q))
+        self._w_last = wb
+        # transition matrix Φ = I + F dt, accumulated over a few samples (Φ_k ... Φ_1) and applied
+        # to P at once (_flush_cov): the noise added over the batch is Q·Σdt, exact to first order
+        F = self._F
+        F[IP:IP + 3, IV:IV + 3] = self._I3 * dt
+        F[IV:IV + 3, ITH:ITH + 3] = -_skew(fn) * dt
+        F[IV:IV + 3, IBA:IBA + 3] = -R * dt
+        F[ITH:ITH + 3, ITH:ITH + 3] = self._I3 - _skew(w_ie) * dt
+        F[ITH:ITH + 3, IBG:IBG + 3] = -R * dt
+        self._Phi = F @ self._Phi
+        self._Phi_dt += dt
+        if self._Phi_dt >= 0.05:
+            self._flush_cov()
+
+    def _flush_cov(self) -> None:
+        dt = self._Phi_dt
+        if dt <= 0.0:
+            return
+        Phi = self._Phi
+        P = Phi @ self.P @ Phi.T
+        P[self._diag_idx, self._diag_idx] += self._q_diag * dt
+        self.P = P
+        self._Phi = np.eye(self.n)
+        self._Phi_dt = 0.0
+
+    # ------------------------------------------------------------------ corrections
+
+    def _correct(self, r: np.ndarray, H: np.ndarray, Rm: np.ndarray, gate: float | None = None) -> tuple[bool, float]:
+        """Kalman update with residual r = z − h(x); False (nothing changed) if gated out."""
+        self._flush_cov()
+        self._std_cache = None
+        P = self.P
+        PHt = P @ H.T
+        S = H @ PHt + Rm
+        try:
+            Si = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            return False, math.inf
+        nis = float(r @ Si @ r)
+        if gate is not None and nis > gate:
+            return False, nis
+        K = PHt @ Si
+        dx = K @ r
+        IKH = np.eye(self.n) - K @ H
+        self.P = IKH @ P @ IKH.T + K @ Rm @ K.T
+        self._inject(dx)
+        return True, nis
+
+    def _inject(self, dx: np.ndarray) -> None:
+        self.p = self.p + dx[IP:IP + 3]
+        self.v = self.v + dx[IV:IV + 3]
+        q = _qmul(_qexp(dx[ITH:ITH + 3]), self.q)
+        self.q = q / math.sqrt(float(q @ q))
+        self.bg = self.bg + dx[IBG:IBG + 3]
+        self.ba = self.ba + dx[IBA:IBA + 3]
+        if self.n > 15:
+            self.lever = self.lever + dx[IL:IL + 3]
+
+    def _zupt_or_nhc(self) -> None:
+        c = self.cfg
+        R = _rot(self.q)
+        W = np.array(self._win_w)
+        Fw = np.array(self._win_f)
+        fix_speed = None
+        if self._last_fix is not None and self._t - self._last_fix_ns < 0.15e9 and math.isfinite(self._last_fix.speed_mps):
+            fix_speed = self._last_fix.speed_mps
+        speed = float(np.linalg.norm(self.v))
+        slow = (fix_speed is not None and fix_speed < c.zupt_speed_mps and speed < 3 * c.zupt_speed_mps + 0.05) or (
+            fix_speed is None and speed < c.zupt_speed_mps)
+        wm = W.mean(axis=0)
+        a_mean = R @ (Fw.mean(axis=0) - self.ba) + self._g  # mean kinematic acceleration over the window
+        quiet = (float(np.linalg.norm(wm - self.bg - R.T @ self._w_ie)) < math.radians(c.zupt_gyro_dps)
+                 and float(np.max(Fw.std(axis=0))) < c.zupt_acc_std_mps2
+                 and float(np.linalg.norm(a_mean[:2])) < 0.1)
+        n = self.n
+        if slow and quiet and c.zupt_speed_mps > 0:
+            self.counters["zupt"] += 1
+            H = np.zeros((6, n))
+            H[0:3, IV:IV + 3] = np.eye(3)
+            H[3:6, IBG:IBG + 3] = np.eye(3)
+            r = np.concatenate([-self.v, wm - R.T @ self._w_ie - self.bg])
+            s_w = math.radians(max(c.gyro_noise_dps_rthz * 3.0, 0.02))
+            Rm = np.diag([c.zupt_std_mps ** 2] * 3 + [s_w ** 2] * 3)
+            self._correct(r, H, Rm, gate=100.0)
+            return
+        if c.nhc_std_mps <= 0:
+            return
+        # rear axle has no lateral / vertical speed in the vehicle frame
+        # (lateral only: on a ramp's onset the front axle climbs first and the rear axle moves
+        # along the body's z axis, so a vertical constraint would be wrong)
+        vb = R.T @ self.v - np.cross(self._w_last, self._r_imu)
+        H = np.zeros((1, n))
+        H[0, IV:IV + 3] = R.T[1]
+        H[0, ITH:ITH + 3] = (R.T @ _skew(self.v))[1]
+        Rm = np.array([[c.nhc_std_mps ** 2]])
+        ok, _ = self._correct(-vb[1:2], H, Rm, gate=50.0)
+        if ok:
+            self.counters["nhc"] += 1
+
+    def _imu_attitude_update(self, t: int, out: list) -> None:
+        c = self.cfg
+        R = _rot(self.q)
+        Rz = _rot(self._q_imu_vehicle)
+        e = _rotvec_of_matrix(Rz @ R.T)  # site-frame attitude residual
+        n = self.n
+        H = np.zeros((2, n))
+        H[0, ITH] = H[1, ITH + 1] = 1.0
+        st = math.radians(c.imu_tilt_std_deg)
+        ok, _ = self._correct(e[0:2], H, np.eye(2) * st * st, gate=25.0)
+        if ok:
+            self.counters["imu_att_used"] += 1
+        H = np.zeros((1, n))
+        H[0, ITH + 2] = 1.0
+        sh = math.radians(c.imu_heading_std_deg)
+        ok, nis = self._correct(e[2:3], H, np.array([[sh * sh]]), gate=10.83)
+        if not ok:
+            self.counters["imu_heading_rejected"] += 1
+            self._ev.make(t, "imu_heading_rejected", Severity.INFO,
+                          f"IMU (magnetic) heading disagrees with the filter by {math.degrees(e[2]):.1f}°; not used "
+                          "(steel walls nearby?)", out, residual_deg=round(math.degrees(e[2]), 2))
+
+    # ------------------------------------------------------------------ GNSS
+
+    def _reject_gnss(self, t: int, out: list, kind: str, message: str, **data) -> None:
+        self.counters["gnss_rejected"] += 1
+        self._ev.make(t, kind, Severity.WARNING, message, out, **data)
+
+    def _std_of(self, f: GnssFix) -> np.ndarray:
+        d = self._default_std_h.get(f.fix, self._default_std_h[FixType.SINGLE])
+        e = f.std_east_m if math.isfinite(f.std_east_m) and f.std_east_m > 0 else d
+        n = f.std_north_m if math.isfinite(f.std_north_m) and f.std_north_m > 0 else d
+        u = f.std_up_m if math.isfinite(f.std_up_m) and f.std_up_m > 0 else self._vertical_factor * max(e, n)
+        return np.array([e, n, u], dtype=float)
+
+    def _on_gnss(self, f: GnssFix, out: list) -> None:
+        self.counters["gnss"] += 1
+        t = int(f.t_ns)
+        if self._last_gnss_ns is not None and t <= self._last_gnss_ns:
+            self._reject_gnss(t, out, "gnss_time_backwards",
+                              f"GNSS fix time went backwards by {(self._last_gnss_ns - t) * 1e-6:.1f} ms; fix ignored")
+            return
+        if f.fix == FixType.NONE:
+            self.counters["gnss_no_fix"] += 1
+            self._last_gnss_ns = t
+            return
+        vals = (f.lat_deg, f.lon_deg, f.alt_msl_m, f.geoid_sep_m)
+        if not all(math.isfinite(v) for v in vals) or abs(f.lat_deg) > 90 or abs(f.lon_deg) > 180 or abs(f.height_m) > 10_000:
+            self._reject_gnss(t, out, "gnss_invalid", "GNSS fix with NaN/inf or impossible coordinates ignored")
+            return
+        p_ant = np.asarray(self.site.geodetic_to_enu(f.lat_deg, f.lon_deg, f.height_m), dtype=float)
+        dist = float(np.linalg.norm(p_ant))
+        if dist > 20_000.0:
+            self._reject_gnss(t, out, "gnss_far_from_site",
+                              f"GNSS position is {dist / 1000:.1f} km from the silo datum; check the silo datum in the config",
+                              distance_m=dist)
+            return
+        self._last_gnss_ns = t
+        if not self._att_ready:
+            return
+        if t > self._t:  # the IMU has not reached the fix's time yet
+            self._pending.append(f)
+            if len(self._pending) > 10:
+                self._pending.pop(0)
+            return
+        self._apply_fix(f, out)
+
+    def _apply_fix(self, f: GnssFix, out: list) -> None:
+        c = self.cfg
+        t = int(f.t_ns)
+        self._flush_cov()
+        back = (self._t - t) * _NS
+        if back > c.gnss_max_age_s:
+            self._reject_gnss(t, out, "gnss_late", f"GNSS fix arrived {back:.2f} s late; ignored", late_s=back)
+            return
+        p_ant = np.asarray(self.site.geodetic_to_enu(f.lat_deg, f.lon_deg, f.height_m), dtype=float)
+        std = self._std_of(f)
+        R = _rot(self.q)
+        Rl = R @ self.lever
+        if not self._initialised:
+            if not self._yaw_known:
+                if not (math.isfinite(f.speed_mps) and f.speed_mps > c.cog_min_speed_mps):
+                    return
+                r_, p_, _ = geo.quat_to_euler(self.q)
+                yaw = geo.azimuth_to_enu_yaw_rad(f.course_deg)  # assume driving forward at start-up
+                self.q = geo.euler_to_quat(float(r_), float(p_), yaw)
+                self.P[ITH + 2, ITH + 2] = math.radians(10.0) ** 2
+                self._yaw_known = True
+                R = _rot(self.q)
+                Rl = R @ self.lever
+            self.p = p_ant - Rl
+            self.v = np.zeros(3)
+            if math.isfinite(f.speed_mps) and math.isfinite(f.course_deg):
+                a = math.radians(f.course_deg)
+                self.v = np.array([f.speed_mps * math.sin(a), f.speed_mps * math.cos(a), 0.0])
+            self.P[0:6, :] = 0.0  # position and velocity were unknown: no correlations yet
+            self.P[:, 0:6] = 0.0
+            self.P[IP:IP + 3, IP:IP + 3] = np.diag(std ** 2) + 1e-4
+            self.P[IV:IV + 3, IV:IV + 3] = np.eye(3) * 0.1 ** 2
+            self._initialised = True
+            self._fix_type = f.fix
+            self._last_fix_ns, self._last_fix = t, f
+            self._ev.always(t, "localization_ready", Severity.INFO,
+                            f"Localization ready ({f.fix.label}); poses are being produced", out, fix=f.fix.label)
+            return
+        self.counters["gnss"] += 0
+        v_ant = self.v + R @ np.cross(self._w_last, self.lever)
+        h = self.p + Rl - v_ant * back
+        r = p_ant - h
+        n = self.n
+        H = np.zeros((3, n))
+        H[:, IP:IP + 3] = np.eye(3)
+        H[:, ITH:ITH + 3] = -_skew(Rl)
+        if n > 15:
+            H[:, IL:IL + 3] = R
+        Rm = np.diag(std ** 2)
+        ok, nis = self._correct(r, H, Rm, gate=c.gnss_chi2_gate)
+        if not ok:
+            self.counters["gnss_jumps"] += 1
+            self._rejects.append(r)
+            if self._consistent_offset():
+                # a persistent offset (e.g. RTK fixed -> float re-anchoring): accept it
+                off = np.mean(np.array(self._rejects), axis=0)
+                self.P[IP:IP + 3, IP:IP + 3] += np.diag(off ** 2 + std ** 2)
+                self._correct(r, H, Rm)
+                self.counters["gnss_offsets_accepted"] += 1
+                self._ev.always(t, "gnss_offset_accepted", Severity.WARNING,
+                                f"GNSS position moved {float(np.linalg.norm(off)):.2f} m and stayed there "
+                                f"({len(self._rejects)} fixes); accepted as the new reference", out,
+                                offset_m=[round(float(x), 3) for x in off])
+                self._rejects = []
+            elif len(self._rejects) >= 5 * c.gnss_confirm_count:
+                self._ev.always(t, "gnss_reinit", Severity.WARNING,
+                                "GNSS fixes have disagreed with the filter for too long; localization re-initialised", out)
+                self._reinit(t, out)
+            else:
+                self.counters["gnss_rejected"] += 1
+                self._ev.make(t, "gnss_jump", Severity.WARNING,
+                              f"GNSS position jumped {float(np.linalg.norm(r)):.2f} m from the prediction "
+                              f"(chi² {nis:.0f} > {c.gnss_chi2_gate:g}); fix ignored", out,
+                              jump_m=round(float(np.linalg.norm(r)), 3), nis=round(nis, 1))
+            return
+        self._rejects = []
+        self.counters["gnss_used"] += 1
+        self._nis_recent.append(nis)
+        if len(self._nis_recent) > 100:
+            del self._nis_recent[0]
+        if self._in_outage:
+            self._in_outage = False
+            self._ev.always(t, "gnss_recovered", Severity.INFO,
+                            f"GNSS fix back ({f.fix.label}) after {(t - self._last_fix_ns) * _NS:.1f} s", out)
+        if f.fix != self._fix_type:
+            self._fix_type = f.fix
+        self._last_fix_ns, self._last_fix = t, f
+        self._course_update(f)
+
+    def _consistent_offset(self) -> bool:
+        k = self.cfg.gnss_confirm_count
+        if len(self._rejects) < k:
+            return False
+        rs = np.array(self._rejects[-k:])
+        return float(np.max(np.linalg.norm(rs - rs.mean(axis=0), axis=1))) < 0.25 + 0.2 * float(np.linalg.norm(rs.mean(axis=0)))
+
+    def _course_update(self, f: GnssFix) -> None:
+        """Heading from the course over ground while driving straight, until it is well known."""
+        c = self.cfg
+        if not (math.isfinite(f.speed_mps) and math.isfinite(f.course_deg)) or f.speed_mps < c.cog_min_speed_mps:
+            return
+        if self.P[ITH + 2, ITH + 2] < math.radians(1.0) ** 2 or abs(self._w_last[2]) > math.radians(2.0):
+            return
+        R = _rot(self.q)
+        a = math.radians(f.course_deg)
+        v_ant = np.array([f.speed_mps * math.sin(a), f.speed_mps * math.cos(a), 0.0])
+        v_o = v_ant - R @ np.cross(self._w_last, self.lever + self._r_imu)
+        yaw_v = math.atan2(v_o[1], v_o[0])
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        if math.cos(yaw_v - yaw) < 0:  # reversing: the course is behind the vehicle
+            yaw_v += math.pi
+        r = _wrap(yaw_v - yaw)
+        H = np.zeros((1, self.n))
+        H[0, ITH + 2] = 1.0
+        s = math.atan2(0.03, f.speed_mps) + math.radians(0.5)
+        ok, _ = self._correct(np.array([r]), H, np.array([[s * s]]))
+        if ok:
+            self.counters["cog"] += 1
+
+    # ------------------------------------------------------------------ output and health
+
+    def _check_divergence(self, t: int, out: list) -> bool:
+        bad = not (np.all(np.isfinite(self.p)) and np.all(np.isfinite(self.v)) and np.all(np.isfinite(self.P)))
+        bad = bad or float(np.linalg.norm(self.v)) > 30.0 or float(np.linalg.norm(self.bg)) > math.radians(10.0)
+        bad = bad or float(np.linalg.norm(self.ba)) > 2.0 or float(np.trace(self.P[0:3, 0:3])) > 1e6
+        if bad:
+            self.counters["diverged"] += 1
+            self._ev.always(t, "localization_diverged", Severity.ERROR,
+                            "Localization diverged (implausible velocity, biases or covariance); re-initialising", out)
+            self._reinit(t, out)
+        return bad
+
+    def _reinit(self, t: int, out: list, count: bool = True) -> None:
+        if count:
+            self.counters["reinit"] += 1
+        self._init_state()
+
+    def _emit_pose(self, t: int, out: list) -> None:
+        c = self.cfg
+        R = _rot(self.q)
+        age = (t - self._last_fix_ns) * _NS if self._last_fix_ns is not None else math.inf
+        fix = self._fix_type
+        if age > 1.0 and not self._in_outage:
+            self._in_outage = True
+            self._ev.always(t, "gnss_outage", Severity.WARNING,
+                            "No usable GNSS fix; dead reckoning on the IMU with growing uncertainty", out)
+        if age > c.max_dead_reckoning_s:
+            if fix != FixType.NONE:
+                self.counters["dead_reckoning_exceeded"] += 1
+                self._ev.always(t, "dead_reckoning_exceeded", Severity.WARNING,
+                                f"No GNSS fix for {age:.0f} s; poses are marked 'no fix' and not mapped", out)
+            fix = self._fix_type = FixType.NONE
+        Rr = R @ self._r_imu
+        pos = self.p - Rr
+        w = self._w_last
+        r = self._r_imu
+        vel = self.v - R @ np.array([w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2], w[0] * r[1] - w[1] * r[0]])
+        if self._std_cache is None or self._n_imu_since % 5 == 0:
+            self._flush_cov()
+            P = self.P
+            S = _skew(Rr)
+            Pp = P[0:3, 0:3] + S @ P[6:9, 6:9] @ S.T  # origin = p − R r: δ = δp + [R r]× δθ
+            pos_std = np.sqrt(np.maximum(np.diag(Pp), 0.0))
+            Pb = R.T @ P[6:9, 6:9] @ R
+            att_std = np.sqrt(np.array([max(Pb[0, 0], 0.0), max(Pb[1, 1], 0.0), max(P[8, 8], 0.0)]))
+            self._std_cache = (pos_std, att_std)
+        pos_std, att_std = self._std_cache
+        q = self.q if self.q[0] >= 0 else -self.q
+        self.counters["poses"] += 1
+        out.append(Pose(t, pos, q.copy(), vel, pos_std.copy(), att_std.copy(), fix))
+
+
+def make_localizer(cfg) -> "PoseEstimator":
+    """The pose estimator the config asks for (``[localization] estimator``)."""
+    site = geo.SiteFrame(cfg.silo.datum_lat_deg, cfg.silo.datum_lon_deg, cfg.silo.datum_h_m)
+    loc = getattr(cfg, "localization", None) or LocalizationConfig()
+    if loc.estimator == "simple":
+        return Localizer(cfg.mounts, site, gnss=cfg.gnss)
+    est = EskfLocalizer(cfg.mounts, site, gnss=cfg.gnss, loc=loc)
+    if loc.selftests:
+        from .selftest import SelfTests
+
+        est.selftest = SelfTests(cfg.mounts, loc)
+    return est
+
+
+__all__ = ["EskfLocalizer", "Localizer", "PoseEstimator", "PoseHistory", "PoseSamples", "make_localizer"]

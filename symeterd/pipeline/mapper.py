@@ -18,11 +18,11 @@ from .. import geo
 from ..config import Config, MountConfig
 from ..messages import Event, FixType, LidarScan, MapSnapshot, Pose, Severity
 from ._events import EventLimiter
-from .compaction import PassCounter
+from .compaction import CompactionState, PassCounter
 from .elevation import ElevationGrid
 from .localization import PoseHistory
-from .scan_points import scan_to_points
-from .volume import compute_volume
+from .scan_points import BodyMask, scan_to_points
+from .volume import FloorModel, compute_volume, volume_between
 
 
 class Mapper:
@@ -49,8 +49,16 @@ class Mapper:
         self.min_fix = FixType(min_fix)
         self.scan_timeout_ns = int(scan_timeout_s * 1e9)
         self.poses = PoseHistory(pose_capacity, int(max_pose_gap_s * 1e9))
-        self.elevation = ElevationGrid(self.grid)
+        mc = cfg.mapping
+        self.elevation = ElevationGrid(
+            self.grid, k_sigma=mc.k_sigma, confirm_scans=mc.confirm_scans, wall_margin_m=mc.wall_margin_m,
+            wall_tol_m=mc.wall_tol_m, process_noise_m2_per_s=mc.process_noise_m2_per_s)
+        self.body = BodyMask.from_config(mc)
+        self.floor = FloorModel.plane(self.grid)
+        self._session_base: np.ndarray | None = None  # surface at the start of the session
+        self._pose_var_sum = 0.0  # Σ over fused scans of their mean vertical pose variance
         self.passes = PassCounter(self.grid, cfg.tractor)
+        self.compaction = CompactionState(self.grid, cfg.compaction)
         self._pending: collections.deque[LidarScan] = collections.deque(maxlen=max_pending_scans)
         self._ev = EventLimiter("pipeline")
         self._seq = 0
@@ -58,11 +66,24 @@ class Mapper:
         self.counters: dict[str, int] = {k: 0 for k in (
             "poses", "poses_low_fix", "poses_out_of_order", "scans", "scans_fused", "scans_dropped_no_pose",
             "scans_dropped_overflow", "scans_unknown_lidar", "points_fused", "points_outside_grid",
-            "points_wall", "cells_relearnt")}
+            "points_wall", "cells_relearnt", "scans_refused_pose", "points_dust", "points_body")}
+
+    def set_floor(self, floor: FloorModel) -> None:
+        """The floor the volume is measured from (a stored empty-silo survey, or the plane)."""
+        self.floor = floor
+
+    def reset_map(self) -> None:
+        """Forget the surface (an empty-silo survey starts from nothing)."""
+        self.elevation.reset()
+        self.compaction.reset_layers()
+        self._session_base = None
+        self._pose_var_sum = 0.0
 
     def reset_passes(self) -> None:
-        """A new packing session: passes start from zero (the surface map is kept)."""
+        """A new packing session: passes start from zero (the surface map and layers are kept)."""
         self.passes.reset()
+        self.compaction.reset_session(self._newest_ns)
+        self._session_base = self.elevation.snapshot_arrays()["height_m"]
 
     def update(self, msg: object) -> list[Event]:
         out: list[Event] = []
@@ -84,6 +105,7 @@ class Mapper:
             return
         self.counters["poses"] += 1
         self.passes.update(pose)
+        self.compaction.on_pose(int(pose.t_ns), self.passes.last_moved, self.passes.last_new_cells)
         self._flush(out)
 
     def _on_scan(self, scan: LidarScan, out: list) -> None:
@@ -131,10 +153,24 @@ class Mapper:
                           f"Scan from lidar '{scan.lidar}' has no [mounts.{scan.lidar}] in the config; ignored", out)
             return
         lidar = getattr(self.cfg, scan.lidar, self.cfg.lidar)
-        pts = scan_to_points(scan, self.poses, mount, lidar.min_range_m, lidar.max_range_m)
+        mc = self.cfg.mapping
+        pts = scan_to_points(scan, self.poses, mount, lidar.min_range_m, lidar.max_range_m,
+                             body=self.body, dust_jump_m=mc.dust_jump_m)
         if pts is None:  # older than the history or across a pose gap
             self._drop(scan, out, "the pose history does not cover them")
             return
+        self.counters["points_dust"] += pts.n_dust
+        self.counters["points_body"] += pts.n_body
+        if (pts.pose_std_up_m > mc.max_pose_std_up_m
+                or pts.pose_att_std_rad > np.radians(mc.max_pose_att_std_deg)):
+            self.counters["scans_refused_pose"] += 1
+            self._ev.make(int(scan.t_ns), "scan_refused_pose", Severity.WARNING,
+                          f"Lidar scans refused: pose too uncertain (height ±{pts.pose_std_up_m:.3f} m, "
+                          f"attitude ±{np.degrees(pts.pose_att_std_rad):.2f}°); is RTK fixed?", out,
+                          refused_total=self.counters["scans_refused_pose"])
+            return
+        if len(pts) and pts.var_pose is not None:
+            self._pose_var_sum += float(np.mean(pts.var_pose))
         e = self.elevation
         before = (e.points_outside, e.points_wall, e.cells_relearnt)
         fused = e.update(pts)
@@ -149,7 +185,17 @@ class Mapper:
     def snapshot(self) -> MapSnapshot:
         """Immutable copies of all layers plus the volume, the latest pose and the counters."""
         a = self.elevation.snapshot_arrays()
-        vol = compute_volume(a["height_m"], a["variance_m2"], self.grid)
+        n_fused = max(self.counters["scans_fused"], 1)
+        common = float(np.sqrt(self._pose_var_sum / n_fused))
+        vol = compute_volume(a["height_m"], a["variance_m2"], self.grid, floor=self.floor, common_std_m=common,
+                             gap_fill_cells=int(round(self.cfg.mapping.gap_fill_m / self.grid.cell_m)))
+        vol_session = None
+        if self._session_base is not None:
+            vol_session = volume_between(a["height_m"], a["variance_m2"], self._session_base, self.grid,
+                                         floor=self.floor)
+        self.compaction.on_surface(a["height_m"], self._newest_ns)
+        comp = self.compaction.arrays()
+        summary = self.compaction.summary(self._newest_ns)
         self._seq += 1
         arrays = {
             "height_m": a["height_m"].astype(np.float32),
@@ -157,12 +203,18 @@ class Mapper:
             "count": a["count"].astype(np.int32),
             "passes": self.passes.passes.copy(),
             "last_seen_ns": a["last_seen_ns"],
+            "min_m": a["min_m"].astype(np.float32),
+            "max_m": a["max_m"].astype(np.float32),
+            "floor_m": self.floor.z.astype(np.float32),
         }
+        arrays.update(comp)
         for arr in arrays.values():
             arr.flags.writeable = False
         return MapSnapshot(
             t_ns=self._newest_ns, seq=self._seq, grid=self.grid, volume=vol, pose=self.poses.latest(),
-            scans=self.counters["scans_fused"], points=self.counters["points_fused"], **arrays,
+            scans=self.counters["scans_fused"], points=self.counters["points_fused"], compaction=summary,
+            floor_source=self.floor.source, volume_session=vol_session,
+            scans_refused=self.counters["scans_refused_pose"], **arrays,
         )
 
     def status(self) -> dict:

@@ -16,6 +16,15 @@ Height variance of each point (first order, errors independent):
 
 σ_r(r) is the Hokuyo UTM-30LX accuracy, ±30 mm up to 10 m and ±50 mm beyond, used as 1-sigma.
 Horizontal errors are not mapped into height (they matter only on steep faces).
+
+The pose part of σ_z² (position and attitude terms) is also returned on its own
+(``Points.var_pose``): it is common to all points of a scan near one another (one pose error
+moves them together), so the grid must not average it down over the points of a scan.
+
+Dropped before the transform: error codes / no return (NaN), ranges outside [min, max],
+isolated spurious returns (dust: a return nearer than *both* neighbours by more than
+``dust_jump_m`` — a puff is a few centimetres across, so it is one beam wide at these ranges),
+and returns inside the tractor's own body box (:class:`BodyMask`, vehicle frame).
 """
 
 from __future__ import annotations
@@ -36,8 +45,13 @@ class Points:
     """Points of one scan in the site frame."""
 
     xyz_site: np.ndarray  # (N, 3) float64, site ENU metres
-    var_z: np.ndarray  # (N,) float64, height variance m²
+    var_z: np.ndarray  # (N,) float64, height variance m² (range + pose)
     t_ns: np.ndarray  # (N,) int64, time of each point's beam
+    var_pose: np.ndarray | None = None  # (N,) the pose part of var_z (shared within a scan)
+    pose_std_up_m: float = 0.0  # largest vertical position 1-sigma of the scan's poses
+    pose_att_std_rad: float = 0.0  # largest roll/pitch 1-sigma of the scan's poses
+    n_dust: int = 0  # returns dropped as isolated (dust)
+    n_body: int = 0  # returns dropped inside the body mask
 
     def __len__(self) -> int:
         return int(self.xyz_site.shape[0])
@@ -58,6 +72,40 @@ class RangeNoise:
 UTM30LX_NOISE = RangeNoise()
 
 
+@dataclass(frozen=True)
+class BodyMask:
+    """Box in the vehicle frame holding the tractor itself (cab, hood, wheels); returns inside
+    it are dropped. ``half_width_m`` = 0 disables the mask."""
+
+    x_min_m: float = -1.0
+    x_max_m: float = 4.0
+    half_width_m: float = 1.3
+    z_min_m: float = 0.3
+    z_max_m: float = 3.5
+
+    @classmethod
+    def from_config(cls, m) -> "BodyMask":
+        return cls(m.body_x_min_m, m.body_x_max_m, m.body_half_width_m, m.body_z_min_m, m.body_z_max_m)
+
+    def inside(self, p_V: np.ndarray) -> np.ndarray:
+        if self.half_width_m <= 0:
+            return np.zeros(p_V.shape[0], dtype=bool)
+        x, y, z = p_V[:, 0], p_V[:, 1], p_V[:, 2]
+        return ((x >= self.x_min_m) & (x <= self.x_max_m) & (np.abs(y) <= self.half_width_m)
+                & (z >= self.z_min_m) & (z <= self.z_max_m))
+
+
+def isolated_returns(r: np.ndarray, jump_m: float) -> np.ndarray:
+    """Beams nearer than both neighbours by more than ``jump_m`` (NaN neighbours count as far)."""
+    if jump_m <= 0 or r.size < 3:
+        return np.zeros(r.shape, dtype=bool)
+    f = np.where(np.isfinite(r), r, np.inf)
+    prev = np.r_[np.inf, f[:-1]]
+    nxt = np.r_[f[1:], np.inf]
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(f) & (prev - f > jump_m) & (nxt - f > jump_m)
+
+
 @functools.lru_cache(maxsize=16)
 def _mount_transform(mount: MountConfig) -> tuple[np.ndarray, np.ndarray]:
     r = geo.quat_to_matrix(geo.mount_quat(mount.roll_deg, mount.pitch_deg, mount.yaw_deg))
@@ -75,6 +123,9 @@ def scan_to_points(
     min_range_m: float,
     max_range_m: float,
     noise: RangeNoise = UTM30LX_NOISE,
+    *,
+    body: BodyMask | None = None,
+    dust_jump_m: float = 0.0,
 ) -> Points | None:
     """Transform one scan to site points (see module docstring for the equations).
 
@@ -91,6 +142,11 @@ def scan_to_points(
     r = np.asarray(scan.range_m, dtype=np.float64)
     with np.errstate(invalid="ignore"):
         keep = np.isfinite(r) & (r >= min_range_m) & (r <= max_range_m)
+    n_dust = 0
+    if dust_jump_m > 0:
+        dust = isolated_returns(r, dust_jump_m) & keep
+        n_dust = int(np.count_nonzero(dust))
+        keep &= ~dust
     idx = np.flatnonzero(keep)
     if idx.size == 0:
         return empty_points()
@@ -109,18 +165,30 @@ def scan_to_points(
     d_V = d_L @ R_VL.T  # unit beam directions, vehicle frame
     p_V = t_L + r[:, None] * d_V
     R = s.rotation
+    pos, pos_std, att_std = s.position_m, s.pos_std_m, s.att_std_rad
+    n_body = 0
+    if body is not None:
+        on_body = body.inside(p_V)
+        n_body = int(np.count_nonzero(on_body))
+        if n_body:
+            k = ~on_body
+            r, t, d_V, p_V, R, pos, pos_std, att_std = (a[k] for a in (r, t, d_V, p_V, R, pos, pos_std, att_std))
+            if r.size == 0:
+                return Points(np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64), n_dust=n_dust, n_body=n_body)
     lever = np.einsum("nij,nj->ni", R, p_V)  # s = R_SV p_V
-    xyz = s.position_m + lever
+    xyz = pos + lever
 
     # range noise projected on z: only the z row of R_SV is needed for d_z
     d_z = np.einsum("nj,nj->n", R[:, 2, :], d_V)
     sig_r = noise.std(r)
-    var = (sig_r * d_z) ** 2 + s.pos_std_m[:, 2] ** 2
+    var_pose = pos_std[:, 2] ** 2
     # attitude: ((R e_j) × s)_z = R[0, j] s_y − R[1, j] s_x for j = roll (x), pitch (y)
     for j in (0, 1):
         g = R[:, 0, j] * lever[:, 1] - R[:, 1, j] * lever[:, 0]
-        var += (s.att_std_rad[:, j] * g) ** 2
-    return Points(xyz, var, t)
+        var_pose = var_pose + (att_std[:, j] * g) ** 2
+    var = (sig_r * d_z) ** 2 + var_pose
+    return Points(xyz, var, t, var_pose=var_pose, pose_std_up_m=float(np.max(pos_std[:, 2])),
+                  pose_att_std_rad=float(np.max(att_std[:, :2])), n_dust=n_dust, n_body=n_body)
 
 
 def naive_scan_to_points(scan: LidarScan, pose_position_m: np.ndarray, pose_rotation: np.ndarray, mount: MountConfig,
@@ -137,4 +205,4 @@ def naive_scan_to_points(scan: LidarScan, pose_position_m: np.ndarray, pose_rota
     return pose_position_m + p_V @ np.asarray(pose_rotation).T
 
 
-__all__ = ["Points", "RangeNoise", "UTM30LX_NOISE", "empty_points", "naive_scan_to_points", "scan_to_points"]
+__all__ = ["BodyMask", "Points", "RangeNoise", "UTM30LX_NOISE", "empty_points", "isolated_returns", "naive_scan_to_points", "scan_to_points"]

@@ -10,7 +10,16 @@ the daemon reads them through its real drivers. Two ways to run:
   due measurement to the next, as fast as the machine allows. The runner yields to the
   loop after each measurement so the drivers read it at (virtually) the instant it was sent,
   and it waits while the daemon's pipeline has a backlog, so nothing is dropped because the
-  simulation outran the CPU. A JSON summary scored against the simulator's truth is returned.
+  simulation outran the CPU. A JSON summary scored against the simulator's truth is returned,
+  and the truth itself is written to ``truth.npz`` in the data directory
+  (:func:`symeterd.sim.truth.load_truth`).
+
+Corrections: a fake NTRIP caster on loopback replays a real RTCM capture
+(``cfg.sim.rtcm_capture`` under the shared data directory, ``$SYMETER_SHARED_DATA`` or
+``../shared/data`` next to the repository); the daemon fetches it with its real
+``NtripClient``/``RtcmRelay`` and forwards it to the fake receiver, which falls back from
+fixed to float to single when the RTCM stops (the scenario's outages stall the caster). When
+the capture is not found the demo runs without corrections and records an event.
 """
 
 from __future__ import annotations
@@ -19,19 +28,23 @@ import asyncio
 import heapq
 import itertools
 import logging
+import os
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Callable
 
 from ..config import Config
 from ..drivers import mt, xsens
+from ..messages import Severity
 from ..timebase import Clock, MonotonicClock, VirtualClock
 from .devices.fake_gnss import FakeGnss
 from .devices.fake_hokuyo import FakeHokuyo
+from .devices.fake_ntrip import FakeNtripCaster
 from .devices.fake_xsens import FakeXsens
 from .measurements import SimGnssEpoch, SimImuSample, SimLidarScan
-from .scenario import Simulation
+from .scenario import Simulation, scenario_config
 
 log = logging.getLogger("symeterd.demo")
 
@@ -40,36 +53,66 @@ MAX_BACKLOG = 32  # pipeline items the runner lets pile up before it waits (head
 YIELDS_PER_MEASUREMENT = 3  # loop turns for the bytes to travel fake -> kernel -> driver -> queue
 
 
-class FakeDevices:
-    """The three fake devices, started on loopback and ptys."""
+MOUNTPOINT = "SYMETER"
 
-    def __init__(self, clock: Clock, link_dir: Path, seed: int):
-        self.lidar = FakeHokuyo(clock, seed=seed)
+
+def shared_data_dir() -> Path:
+    """The shared captures: ``$SYMETER_SHARED_DATA`` or ``../shared/data`` beside the repository."""
+    env = os.environ.get("SYMETER_SHARED_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def rtcm_capture(cfg: Config) -> bytes | None:
+    """The real RTCM capture the caster replays, or None when it is not installed."""
+    if not cfg.sim.rtcm_capture:
+        return None
+    path = shared_data_dir() / cfg.sim.rtcm_capture
+    try:
+        return path.read_bytes()
+    except OSError:
+        return None
+
+
+class FakeDevices:
+    """The fake devices: one Hokuyo (loopback TCP) per fitted lidar, the Xsens and the GNSS
+    receiver (ptys), and the NTRIP caster (loopback TCP) when an RTCM capture is given."""
+
+    def __init__(self, clock: Clock, link_dir: Path, seed: int, *, lidar_names=("lidar",), rtcm: bytes | None = None,
+                 float_after_s: float = 5.0, single_after_s: float = 30.0):
+        self.lidars = {name: FakeHokuyo(clock, seed=seed + i) for i, name in enumerate(lidar_names)}
+        self.lidar = next(iter(self.lidars.values()))
         self.imu = FakeXsens(clock, link_dir=str(link_dir))
-        self.gnss = FakeGnss(clock, link_dir=str(link_dir), seed=seed)
+        self.gnss = FakeGnss(clock, link_dir=str(link_dir), seed=seed, degrade_without_rtcm=rtcm is not None,
+                             float_after_s=float_after_s, single_after_s=single_after_s)
+        self.caster = FakeNtripCaster(mountpoints={MOUNTPOINT: rtcm}, clock=clock) if rtcm is not None else None
         self.endpoints: dict = {}
+        self.gnss_qualities: Counter = Counter()  # GGA quality of each epoch on the wire
 
     async def start(self) -> dict:
-        host, port = await self.lidar.start()
-        imu_path = await self.imu.start()
-        gnss_path = await self.gnss.start()
-        self.endpoints = {"lidar": (host, port), "imu": imu_path, "gnss": gnss_path}
+        for name, dev in self.lidars.items():
+            self.endpoints[name] = await dev.start()
+        self.endpoints["imu"] = await self.imu.start()
+        self.endpoints["gnss"] = await self.gnss.start()
+        if self.caster is not None:
+            self.endpoints["ntrip"] = await self.caster.start()
         return self.endpoints
 
     async def stop(self) -> None:
-        for dev in (self.lidar, self.imu, self.gnss):
+        devs = [*self.lidars.values(), self.imu, self.gnss] + ([self.caster] if self.caster else [])
+        for dev in devs:
             await dev.stop()
 
     def push(self, m) -> None:
         if isinstance(m, SimLidarScan):
-            self.lidar.push_scan(m)
+            self.lidars[m.lidar].push_scan(m)
         elif isinstance(m, SimImuSample):
             self.imu.push_sample(m)
         elif isinstance(m, SimGnssEpoch):
             self.gnss.push_epoch(m)
+            self.gnss_qualities[self.gnss.last_quality] += 1
 
     def pending_bytes(self) -> int:
-        return self.lidar.pending_bytes() + self.imu.pending_bytes() + self.gnss.pending_bytes()
+        return sum(d.pending_bytes() for d in self.lidars.values()) + self.imu.pending_bytes() + self.gnss.pending_bytes()
 
 
 class SimRunner:
@@ -92,6 +135,8 @@ class SimRunner:
         self._queue: list[tuple[int, int, object]] = []
         self._order = itertools.count()
         self._imu_wire_ns = self._imu_frame_time_ns(sim.cfg)
+        # the scenario's correction outages: the caster stops serving over them
+        self._outages = sorted((sim.t0_ns + int(a * 1e9), sim.t0_ns + int(b * 1e9)) for a, b in sim.spec.outages)
 
     @staticmethod
     def _imu_frame_time_ns(cfg) -> int:
@@ -124,6 +169,10 @@ class SimRunner:
                 delay_s = (due - self.clock.now_ns()) * 1e-9
                 if delay_s > 0:
                     await asyncio.sleep(delay_s)
+            while self._outages and self._outages[0][0] <= due:
+                a, b = self._outages.pop(0)
+                if self.devices.caster is not None:
+                    self.devices.caster.inject("stall", seconds=(b - max(a, self.clock.now_ns())) * 1e-9)
             while self._queue and self._queue[0][0] <= due:
                 self.devices.push(heapq.heappop(self._queue)[2])
                 self.pushed += 1
@@ -141,7 +190,8 @@ async def _wait_streaming(daemon, clock: Clock, timeout_s: float = 20.0) -> None
     """Headless runs start the simulated time once the drivers have finished their handshakes."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if daemon.lidar.status()["state"] == "streaming" and daemon.imu.status()["state"] == "streaming":
+        if all(d.status()["state"] == "streaming" for d in daemon.lidars.values()) \
+                and daemon.imu.status()["state"] == "streaming":
             return
         if isinstance(clock, VirtualClock):
             clock.advance_to(clock.now_ns() + 1_000_000)  # let handshake timeouts run in virtual time
@@ -155,22 +205,31 @@ async def run_demo(cfg: Config, *, headless: bool, duration_s: float | None = No
 
     if headless and duration_s is None:
         duration_s = HEADLESS_DEFAULT_S
+    cfg = scenario_config(cfg)  # e.g. two-lidars fits [lidar2]
     clock: Clock = VirtualClock() if headless else MonotonicClock()
     work = Path(tempfile.mkdtemp(prefix="symeter-demo-"))
     data = Path(data_dir) if data_dir else work / "data"
-    devices = FakeDevices(clock, work, seed=cfg.sim.seed)
+    rtcm = rtcm_capture(cfg)
+    names = [name for name, _, _ in cfg.lidars()]
+    devices = FakeDevices(clock, work, seed=cfg.sim.seed, lidar_names=names, rtcm=rtcm,
+                          float_after_s=cfg.sim.gnss_float_after_s, single_after_s=cfg.sim.gnss_single_after_s)
     ep = await devices.start()
-    host, port = ep["lidar"]
-    dcfg = cfg.replace(
-        lidar={"host": host, "port": port},
-        imu={"port": ep["imu"]},
-        gnss={"port": ep["gnss"], "rtcm_source": "none"},
-        ntrip={"enabled": False},
-        daemon={"data_dir": str(data)},
-    )
+    changes: dict = {name: {"host": ep[name][0], "port": ep[name][1]} for name in names}
+    if rtcm is not None:
+        changes["gnss"] = {"port": ep["gnss"], "rtcm_source": "ntrip"}
+        changes["ntrip"] = {"enabled": True, "host": ep["ntrip"][0], "port": ep["ntrip"][1], "mountpoint": MOUNTPOINT,
+                            "user": "", "password": ""}
+    else:
+        changes["gnss"] = {"port": ep["gnss"], "rtcm_source": "none"}
+        changes["ntrip"] = {"enabled": False}
+    dcfg = cfg.replace(imu={"port": ep["imu"]}, daemon={"data_dir": str(data)}, **changes)
     daemon = Daemon(dcfg, clock, serve_ui=not headless, install_signals=not headless)
     wall0 = time.monotonic()
     await daemon.start()
+    if rtcm is None:
+        daemon.event("demo", "no_rtcm_capture", Severity.WARNING,
+                     f"RTCM capture {cfg.sim.rtcm_capture!r} not found under {shared_data_dir()}: "
+                     "the demo runs without corrections")
     if not headless:
         print(f"Symeter demo: dashboard http://localhost:{dcfg.web.port}/  "
               f"3D view http://localhost:{daemon.view3d.port if daemon.view3d else dcfg.web.view3d_port}/  "
@@ -185,7 +244,10 @@ async def run_demo(cfg: Config, *, headless: bool, duration_s: float | None = No
             await runner.run(duration_s)
             await asyncio.sleep(0.05)  # the last bytes reach the drivers
             await daemon.drain()
-            return await _summary(daemon, sim, runner, duration_s, time.monotonic() - wall0)
+            summary = await _summary(daemon, sim, runner, duration_s, time.monotonic() - wall0)
+            data.mkdir(parents=True, exist_ok=True)
+            summary["truth"] = str(sim.save_truth(data / "truth.npz", session_id=summary["session_id"]))
+            return summary
         run_task = asyncio.create_task(runner.run(duration_s))
         stop_task = asyncio.create_task(daemon._stop.wait())
         await asyncio.wait({run_task, stop_task}, return_when=asyncio.FIRST_COMPLETED)
@@ -225,6 +287,12 @@ async def _summary(daemon, sim: Simulation, runner: SimRunner, duration_s: float
         "truth_volume_m3": round(truth_volume, 3),
         "volume_error_pct": round(100.0 * (vol - truth_volume) / truth_volume, 2) if truth_volume > 0 else None,
         "queue_drops": daemon.loc_queue.dropped + daemon.map_queue.dropped,
+        "lidars": sorted(daemon.lidars),
+        "scans_by_lidar": {n: d.status()["counters"].get("scans", 0) for n, d in daemon.lidars.items()},
+        "gnss_quality_counts": {str(q): n for q, n in sorted(runner.devices.gnss_qualities.items())},
+        "rtcm_frames": daemon.counts.get("rtcm_frames", 0),
+        "truth_mass_kg": round(float(sim.truth.mass_kg()), 1),
+        "truth_max_passes": int(sim.truth.passes.max()),
         "events": len(daemon.events),
         "db": str(daemon.db_path),
     }

@@ -24,6 +24,7 @@ class SimLidarScan:
     t_ns: int  # time of step 0 of this sweep
     range_mm: np.ndarray  # int32, shape (1081,)
     intensity: np.ndarray | None = None  # int32, shape (1081,)
+    lidar: str = "lidar"  # which fitted lidar ([mounts.NAME]) measured it
 
 
 @dataclass(frozen=True, eq=False)

@@ -15,17 +15,28 @@ Due times (when the measurement goes on the wire):
 * ``SimImuSample``: its ``t_ns``, every 1/``cfg.imu.rate_hz``.
 * ``SimGnssEpoch``: its ``t_ns`` + ``cfg.gnss.latency_ms``, every 1/``cfg.gnss.rate_hz``.
 
-Scenarios:
+Truth poses are recorded at ``cfg.sim.truth_pose_hz`` (>= 100 Hz) inside each tick.
+
+Scenarios (``SCENARIOS``; each is a function of the config returning a :class:`ScenarioSpec`;
+``scenario_config`` applies a scenario's config changes, e.g. the second lidar):
 
 * ``filling-day``: the initial heap of ``cfg.sim.heap_height_m`` (flat top, 1:4 ramp at the
-  open end; its top 0.25 m still loose), the tractor packing back and forth, and loose 0.3 m
-  layers spread in 8 m strips from the back wall forwards (one strip every 150 s, each spread
-  over 40 s) until the heap would overtop the walls by 0.5 m.
-* ``empty-silo-survey``: no heap, no layers; the tractor drives the same lanes over the floor.
+  open end; its top 0.25 m still loose); the tractor packs back and forth; every 150 s from
+  10 s on, a 6 t trailer load is tipped near the foot of the ramp and, 10 s later, pushed up and spread
+  over 40 s into a 0.3 m layer strip, strips laid from the back wall forwards, level after
+  level, until the heap would overtop the walls by 0.5 m.
+* ``empty-silo-survey``: no heap, no loads; the tractor drives survey lanes over the floor.
+* ``rtk-dropout``: the filling-day heap, the tractor packing lanes 0.1 m off the walls (its
+  antenna inside ``cfg.sim.multipath_zone_m``), and the corrections lost from 5 s to 21 s
+  (while it is on the lane by the right wall): fixed -> float -> single -> float -> fixed.
+* ``steep-heap``: a 2.5 m heap with a 1:2 ramp and 0.8 m deep gullies along the walls
+  (45 deg and more), driven at 4 km/h.
+* ``two-lidars``: filling-day with the rear-looking ``[lidar2]`` fitted.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 from dataclasses import dataclass, field
@@ -35,24 +46,35 @@ import numpy as np
 from ..geo import SiloGrid, euler_to_quat
 from .measurements import SimGnssEpoch, SimImuSample, SimLidarScan
 from .sensors import GnssModel, ImuModel, LidarModel
-from .tractor import Tractor
+from .tractor import Tractor, WaypointPlan, named_plan
 from .truth import Truth, TyreTraversal
-from .world import SiloWorld
+from .world import HEAP_TOE_U_M, RAMP_SLOPE, SiloWorld
 
 TICK_NS = 50_000_000
 LIDAR_PHASE_NS = 7_000_000  # first scan's step 0 after the start (sensors are not in phase)
+LIDAR2_PHASE_NS = 11_000_000  # the second lidar's sweeps are offset from the first's
 
 
 @dataclass(frozen=True)
 class LayerJob:
-    """Loose forage of ``thickness_m`` spread over ``u0..u1`` between ``t_start_s`` and
-    ``t_start_s + duration_s`` (simulation seconds), growing linearly in time."""
+    """Forage spread over ``u0..u1`` (between the walls) from ``t_start_s`` for ``duration_s``
+    (simulation seconds), growing linearly in time.
+
+    Without a load (``load_kg == 0``) a loose layer of ``thickness_m`` appears (a loader's
+    work, no mound). With a load, ``load_kg`` is tipped ``dump_lead_s`` before ``t_start_s``
+    as a mound at (``dump_u_m``, ``dump_v_m``), then pushed off the mound into the strip;
+    ``thickness_m`` is the chosen layer thickness the strip was sized for, the laid layer
+    holds exactly the load's mass."""
 
     t_start_s: float
     duration_s: float
     u0_m: float
     u1_m: float
     thickness_m: float
+    load_kg: float = 0.0
+    dump_u_m: float = 3.0
+    dump_v_m: float = 0.0
+    dump_lead_s: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -61,32 +83,89 @@ class ScenarioSpec:
     heap_height_m: float
     loose_top_m: float
     layers: tuple[LayerJob, ...] = field(default_factory=tuple)
+    ramp_slope: float = RAMP_SLOPE
+    wall_edge_drop_m: float = 0.0
+    walls: bool = True
+    plan: str = "packing"  # a named pattern (tractor.named_plan) ...
+    waypoints: tuple = ()  # ... or (u, v, direction, speed_kmh) waypoints
+    lane_margin_m: float = 0.35
+    speed_kmh: float | None = None  # None: cfg.sim.speed_kmh
+    outages: tuple[tuple[float, float], ...] = ()  # corrections lost (sim seconds)
+    face_cuts: tuple[tuple[float, float], ...] = ()  # (t_s, u_face_m) feed-out cuts
+    config: dict = field(default_factory=dict)  # config sections changed by the scenario
+
+
+LOAD_KG = 6000.0
+
+
+def _load_jobs(cfg, H: float, *, first_s: float = 20.0, period_s: float = 150.0, spread_s: float = 40.0,
+               thick: float = 0.3, load_kg: float = LOAD_KG) -> tuple[LayerJob, ...]:
+    """Loads spread into ``thick`` layers from the back wall forwards, level after level."""
+    L, W = cfg.silo.length_m, cfg.silo.width_m
+    rho_0 = 0.5 * cfg.silo.density_kg_m3
+    u_top = HEAP_TOE_U_M + H / RAMP_SLOPE if H > 0 else HEAP_TOE_U_M
+    strip = load_kg / (rho_0 * thick * W) + 1.0  # + the 1 m of taper
+    if L - u_top < strip:
+        return ()
+    n_levels = max(0, int(math.floor((cfg.silo.wall_height_m + 0.5 - H) / thick)))
+    jobs = []
+    t = first_s
+    for level in range(n_levels):
+        u1 = L
+        while u1 - strip >= u_top - 1e-9:
+            jobs.append(LayerJob(t, spread_s, u1 - strip, u1, thick, load_kg, HEAP_TOE_U_M + 3.0, 0.0, 10.0))
+            u1 -= strip - 1.0  # the tapers overlap
+            t += period_s
+    return tuple(jobs)
 
 
 def _filling_day(cfg) -> ScenarioSpec:
     H = cfg.sim.heap_height_m
-    L = cfg.silo.length_m
-    from .world import HEAP_TOE_U_M, RAMP_SLOPE
-
-    u_top = HEAP_TOE_U_M + H / RAMP_SLOPE if H > 0 else HEAP_TOE_U_M
-    strip, thick, period, spread = 8.0, 0.3, 150.0, 40.0
-    n_strips = max(1, int(math.ceil((L - u_top) / strip))) if L - u_top > 1.0 else 0
-    jobs = []
-    if n_strips:
-        n_levels = max(0, int(math.floor((cfg.silo.wall_height_m + 0.5 - H) / thick)))
-        for i in range(n_strips * n_levels):
-            j = i % n_strips
-            u1 = L - j * strip
-            u0 = max(u_top, u1 - strip)
-            jobs.append(LayerJob(60.0 + i * period, spread, u0, u1, thick))
-    return ScenarioSpec("filling-day", H, min(0.25, H), tuple(jobs))
+    return ScenarioSpec("filling-day", H, min(0.25, H), _load_jobs(cfg, H))
 
 
 def _empty_survey(cfg) -> ScenarioSpec:
-    return ScenarioSpec("empty-silo-survey", 0.0, 0.0, ())
+    return ScenarioSpec("empty-silo-survey", 0.0, 0.0, (), plan="survey")
 
 
-SCENARIOS = {"filling-day": _filling_day, "empty-silo-survey": _empty_survey}
+def _rtk_dropout(cfg) -> ScenarioSpec:
+    H = cfg.sim.heap_height_m
+    return ScenarioSpec("rtk-dropout", H, min(0.25, H), _load_jobs(cfg, H), plan="wall-run", lane_margin_m=0.1,
+                        outages=((5.0, 21.0),))
+
+
+def _steep_heap(cfg) -> ScenarioSpec:
+    H = min(2.5, cfg.silo.wall_height_m)
+    return ScenarioSpec("steep-heap", H, 0.25, (), ramp_slope=0.5, wall_edge_drop_m=0.8, speed_kmh=4.0)
+
+
+def _two_lidars(cfg) -> ScenarioSpec:
+    H = cfg.sim.heap_height_m
+    return ScenarioSpec("two-lidars", H, min(0.25, H), _load_jobs(cfg, H), config={"lidar2": {"enabled": True}})
+
+
+def _thick_layer(cfg) -> ScenarioSpec:
+    """(compaction helper) The filling-day heap with one loose 0.3 m layer (twice the advised
+    0.15 m) laid by a loader on 12 m of the flat top 8..16 s after the start: the compaction
+    alert's test case."""
+    H = cfg.sim.heap_height_m
+    u0 = HEAP_TOE_U_M + (H / RAMP_SLOPE if H > 0 else 0.0) + 1.0
+    u1 = min(cfg.silo.length_m, u0 + 12.0)
+    return ScenarioSpec("thick-layer", H, min(0.25, H), (LayerJob(8.0, 8.0, u0, u1, 0.3),))
+
+
+SCENARIOS = {"filling-day": _filling_day, "empty-silo-survey": _empty_survey, "rtk-dropout": _rtk_dropout,
+             "steep-heap": _steep_heap, "two-lidars": _two_lidars,
+             "thick-layer": _thick_layer}
+
+
+def scenario_config(cfg, name: str | None = None):
+    """``cfg`` with the named scenario's config changes applied (and ``sim.scenario`` set)."""
+    name = name or cfg.sim.scenario
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}")
+    spec = SCENARIOS[name](cfg)
+    return cfg.replace(**spec.config, sim={"scenario": name}) if spec.config or cfg.sim.scenario != name else cfg
 
 
 _KIND_RANK = {SimGnssEpoch: 0, SimImuSample: 1, SimLidarScan: 2}
@@ -97,31 +176,49 @@ class Simulation:
 
     ``step_until(t_ns)`` returns every measurement due at or before ``t_ns`` not yet
     returned, in due-time order (ties: GNSS, IMU, lidar). ``truth`` holds the ground truth.
+    ``lidars`` has one :class:`LidarModel` per fitted lidar (``lidar`` is the first).
     """
 
     def __init__(self, cfg, seed: int | None = None, *, scenario: str | None = None, t0_ns: int = 1_000_000_000_000):
+        name = scenario or cfg.sim.scenario
+        cfg = scenario_config(cfg, name)
         self.cfg = cfg
         self.seed = int(cfg.sim.seed if seed is None else seed)
-        name = scenario or cfg.sim.scenario
-        if name not in SCENARIOS:
-            raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}")
         self.spec: ScenarioSpec = SCENARIOS[name](cfg)
+        spec = self.spec
         self.t0_ns = int(t0_ns)
-        streams = np.random.SeedSequence(self.seed).spawn(5)
-        r_world, r_tractor, r_lidar, r_imu, r_gnss = (np.random.default_rng(s) for s in streams)
+        streams = np.random.SeedSequence(self.seed).spawn(6)
+        r_world, r_tractor, r_lidar, r_imu, r_gnss, r_lidar2 = (np.random.default_rng(s) for s in streams)
         self.grid = SiloGrid.from_config(cfg.silo)
-        self.world = SiloWorld.from_config(cfg, r_world, heap_height_m=self.spec.heap_height_m, loose_top_m=self.spec.loose_top_m)
-        self.tractor = Tractor(cfg, self.world, r_tractor)
-        self.lidar = LidarModel(cfg, r_lidar)
+        self.world = SiloWorld.from_config(cfg, r_world, heap_height_m=spec.heap_height_m, loose_top_m=spec.loose_top_m,
+                                           ramp_slope=spec.ramp_slope, walls=spec.walls,
+                                           wall_edge_drop_m=spec.wall_edge_drop_m)
+        speed = (spec.speed_kmh if spec.speed_kmh is not None else cfg.sim.speed_kmh) / 3.6
+        plan = (WaypointPlan(spec.waypoints) if spec.waypoints
+                else named_plan(spec.plan, self.grid, cfg.tractor, speed, lane_margin_m=spec.lane_margin_m))
+        self.tractor = Tractor(cfg, self.world, r_tractor, plan=plan)
+        rngs = {"lidar": r_lidar, "lidar2": r_lidar2}
+        self.lidars = [LidarModel(cfg, rngs[n], name=n) for n, _, _ in cfg.lidars()]
+        self.lidar = self.lidars[0]
+        self._lidar_phase = [LIDAR_PHASE_NS if lm.name == "lidar" else LIDAR2_PHASE_NS for lm in self.lidars]
         self.imu = ImuModel(cfg, r_imu, t0_ns=self.t0_ns)
-        self.gnss = GnssModel(cfg, r_gnss, t0_ns=self.t0_ns)
-        self.truth = Truth(self.grid, self.world, self.t0_ns)
+        self.gnss = GnssModel(cfg, r_gnss, t0_ns=self.t0_ns, outages=spec.outages, world=self.world)
+        self.truth = Truth(self.grid, self.world, self.t0_ns, tractor_cfg=cfg.tractor,
+                           surface_interval_s=cfg.sim.truth_surface_interval_s, pose_hz=cfg.sim.truth_pose_hz)
+        for a, b in spec.outages:
+            self.truth.event(self.t0_ns + int(a * 1e9), "corrections", "outage_start", until_s=b)
+            self.truth.event(self.t0_ns + int(b * 1e9), "corrections", "outage_end")
         self._world_traversal = TyreTraversal(4)  # tyre passes on the world's node grid -> compaction
         self._tick = 0
-        self._lidar_j = 0
+        self._lidar_j = [0] * len(self.lidars)
         self._imu_j = 0
         self._gnss_j = 0
-        self._laid = [0.0] * len(self.spec.layers)
+        self._pose_j = 0
+        self._pose_period_ns = 1e9 / cfg.sim.truth_pose_hz
+        self._laid = [0.0] * len(spec.layers)
+        self._loads: dict[int, tuple] = {}
+        self._cuts_done = 0
+        self._gnss_events_seen = 0
         self._pending: list[tuple[int, int, int, object]] = []
         self._seq = 0
         self._returned_until_ns = self.t0_ns - 1
@@ -140,8 +237,8 @@ class Simulation:
         """Everything due up to here has been returned."""
         return self._returned_until_ns
 
-    def _lidar_start_ns(self, j: int) -> int:
-        return self.t0_ns + LIDAR_PHASE_NS + j * LidarModel.SCAN_PERIOD_NS
+    def _lidar_start_ns(self, j: int, k: int = 0) -> int:
+        return self.t0_ns + self._lidar_phase[k] + j * LidarModel.SCAN_PERIOD_NS
 
     def _imu_t_ns(self, j) -> np.ndarray:
         return self.t0_ns + np.rint(np.asarray(j) * self.imu.period_ns()).astype(np.int64)
@@ -151,24 +248,65 @@ class Simulation:
 
     # ------------------------------------------------------------------ ticks
 
-    def _update_world(self, tau: float, t_ns: int) -> None:
-        # layers: whole seconds of spreading are applied at once (cheap, still smooth to drive)
+    def _update_layers(self, tau: float, t_ns: int) -> None:
+        w, truth = self.world, self.truth
         for i, job in enumerate(self.spec.layers):
+            if job.load_kg > 0 and i not in self._loads and tau >= job.t_start_s - job.dump_lead_s:
+                before = truth.heap_thickness_grid()
+                self._loads[i] = w.dump_load(job.dump_u_m, job.dump_v_m, job.load_kg)
+                truth.layer_laid(t_ns, "dump", before, load=i, mass_kg=job.load_kg, u_m=job.dump_u_m, v_m=job.dump_v_m)
             if tau < job.t_start_s or self._laid[i] >= 1.0:
                 continue
+            # whole seconds of spreading are applied at once (cheap, still smooth to drive)
             frac = min(1.0, math.floor(tau - job.t_start_s + 1e-9) / job.duration_s)
-            if frac > self._laid[i]:
-                self.world.lay_layer(job.u0_m, job.u1_m, job.thickness_m * (frac - self._laid[i]))
-                self._laid[i] = frac
+            if frac <= self._laid[i]:
+                continue
+            if job.load_kg > 0:
+                idx, m = self._loads[i]
+                # the mound keeps (1 - laid) of its mass: take the next share of what remains
+                share = (frac - self._laid[i]) / (1.0 - self._laid[i])
+                moved = w.spread((idx, m * (1.0 - self._laid[i])), share, job.u0_m, job.u1_m)
+                if frac >= 1.0:
+                    before = truth.heap_thickness_grid()
+                    truth.layer_laid(t_ns, "spread", before - job.thickness_m, load=i, u0_m=job.u0_m, u1_m=job.u1_m,
+                                     thickness_m=job.thickness_m, mass_kg=job.load_kg)
+                del moved
+            else:
+                if self._laid[i] == 0.0:
+                    self._layer_before = truth.heap_thickness_grid()
+                w.lay_layer(job.u0_m, job.u1_m, job.thickness_m * (frac - self._laid[i]))
+                if frac >= 1.0:
+                    truth.layer_laid(t_ns, "layer", self._layer_before, u0_m=job.u0_m, u1_m=job.u1_m,
+                                     thickness_m=job.thickness_m)
+            self._laid[i] = frac
+        while self._cuts_done < len(self.spec.face_cuts) and tau >= self.spec.face_cuts[self._cuts_done][0]:
+            u_face = self.spec.face_cuts[self._cuts_done][1]
+            removed = w.cut_face(u_face)
+            truth.log_layer_event(t_ns, "cut", u_face_m=u_face, mass_kg=removed)
+            self._cuts_done += 1
+
+    def _update_world(self, tau: float, t_ns: int) -> None:
+        self._update_layers(tau, t_ns)
         k = self.tractor.kinematics([tau])
         uv, psi, steer = k["uv"][0], float(k["psi_silo"][0]), float(k["steer"][0])
         patches = self.tractor.patches_from(float(uv[0]), float(uv[1]), psi, steer)
-        self.truth.count_passes(patches)
+        self.truth.count_passes(patches, float(uv[0]), float(uv[1]), psi, float(k["speed"][0]))
         covered = [self.world.nodes_in_rect(p.centre_uv, p.yaw_silo_rad, p.length_m, p.width_m) for p in patches]
         for new in self._world_traversal.update(covered):
             self.world.compact_nodes(new)
-        q = euler_to_quat(k["roll"][0], k["pitch"][0], k["yaw"][0])
-        self.truth.record_pose(t_ns, k["pos_enu"][0], q, k["vel_enu"][0], float(k["speed"][0]), steer)
+        self.truth.tick(t_ns)
+
+    def _record_poses(self, T1: int) -> None:
+        j1 = self._pose_j
+        while self.t0_ns + round(j1 * self._pose_period_ns) < T1:
+            j1 += 1
+        if j1 == self._pose_j:
+            return
+        t = self.t0_ns + np.rint(np.arange(self._pose_j, j1) * self._pose_period_ns).astype(np.int64)
+        k = self.tractor.kinematics(self.sim_s(t))
+        q = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
+        self.truth.record_poses(t, k["pos_enu"], q, k["vel_enu"], k["speed"], k["steer"])
+        self._pose_j = j1
 
     def _push(self, due_ns: int, m) -> None:
         heapq.heappush(self._pending, (int(due_ns), _KIND_RANK[type(m)], self._seq, m))
@@ -182,12 +320,14 @@ class Simulation:
         self.tractor.advance_to(tau0)
         self._update_world(tau0, T0)
         self.tractor.advance_to(self.sim_s(T1))
+        self._record_poses(T1)
         # lidar scans completing in [T0, T1)
-        sweep = self.lidar.sweep_ns
-        while self._lidar_start_ns(self._lidar_j) + sweep < T1:
-            t_ns = self._lidar_start_ns(self._lidar_j)
-            self._push(t_ns + sweep, self.lidar.measure(t_ns, self.sim_s(t_ns), self.tractor, self.world))
-            self._lidar_j += 1
+        for li, lid in enumerate(self.lidars):
+            sweep = lid.sweep_ns
+            while self._lidar_start_ns(self._lidar_j[li], li) + sweep < T1:
+                t_ns = self._lidar_start_ns(self._lidar_j[li], li)
+                self._push(t_ns + sweep, lid.measure(t_ns, self.sim_s(t_ns), self.tractor, self.world))
+                self._lidar_j[li] += 1
         # IMU samples in [T0, T1)
         j1 = self._imu_j
         while self._imu_t_ns(j1) < T1:
@@ -207,6 +347,9 @@ class Simulation:
             for m in self.gnss.measure(t, (t - self.t0_ns) * 1e-9, self.tractor):
                 self._push(m.t_ns + lat, m)
             self._gnss_j = j1
+            for t_ev, kind, data in self.gnss.events[self._gnss_events_seen:]:
+                self.truth.event(t_ev, "gnss", kind, **data)
+            self._gnss_events_seen = len(self.gnss.events)
         self._tick += 1
 
     # ------------------------------------------------------------------ public
@@ -237,3 +380,15 @@ class Simulation:
     def vehicle_state_ns(self, t_ns: int):
         """Truth :class:`~symeterd.sim.tractor.VehicleState` at ``t_ns`` (recent history only)."""
         return self.tractor.state_at(self.sim_s(t_ns))
+
+    def outage_active(self, t_ns: int) -> bool:
+        """Corrections are lost at ``t_ns`` (the scenario's outages)."""
+        ts = self.sim_s(t_ns)
+        return any(a <= ts < b for a, b in self.spec.outages)
+
+    def save_truth(self, path, **meta):
+        """Final surface snapshot, then the whole truth to ``path`` (``truth.npz``)."""
+        t_end = self.t0_ns + self._tick * TICK_NS
+        self.truth.snapshot_surface(t_end)
+        return self.truth.save(path, scenario=self.scenario, seed=self.seed, t_end_ns=t_end,
+                               lidars=[lm.name for lm in self.lidars], **meta)

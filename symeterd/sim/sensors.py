@@ -44,10 +44,17 @@ class LidarModel:
     ``t_0 + i * 25 ms / 1440`` (``t_0`` = ``SimLidarScan.t_ns``, time of step 0); each beam is
     cast from the tractor pose interpolated at its own time (the skew the mapper must undo).
 
-    Measured range = true range + N(0, sigma) (``cfg.sim.lidar_range_noise_m``), in integer
-    mm. No hit or beyond 30 m -> error code 1 ("no object in range"). Dust: each beam, with
-    probability ``dust_prob``, returns from a dust puff at U(0.3 m, min(5 m, true range)).
+    Measured range = true range + N(0, sigma(r)), in integer mm, with ``sigma(r)`` =
+    ``cfg.sim.lidar_range_noise_m`` up to 10 m and ``cfg.sim.lidar_range_noise_far_m`` beyond:
+    the datasheet's accuracy "±30 mm (0.1–10 m), ±50 mm (10–30 m)" read as about 2 sigma.
+    No hit or beyond 30 m -> error code 1 ("no object in range"). Grazing incidence: a beam
+    meeting its surface more than ``cfg.sim.lidar_grazing_max_deg`` from the normal returns
+    too little light -> error code 1. Dust: each beam, with probability
+    ``cfg.sim.lidar_dust_prob``, returns from a dust puff at U(0.3 m, min(5 m, true range)).
     Intensity (ME mode) is a plausible fall-off with range, 0 for error codes.
+
+    One model per fitted lidar (``Config.lidars()``): ``name`` ("lidar", "lidar2") picks its
+    ``[mounts.NAME]`` and is carried in :attr:`SimLidarScan.lidar`.
     """
 
     N_STEPS = 1081
@@ -58,11 +65,18 @@ class LidarModel:
     DMIN_MM = 23
     NO_OBJECT = 1
 
-    def __init__(self, cfg, rng: np.random.Generator, *, dust_prob: float = 2e-4):
+    NEAR_LIMIT_M = 10.0
+
+    def __init__(self, cfg, rng: np.random.Generator, *, dust_prob: float | None = None, name: str = "lidar"):
         self.rng = rng
+        self.name = name
         self.sigma_m = float(cfg.sim.lidar_range_noise_m)
-        self.dust_prob = float(dust_prob)
-        self.R_m, self.r_m = _mount(cfg.mounts.lidar)
+        self.sigma_far_m = float(cfg.sim.lidar_range_noise_far_m)
+        self.cos_grazing = math.cos(math.radians(cfg.sim.lidar_grazing_max_deg))
+        self.dust_prob = float(cfg.sim.lidar_dust_prob if dust_prob is None else dust_prob)
+        self.R_m, self.r_m = _mount(getattr(cfg.mounts, name))
+        self.grazing_rejected = 0
+        self.dust_returns = 0
         self.step_s = self.SCAN_PERIOD_NS * 1e-9 / self.STEPS_PER_REV
         self.angles_rad = (np.arange(self.N_STEPS) - self.FRONT_STEP) * (2 * math.pi / self.STEPS_PER_REV)
         d_s = np.column_stack([np.cos(self.angles_rad), np.sin(self.angles_rad), np.zeros(self.N_STEPS)])
@@ -82,25 +96,30 @@ class LidarModel:
         dirs = np.einsum("nij,nj->ni", rot, self.dirs_vehicle)
         return origins, dirs
 
-    def true_ranges_m(self, pos_enu: np.ndarray, rot: np.ndarray, world) -> np.ndarray:
+    def true_ranges_m(self, pos_enu: np.ndarray, rot: np.ndarray, world, return_cos: bool = False):
         o, d = self.rays_site(pos_enu, rot)
-        return world.cast_rays_site(o, d, self.MAX_RANGE_M)
+        return world.cast_rays_site(o, d, self.MAX_RANGE_M, return_cos=return_cos)
 
     def measure_poses(self, t_ns: int, pos_enu: np.ndarray, rot: np.ndarray, world) -> SimLidarScan:
         """One scan from per-beam vehicle poses (N_STEPS, 3) and (N_STEPS, 3, 3)."""
-        r = self.true_ranges_m(pos_enu, rot, world)
+        r, cos = self.true_ranges_m(pos_enu, rot, world, return_cos=True)
         rng = self.rng
-        noise = rng.standard_normal(self.N_STEPS) * self.sigma_m
+        noise = rng.standard_normal(self.N_STEPS) * np.where(r > self.NEAR_LIMIT_M, self.sigma_far_m, self.sigma_m)
         dust_u = rng.random(self.N_STEPS)
         dust_r = rng.uniform(0.3, 5.0, self.N_STEPS)
         hit = ~np.isnan(r)
+        grazing = hit & (cos < self.cos_grazing)
+        self.grazing_rejected += int(grazing.sum())
+        hit &= ~grazing
         meas = np.where(hit, r + noise, np.inf)
         dust = dust_u < self.dust_prob
+        self.dust_returns += int((dust & (dust_r < meas)).sum())
         meas = np.where(dust & (dust_r < meas), dust_r, meas)
         valid = np.isfinite(meas) & (meas <= self.MAX_RANGE_M)
         mm = np.where(valid, np.maximum(np.rint(np.where(valid, meas, 0.0) * 1000.0), self.DMIN_MM), self.NO_OBJECT)
         inten = np.where(valid, 1500.0 + 6000.0 * np.exp(-np.where(valid, meas, 0.0) / 10.0) + 80.0 * rng.standard_normal(self.N_STEPS), 0.0)
-        return SimLidarScan(t_ns=int(t_ns), range_mm=mm.astype(np.int32), intensity=np.maximum(inten, 0).astype(np.int32))
+        return SimLidarScan(t_ns=int(t_ns), range_mm=mm.astype(np.int32), intensity=np.maximum(inten, 0).astype(np.int32),
+                            lidar=self.name)
 
     def beam_poses(self, t_s: float, tractor, n_knots: int = 12) -> tuple[np.ndarray, np.ndarray]:
         """Vehicle pose at every beam's time: the truth at ``n_knots`` instants across the
@@ -154,7 +173,22 @@ class ImuModel:
 
     Magnetometer: the unit Earth field ``m_E = (cos I sin D, cos I cos D, -sin I)`` (inclination
     ``I`` down, default 66 deg) expressed in S, plus white noise.
+
+    Steel-reinforced walls: the field (and so the magnetic heading) is turned by
+    ``delta = A exp(-d / d0)`` about the vertical, ``d`` the IMU's distance to the nearest
+    wall face, ``A = cfg.sim.imu_mag_disturbance_deg`` (sign: + at the left wall, - at the
+    right/back), ``d0 = cfg.sim.imu_mag_disturbance_range_m``. The heading output carries
+    ``+delta``; the magnetometer sees ``Rz(-delta) m_E``.
+
+    Dynamic motion: the device's attitude filter takes the specific force for gravity, so
+    sustained horizontal acceleration tilts its roll/pitch output. Modelled as
+    ``e_pitch = -G a_fwd_lp / g`` and ``e_roll = +G a_left_lp / g`` (rotation about the
+    heading-frame axes; ``a_*_lp``: horizontal acceleration of the IMU low-passed with
+    ``TILT_TAU_S``; ``G = cfg.sim.imu_dynamic_tilt_gain``), so the error grows with the
+    dynamics and vanishes at rest. ``G`` and the time constant are simulator choices.
     """
+
+    TILT_TAU_S = 2.0
 
     def __init__(self, cfg, rng: np.random.Generator, *, latitude_deg: float | None = None,
                  gyro_bias_sigma_dps: float = 0.1, gyro_bias_rw_dps_rts: float = 0.004,
@@ -181,11 +215,30 @@ class ImuModel:
         self.gyro_bias = rng.standard_normal(3) * math.radians(gyro_bias_sigma_dps)
         self.acc_bias = rng.standard_normal(3) * acc_bias_sigma_mps2
         self.t0_ns = int(t0_ns)
+        self.mag_dist_rad = math.radians(cfg.sim.imu_mag_disturbance_deg)
+        self.mag_dist_range_m = float(cfg.sim.imu_mag_disturbance_range_m)
+        self.tilt_gain = float(cfg.sim.imu_dynamic_tilt_gain)
+        self._acc_lp = np.zeros(2)  # (forward, left) low-passed horizontal acceleration
 
     def period_ns(self) -> float:
         return 1e9 / self.rate_hz
 
-    def measure_truth(self, t_ns, quat_vs, acc_enu, omega_body, alpha_body) -> list[SimImuSample]:
+    def mag_disturbance_rad(self, world, pos_enu) -> np.ndarray:
+        """Heading disturbance (rad) at IMU positions (N, 3) site ENU near the walls."""
+        if world is None or not world.walls or self.mag_dist_rad == 0:
+            return np.zeros(len(pos_enu))
+        uvz = world.silo_from_site(pos_enu)
+        u, v = uvz[:, 0], uvz[:, 1]
+        du = np.maximum(0.0, np.maximum(-u, u - world.L))
+        d_left = np.hypot(du, np.maximum(world.W / 2 - v, 0.0))
+        d_right = np.hypot(du, np.maximum(world.W / 2 + v, 0.0))
+        d_back = np.where(world.grid.back_wall, np.maximum(world.L - u, 0.0), np.inf)
+        d_r = np.minimum(d_right, d_back)
+        left = d_left < d_r
+        d = np.where(left, d_left, d_r)
+        return np.where(left, 1.0, -1.0) * self.mag_dist_rad * np.exp(-d / self.mag_dist_range_m)
+
+    def measure_truth(self, t_ns, quat_vs, acc_enu, omega_body, alpha_body, mag_dist_rad=None) -> list[SimImuSample]:
         """Samples at ``t_ns`` (N,) from vehicle truth: attitude quaternions vehicle -> site (N, 4),
         origin acceleration (N, 3), body rate and angular acceleration (N, 3)."""
         t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
@@ -213,11 +266,37 @@ class ImuModel:
         q_es = quat_mul(q_vs, self.q_m)
         q_gs = quat_mul(self.q_G_from_ENU, q_es)
         err = rng.standard_normal((n, 3)) * np.array([self.sigma_att, self.sigma_att, self.sigma_head])
-        q_out = quat_mul(euler_to_quat(err[:, 0], err[:, 1], err[:, 2]), q_gs)
+        dmag = np.zeros(n) if mag_dist_rad is None else np.asarray(mag_dist_rad, dtype=float).reshape(n)
+        # dynamic tilt error: low-passed horizontal acceleration in the heading frame
+        yaw = np.arctan2(R_v[:, 1, 0], R_v[:, 0, 0])
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        a_h = f_enu[:, :2]
+        a_fl = np.column_stack([a_h[:, 0] * cy + a_h[:, 1] * sy, -a_h[:, 0] * sy + a_h[:, 1] * cy])
+        alpha = 1.0 - math.exp(-dt / self.TILT_TAU_S)
+        lp = np.empty((n, 2))
+        acc_lp = self._acc_lp
+        for i in range(n):
+            acc_lp = acc_lp + alpha * (a_fl[i] - acc_lp)
+            lp[i] = acc_lp
+        self._acc_lp = acc_lp
+        e_roll = self.tilt_gain * lp[:, 1] / GRAVITY_MPS2
+        e_pitch = -self.tilt_gain * lp[:, 0] / GRAVITY_MPS2
+        # rotation vector in ENU (about the heading-frame forward and left axes), then in G
+        rv_enu = np.column_stack([e_roll * cy - e_pitch * sy, e_roll * sy + e_pitch * cy, dmag])
+        rv_g = rv_enu @ quat_to_matrix(self.q_G_from_ENU).T
+        ang = np.linalg.norm(rv_g, axis=1)
+        half = 0.5 * ang
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k = np.where(ang > 0, np.sin(half) / ang, 0.5)
+        q_dyn = np.column_stack([np.cos(half), rv_g * k[:, None]])
+        q_out = quat_mul(q_dyn, quat_mul(euler_to_quat(err[:, 0], err[:, 1], err[:, 2]), q_gs))
         q_out = q_out / np.linalg.norm(q_out, axis=1, keepdims=True)
         q_out = np.where(q_out[:, :1] < 0, -q_out, q_out)
         R_es = quat_to_matrix(q_es)
-        mag = np.einsum("nji,j->ni", R_es, self.mag_enu) + rng.standard_normal((n, 3)) * self.sigma_mag
+        cd, sd = np.cos(-dmag), np.sin(-dmag)
+        m_e = np.column_stack([cd * self.mag_enu[0] - sd * self.mag_enu[1], sd * self.mag_enu[0] + cd * self.mag_enu[1],
+                               np.full(n, self.mag_enu[2])])
+        mag = np.einsum("nji,nj->ni", R_es, m_e) + rng.standard_normal((n, 3)) * self.sigma_mag
         temp = 25.0 + 3.0 * (1.0 - np.exp(-(t_ns - self.t0_ns) * 1e-9 / 600.0))  # warming up in the cab
         return [
             SimImuSample(t_ns=int(t_ns[i]), acc_mps2=acc[i], gyro_radps=gyro[i], mag=mag[i], quat_nwu_wxyz=q_out[i],
@@ -228,34 +307,76 @@ class ImuModel:
     def measure(self, t_ns, t_s, tractor) -> list[SimImuSample]:
         k = tractor.kinematics(t_s)
         q_vs = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
-        return self.measure_truth(t_ns, q_vs, k["acc_enu"], k["omega_body"], k["alpha_body"])
+        pos = k["pos_enu"] + np.einsum("nij,j->ni", k["rot"], self.r_m)
+        dmag = self.mag_disturbance_rad(getattr(tractor, "world", None), pos)
+        return self.measure_truth(t_ns, q_vs, k["acc_enu"], k["omega_body"], k["alpha_body"], mag_dist_rad=dmag)
 
 
 # ---------------------------------------------------------------------- RTK GNSS
 
 
 class GnssModel:
-    """RTK-fixed receiver: the antenna (``cfg.mounts.gnss``) position in site ENU, converted to
-    WGS84 through ``SiteFrame(datum)``, with white noise ``N(0, s)`` east and north and
-    ``N(0, 2 s)`` up (``s = cfg.sim.gnss_rtk_std_m``). The GST sigmas equal those noise sigmas.
-    ``alt_msl_m = h_ellipsoid - geoid_sep_m``. Speed / course over ground come from the
-    antenna velocity ``v + R_v (w x r)`` with N(0, 0.02 m/s) noise per axis (so the course is
-    the direction of motion: 180 deg from the heading when reversing). Corrections arrive
-    once a second (age 0.3..1.3 s) from base station 0.
+    """RTK rover: the antenna (``cfg.mounts.gnss``, lever arm in the vehicle frame) position in
+    site ENU plus the error of the current solution, converted to WGS84 through
+    ``SiteFrame(datum)``; ``alt_msl_m = h_ellipsoid - geoid_sep_m``. Epochs every
+    1/``cfg.gnss.rate_hz``; each goes on the wire ``cfg.gnss.latency_ms`` after its time of
+    validity (the simulation adds that delay).
+
+    Solution type (GGA quality) from the correction age ``a`` (``outages``: intervals of sim
+    seconds without corrections, set by the scenario; the demo's NTRIP caster is stalled
+    over the same intervals) and the antenna's distance ``d`` to the nearest wall face:
+
+    * single (1) if ``a > cfg.sim.gnss_single_after_s``;
+    * RTK float (5) if ``a > cfg.sim.gnss_float_after_s``, or within
+      ``cfg.sim.gnss_refix_s`` after corrections returned (ambiguities re-solved), or
+      ``d < cfg.sim.multipath_zone_m`` (multipath off the walls);
+    * RTK fixed (4) otherwise.
+
+    Errors per type (s = ``gnss_rtk_std_m``, ``gnss_float_std_m``, ``gnss_single_std_m``;
+    vertical twice horizontal): fixed: white N(0, s); float and single: a first-order
+    Gauss-Markov error (time constants ``TAU_FLOAT_S``, ``TAU_SINGLE_S``; stationary sigma as
+    configured) plus the fixed white noise. The GST sigmas are exactly these sigmas. Jumps
+    (wrong ambiguity fix): Poisson, ``cfg.sim.gnss_jumps_per_h``; an offset of U(0.3, 1.5) m in
+    a random horizontal direction for U(1, 4) s. The random draws per epoch do not depend on
+    the solution type, so a seed gives the same stream whatever happens.
+
+    Speed / course over ground come from the antenna velocity ``v + R_v (w x r)`` with
+    N(0, 0.02 m/s) noise per axis (the course is the direction of motion: 180 deg from the
+    heading when reversing). Correction age: 0.3..1.3 s (1 Hz base) while corrections flow.
+    ``events`` collects (t_ns, kind, data) of fix changes and jumps for the truth.
     """
 
     GEOID_SEP_M = 45.0
+    TAU_FLOAT_S = 10.0
+    TAU_SINGLE_S = 30.0
 
-    def __init__(self, cfg, rng: np.random.Generator, *, t0_ns: int = 0, geoid_sep_m: float = GEOID_SEP_M, speed_noise_mps: float = 0.02):
+    def __init__(self, cfg, rng: np.random.Generator, *, t0_ns: int = 0, geoid_sep_m: float = GEOID_SEP_M,
+                 speed_noise_mps: float = 0.02, outages: tuple[tuple[float, float], ...] = (), world=None):
         self.rng = rng
         self.rate_hz = float(cfg.gnss.rate_hz)
         self.R_m, self.r_m = _mount(cfg.mounts.gnss)
         self.site = SiteFrame(cfg.silo.datum_lat_deg, cfg.silo.datum_lon_deg, cfg.silo.datum_h_m)
-        self.sigma_h = float(cfg.sim.gnss_rtk_std_m)
+        sc = cfg.sim
+        self.sigma_h = float(sc.gnss_rtk_std_m)
+        self.sigma_float = float(sc.gnss_float_std_m)
+        self.sigma_single = float(sc.gnss_single_std_m)
+        self.multipath_zone_m = float(sc.multipath_zone_m)
+        self.float_after_s = float(sc.gnss_float_after_s)
+        self.single_after_s = float(sc.gnss_single_after_s)
+        self.refix_s = float(sc.gnss_refix_s)
+        self.jumps_per_s = float(sc.gnss_jumps_per_h) / 3600.0
         self.geoid_sep_m = float(geoid_sep_m)
         self.latency_ns = int(round(cfg.gnss.latency_ms * 1e6))
         self.t0_ns = int(t0_ns)
         self.speed_noise_mps = float(speed_noise_mps)
+        self.outages = tuple(sorted((float(a), float(b)) for a, b in outages))
+        self.world = world
+        self._e_float = np.zeros(3)
+        self._e_single = np.zeros(3)
+        self._jump = np.zeros(3)
+        self._jump_until_s = -math.inf
+        self._last_q: int | None = None
+        self.events: list[tuple[int, str, dict]] = []
 
     def period_ns(self) -> float:
         return 1e9 / self.rate_hz
@@ -267,29 +388,102 @@ class GnssModel:
         vel = k["vel_enu"] + np.einsum("nij,nj->ni", R, np.cross(k["omega_body"], self.r_m))
         return pos, vel
 
+    def correction_age_s(self, t_s: float) -> tuple[float, float]:
+        """(age of the corrections, seconds since they returned after an outage)."""
+        nominal = 0.3 + (t_s % 1.0)
+        since_back = math.inf
+        for a, b in self.outages:
+            if a <= t_s < b:
+                return t_s - a + nominal, math.inf
+            if t_s >= b:
+                since_back = t_s - b
+        return nominal, since_back
+
+    def wall_distance_m(self, pos_enu: np.ndarray) -> np.ndarray:
+        w = self.world
+        if w is None or not w.walls:
+            return np.full(len(pos_enu), np.inf)
+        uvz = w.silo_from_site(pos_enu)
+        u, v = uvz[:, 0], uvz[:, 1]
+        du = np.maximum(0.0, np.maximum(-u, u - w.L))
+        d = np.hypot(du, np.maximum(w.W / 2 - np.abs(v), 0.0))
+        if w.grid.back_wall:
+            d = np.minimum(d, np.where(np.abs(v) <= w.W / 2, np.maximum(w.L - u, 0.0), np.inf))
+        return d
+
+    def quality(self, t_s: float, wall_distance_m: float) -> int:
+        age, since_back = self.correction_age_s(t_s)
+        if age > self.single_after_s:
+            return 1
+        if age > self.float_after_s or since_back < self.refix_s or wall_distance_m < self.multipath_zone_m:
+            return 5
+        return 4
+
     def measure_truth(self, t_ns, pos_enu, vel_enu) -> list[SimGnssEpoch]:
         t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
         n = len(t_ns)
         rng = self.rng
-        sig = np.array([self.sigma_h, self.sigma_h, 2.0 * self.sigma_h])
-        p = np.asarray(pos_enu, dtype=float).reshape(n, 3) + rng.standard_normal((n, 3)) * sig
+        pos_enu = np.asarray(pos_enu, dtype=float).reshape(n, 3)
+        white = rng.standard_normal((n, 3))
+        gm = rng.standard_normal((n, 2, 3))
+        jump_draw = rng.random((n, 4))
         v = np.asarray(vel_enu, dtype=float).reshape(n, 3) + rng.standard_normal((n, 3)) * self.speed_noise_mps
-        lat, lon, h = self.site.enu_to_geodetic(p)
+        dt = 1.0 / self.rate_hz
+        p_f, p_s = math.exp(-dt / self.TAU_FLOAT_S), math.exp(-dt / self.TAU_SINGLE_S)
+        vert = np.array([1.0, 1.0, 2.0])
+        d_wall = self.wall_distance_m(pos_enu)
+        out_p = np.empty((n, 3))
+        sig = np.empty((n, 3))
+        q = np.empty(n, dtype=int)
+        age = np.empty(n)
+        rel_s = (t_ns - self.t0_ns) * 1e-9
+        for i in range(n):
+            ts = float(rel_s[i])
+            self._e_float = p_f * self._e_float + math.sqrt(1 - p_f * p_f) * self.sigma_float * vert * gm[i, 0]
+            self._e_single = p_s * self._e_single + math.sqrt(1 - p_s * p_s) * self.sigma_single * vert * gm[i, 1]
+            if ts >= self._jump_until_s:
+                self._jump[:] = 0.0
+                if jump_draw[i, 0] < self.jumps_per_s * dt:
+                    mag = 0.3 + 1.2 * jump_draw[i, 1]
+                    ang = 2 * math.pi * jump_draw[i, 2]
+                    self._jump[:] = (mag * math.cos(ang), mag * math.sin(ang), 0.0)
+                    self._jump_until_s = ts + 1.0 + 3.0 * jump_draw[i, 3]
+                    self.events.append((int(t_ns[i]), "gnss_jump", {"metres": round(mag, 3), "until_s": self._jump_until_s}))
+            qi = self.quality(ts, float(d_wall[i]))
+            a, _ = self.correction_age_s(ts)
+            e = white[i] * self.sigma_h * vert
+            if qi == 4:
+                s_i = self.sigma_h * vert
+            elif qi == 5:
+                e = e + self._e_float
+                s_i = np.hypot(self.sigma_h, self.sigma_float) * vert
+            else:
+                e = self._e_single + white[i] * self.sigma_h * vert
+                s_i = np.hypot(self.sigma_h, self.sigma_single) * vert
+            out_p[i] = pos_enu[i] + e + self._jump
+            sig[i] = s_i
+            q[i] = qi
+            age[i] = a if qi != 1 else math.nan
+            if qi != self._last_q:
+                self.events.append((int(t_ns[i]), "gnss_fix", {"quality": qi, "age_s": round(a, 2), "wall_m": round(float(d_wall[i]), 2)}))
+                self._last_q = qi
+        lat, lon, h = self.site.enu_to_geodetic(out_p)
         lat, lon, h = np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(h)
         speed = np.hypot(v[:, 0], v[:, 1])
         course = np.degrees(np.arctan2(v[:, 0], v[:, 1])) % 360.0
-        rel_s = (t_ns - self.t0_ns) * 1e-9
-        age = 0.3 + np.mod(rel_s, 1.0)
         return [
             SimGnssEpoch(
                 t_ns=int(t_ns[i]), utc_ns=UTC_START_NS + int(t_ns[i] - self.t0_ns), lat_deg=float(lat[i]), lon_deg=float(lon[i]),
-                alt_msl_m=float(h[i] - self.geoid_sep_m), geoid_sep_m=self.geoid_sep_m, gga_quality=4, num_sats=16, hdop=0.7,
-                age_s=float(age[i]), station_id=0, std_lat_m=float(sig[1]), std_lon_m=float(sig[0]), std_alt_m=float(sig[2]),
-                speed_mps=float(speed[i]), course_deg=float(course[i]),
+                alt_msl_m=float(h[i] - self.geoid_sep_m), geoid_sep_m=self.geoid_sep_m, gga_quality=int(q[i]),
+                num_sats=16 if q[i] == 4 else 12, hdop=0.7 if q[i] == 4 else 1.1,
+                age_s=float(age[i]), station_id=0 if q[i] != 1 else -1, std_lat_m=float(sig[i, 1]), std_lon_m=float(sig[i, 0]),
+                std_alt_m=float(sig[i, 2]), speed_mps=float(speed[i]), course_deg=float(course[i]),
             )
             for i in range(n)
         ]
 
     def measure(self, t_ns, t_s, tractor) -> list[SimGnssEpoch]:
+        if self.world is None:
+            self.world = getattr(tractor, "world", None)
         pos, vel = self.antenna_truth(tractor.kinematics(t_s))
         return self.measure_truth(t_ns, pos, vel)

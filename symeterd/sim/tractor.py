@@ -150,13 +150,14 @@ class PackingPlan:
     back down the same lane, change lane on the next forward run; the lanes sweep across the
     width and back (0, 1, ..., n-1, n-2, ..., 1, 0, 1, ...). Reversing is normal."""
 
-    def __init__(self, grid: SiloGrid, tractor_cfg, speed_mps: float, *, u_start_m: float = -2.0, lane_spacing_m: float = 1.2):
+    def __init__(self, grid: SiloGrid, tractor_cfg, speed_mps: float, *, u_start_m: float = -2.0, lane_spacing_m: float = 1.2,
+                 wall_margin_m: float = 0.35):
         self.grid = grid
         L, W = grid.length_m, grid.width_m
         half = 0.5 * max(tractor_cfg.front_track_m, tractor_cfg.rear_track_m) + 0.5 * max(
             tractor_cfg.front_tyre_width_m, tractor_cfg.rear_tyre_width_m
         )
-        v_max = max(0.0, W / 2 - half - 0.35)  # keep the tyres ~0.35 m off the walls
+        v_max = max(0.0, W / 2 - half - wall_margin_m)  # keep the tyres off the walls
         n = max(1, int(math.floor(2 * v_max / lane_spacing_m)) + 1)
         self.lanes = np.linspace(-v_max, v_max, n) if n > 1 else np.array([0.0])
         front_reach = tractor_cfg.wheelbase_m + 1.6  # rear axle to the front ballast
@@ -196,6 +197,48 @@ class PackingPlan:
             v_next = self.lanes[lane]
             yield self._forward(self.u_near, v, v_next)
             v = v_next
+
+
+class WaypointPlan:
+    """A drive plan from a few waypoints: ``(u, v, direction, speed_kmh)`` in the silo frame;
+    the tractor drives from each waypoint to the next (``direction`` of the target waypoint:
+    +1 forwards, -1 reversing; a change of direction is a stop and reversal). With ``loop``
+    the list repeats (its last waypoint should then equal the first)."""
+
+    def __init__(self, waypoints, *, loop: bool = True, u_start_m: float | None = None, v_start_m: float | None = None):
+        wp = [tuple(map(float, w)) for w in waypoints]
+        if len(wp) < 2:
+            raise ValueError("a waypoint plan needs at least two waypoints")
+        self.waypoints = wp
+        self.loop = loop
+        self.u_start = wp[0][0] if u_start_m is None else u_start_m
+        self.v_start = wp[0][1] if v_start_m is None else v_start_m
+
+    def legs(self):
+        wp = self.waypoints
+        i = 0
+        while True:
+            a, b = wp[i], wp[i + 1]
+            yield Leg(np.array([a[:2], b[:2]]), int(b[2]) if b[2] else 1, b[3] / 3.6)
+            i += 1
+            if i >= len(wp) - 1:
+                if not self.loop:
+                    while True:  # park at the last waypoint
+                        yield Leg(np.array([b[:2], (b[0] + 1e-3, b[1])]), 1, 0.0)
+                i = 0
+
+
+def named_plan(name: str, grid: SiloGrid, tractor_cfg, speed_mps: float, *, lane_margin_m: float = 0.35):
+    """Named drive patterns: ``packing`` (back and forth up and down the heap on lanes across
+    the width, reversing down), ``survey`` (the same lanes 2.4 m apart: a quick pass to map
+    an empty silo), ``wall-run`` (packing with the outer lanes ``lane_margin_m`` off the wall)."""
+    if name == "packing":
+        return PackingPlan(grid, tractor_cfg, speed_mps)
+    if name == "survey":
+        return PackingPlan(grid, tractor_cfg, speed_mps, lane_spacing_m=2.4)
+    if name == "wall-run":
+        return PackingPlan(grid, tractor_cfg, speed_mps, wall_margin_m=lane_margin_m)
+    raise ValueError(f"unknown drive pattern {name!r}; known: packing, survey, wall-run")
 
 
 # ---------------------------------------------------------------------- the tractor
@@ -262,7 +305,7 @@ class Tractor:
         self.zeta = 0.7
         # state
         self.t = 0.0
-        self.u, self.v, self.psi = self.plan.u_start, 0.0, 0.0
+        self.u, self.v, self.psi = self.plan.u_start, float(getattr(self.plan, "v_start", 0.0)), 0.0
         self.s = 0.0
         self.a = 0.0
         self.steer = 0.0

@@ -1,18 +1,45 @@
-"""Ground truth the simulator keeps for scoring the pipeline: poses, surface, volume, passes.
+"""Ground truth the simulator keeps for scoring the pipeline, and its file (``truth.npz``).
 
-Pass definition: one **pass** of a cell is one tyre's contact patch *entering* the cell (the
-cell centre goes from outside to inside the patch rectangle). A tractor driving straight over
-a cell therefore gives it two passes (front tyre, then rear tyre on the same track), reversing
-back over it two more. Compaction in :class:`~symeterd.sim.world.SiloWorld` is applied with
-the same rule on the world's finer node grid.
+Pass definition (the same as :class:`symeterd.pipeline.compaction.PassCounter`): **tractor
+passes**. A cell (of the :class:`~symeterd.geo.SiloGrid`) covered by any tyre's contact
+patch during one traversal counts one pass, whichever and however many tyres cover it (the
+front and the rear tyre of one run are one pass). A new pass starts for a cell when the
+tractor has travelled more than ``wheelbase + 1 m`` (odometer: rear-axle translation plus
+half the track times the heading change) since the cell was last covered, or when the
+driving direction has changed (forwards <-> reverse) since then. Unlike the pipeline, the
+truth knows the exact patches (steered front tyres, true patch lengths) at every 50 ms tick.
+
+Compaction in :class:`~symeterd.sim.world.SiloWorld` is physics, not counting: there every
+tyre passage loads the forage (``TyreTraversal`` on the world's node grid).
+
+What is recorded (all bounded for an hour-long run; see ``docs/simulator.md``):
+
+* vehicle pose at ``cfg.sim.truth_pose_hz`` (>= 100 Hz): t_ns, position, attitude, velocity,
+  signed speed, steering;
+* the true surface (floor + heap, walls excluded) on the SiloGrid every
+  ``cfg.sim.truth_surface_interval_s``, and at the end;
+* per-cell tractor passes, per-cell number of layers laid, passes since the top layer;
+* layer / load history (dump, spread, cut events with their masses);
+* volume and mass once per simulated second (also mass brought in and cut away);
+* fault events (GNSS fix changes and jumps, correction outages, ...).
+
+``Truth.save(path)`` writes them to one ``.npz``; :func:`load_truth` reads it back as a
+:class:`TruthRecord` with the same query methods.
 """
 
 from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
 
 import numpy as np
 
 from ..geo import SiloGrid
 from .world import SiloWorld, points_in_rect
+
+#: a layer counts for a cell when it adds at least this much thickness there
+LAYER_MIN_M = 0.01
 
 
 class TyreTraversal:
@@ -31,47 +58,181 @@ class TyreTraversal:
         return out
 
 
-class Truth:
-    """What really happened. Grids are on the :class:`SiloGrid` (cells ``[iu, iv]``)."""
+class TractorPassCounter:
+    """Tractor passes per cell from exact tyre coverage (module doc: the pipeline's rule)."""
 
-    def __init__(self, grid: SiloGrid, world: SiloWorld, t0_ns: int):
+    def __init__(self, n_cells: int, same_pass_gap_m: float, half_track_m: float, min_speed_mps: float = 0.05):
+        self.gap = float(same_pass_gap_m)
+        self.half_track = float(half_track_m)
+        self.min_speed = float(min_speed_mps)
+        self.passes = np.zeros(n_cells, dtype=np.int32)
+        self._s_last = np.full(n_cells, np.nan)
+        self._trav_last = np.full(n_cells, -1, dtype=np.int64)
+        self.traversal = 0
+        self.direction = 0
+        self.odometer_m = 0.0
+        self._last: tuple[float, float, float] | None = None
+
+    def update(self, u: float, v: float, psi: float, speed_mps: float, cells: np.ndarray) -> np.ndarray:
+        """Advance to the rear-axle pose (silo frame) with ``cells`` under the tyres; returns
+        the cells that got a new pass."""
+        if self._last is not None:
+            lu, lv, lp = self._last
+            turn = (psi - lp + math.pi) % (2 * math.pi) - math.pi
+            self.odometer_m += math.hypot(u - lu, v - lv) + self.half_track * abs(turn)
+        self._last = (u, v, psi)
+        if abs(speed_mps) < self.min_speed or len(cells) == 0:
+            return np.empty(0, dtype=np.int64)
+        d = 1 if speed_mps > 0 else -1
+        if self.direction and d != self.direction:
+            self.traversal += 1
+        self.direction = d
+        prev = self._s_last[cells]
+        new = np.isnan(prev) | (self.odometer_m - prev > self.gap) | (self._trav_last[cells] != self.traversal)
+        nc = cells[new]
+        self.passes[nc] += 1
+        self._s_last[cells] = self.odometer_m
+        self._trav_last[cells] = self.traversal
+        return nc
+
+
+class _Queries:
+    """Queries shared by the live :class:`Truth` and a loaded :class:`TruthRecord`."""
+
+    # subclasses provide pose_history(), surfaces(), series(), events()
+
+    def pose_at(self, t_ns) -> np.ndarray:
+        """Vehicle position (site ENU) at ``t_ns`` (linear between truth samples)."""
+        h = self.pose_history()
+        t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        return np.column_stack([np.interp(t, h["t_ns"], h["pos_enu"][:, i]) for i in range(3)])
+
+    def surface_at(self, t_ns: int) -> tuple[int, np.ndarray]:
+        """(time, surface z (nu, nv)) of the last surface snapshot at or before ``t_ns``."""
+        s = self.surfaces()
+        i = int(np.searchsorted(s["t_ns"], t_ns, side="right")) - 1
+        if i < 0:
+            raise ValueError("no surface snapshot that early")
+        return int(s["t_ns"][i]), s["surface_z"][i]
+
+    def volume_at(self, t_ns: int) -> float:
+        s = self.series()
+        return float(np.interp(t_ns, s["t_ns"], s["volume_m3"]))
+
+    def fix_qualities(self) -> set[int]:
+        return {int(e["data"]["quality"]) for e in self.events() if e["kind"] == "gnss_fix"}
+
+
+class Truth(_Queries):
+    """What really happened, recorded while the simulation runs. Grids are on the
+    :class:`SiloGrid` (cells ``[iu, iv]``)."""
+
+    def __init__(self, grid: SiloGrid, world: SiloWorld, t0_ns: int, *, tractor_cfg=None,
+                 surface_interval_s: float = 30.0, pose_hz: float = 100.0):
         self.grid = grid
         self.world = world
         self.t0_ns = int(t0_ns)
-        self.passes = np.zeros((grid.nu, grid.nv), dtype=np.int32)
-        self._traversal = TyreTraversal(4)
-        self._rows: list[np.ndarray] = []  # t_ns, pos(3), quat(4), vel(3), speed, steer
+        self.pose_hz = float(pose_hz)
+        self.surface_interval_ns = int(surface_interval_s * 1e9)
+        wheelbase = tractor_cfg.wheelbase_m if tractor_cfg is not None else 2.9
+        half_track = 0.5 * max(tractor_cfg.front_track_m, tractor_cfg.rear_track_m) if tractor_cfg is not None else 0.95
+        self._pc = TractorPassCounter(grid.nu * grid.nv, wheelbase + 1.0, half_track)
+        self.layers = np.zeros((grid.nu, grid.nv), dtype=np.int16)
+        self.passes_since_layer = np.zeros((grid.nu, grid.nv), dtype=np.int32)
         self._cu, self._cv = grid.cell_centres()
+        self._pose_chunks: list[tuple] = []
+        self._surf_t: list[int] = []
+        self._surf: list[np.ndarray] = []
+        self._next_surface_ns = self.t0_ns
+        self._series: list[tuple] = []
+        self._next_series_ns = self.t0_ns
+        self._events: list[dict] = []
+        self._layer_log: list[dict] = []
+
+    @property
+    def passes(self) -> np.ndarray:
+        return self._pc.passes.reshape(self.grid.nu, self.grid.nv)
 
     # ------------------------------------------------------------------ updates (simulator)
 
-    def count_passes(self, patches) -> None:
+    def covered_cells(self, patches) -> np.ndarray:
         g = self.grid
-        covered = [
+        parts = [
             points_in_rect(p.centre_uv, p.yaw_silo_rad, p.length_m, p.width_m,
                            g.u0_m + 0.5 * g.cell_m, g.cell_m, g.nu, g.v0_m + 0.5 * g.cell_m, g.cell_m, g.nv)
             for p in patches
         ]
-        flat = self.passes.reshape(-1)
-        for new in self._traversal.update(covered):
-            flat[new] += 1
+        return np.unique(np.concatenate(parts)) if parts else np.empty(0, dtype=np.int64)
+
+    def count_passes(self, patches, u: float, v: float, psi_silo: float, speed_mps: float) -> None:
+        new = self._pc.update(u, v, psi_silo, speed_mps, self.covered_cells(patches))
+        self.passes_since_layer.reshape(-1)[new] += 1
+
+    def record_poses(self, t_ns, pos_enu, quat_wxyz, vel_enu, speed_mps, steer_rad) -> None:
+        self._pose_chunks.append((
+            np.asarray(t_ns, dtype=np.int64), np.asarray(pos_enu, dtype=np.float64).reshape(-1, 3),
+            np.asarray(quat_wxyz, dtype=np.float32).reshape(-1, 4), np.asarray(vel_enu, dtype=np.float32).reshape(-1, 3),
+            np.asarray(speed_mps, dtype=np.float32).reshape(-1), np.asarray(steer_rad, dtype=np.float32).reshape(-1),
+        ))
 
     def record_pose(self, t_ns: int, pos_enu, quat_wxyz, vel_enu, speed_mps: float, steer_rad: float) -> None:
-        self._rows.append(np.concatenate([[float(t_ns - self.t0_ns)], pos_enu, quat_wxyz, vel_enu, [speed_mps, steer_rad]]))
+        self.record_poses([t_ns], pos_enu, quat_wxyz, vel_enu, [speed_mps], [steer_rad])
+
+    def layer_laid(self, t_ns: int, kind: str, thickness_before: np.ndarray, **data) -> None:
+        """A layer (or load) changed the heap: cells that gained >= LAYER_MIN_M get a new layer."""
+        gained = self.heap_thickness_grid() - thickness_before >= LAYER_MIN_M
+        self.layers[gained] += 1
+        self.passes_since_layer[gained] = 0
+        self._layer_log.append({"t_ns": int(t_ns), "kind": kind, "cells": int(gained.sum()), **data})
+
+    def log_layer_event(self, t_ns: int, kind: str, **data) -> None:
+        self._layer_log.append({"t_ns": int(t_ns), "kind": kind, **data})
+
+    def event(self, t_ns: int, source: str, kind: str, **data) -> None:
+        self._events.append({"t_ns": int(t_ns), "source": source, "kind": kind, "data": data})
+
+    def tick(self, t_ns: int) -> None:
+        """Periodic records: volume/mass every second, surface every ``surface_interval_s``."""
+        if t_ns >= self._next_series_ns:
+            w = self.world
+            self._series.append((int(t_ns), w.true_volume_m3(), w.true_mass_kg(), w.mass_in_kg, w.mass_out_kg))
+            self._next_series_ns += 1_000_000_000
+        if t_ns >= self._next_surface_ns:
+            self.snapshot_surface(t_ns)
+            self._next_surface_ns += self.surface_interval_ns
+
+    def snapshot_surface(self, t_ns: int) -> None:
+        if self._surf_t and self._surf_t[-1] == int(t_ns):
+            return
+        self._surf_t.append(int(t_ns))
+        self._surf.append(self.surface_z_grid().astype(np.float32))
 
     # ------------------------------------------------------------------ queries (tests, benches)
 
     def pose_history(self) -> dict[str, np.ndarray]:
-        """Vehicle truth at the simulator's truth rate: t_ns (int64), pos_enu (N,3), quat_wxyz
-        (N,4) vehicle -> site, vel_enu (N,3), speed_mps (N,) signed, steer_rad (N,)."""
-        if not self._rows:
-            a = np.zeros((0, 13))
-        else:
-            a = np.vstack(self._rows)
-        return {
-            "t_ns": a[:, 0].astype(np.int64) + self.t0_ns, "pos_enu": a[:, 1:4], "quat_wxyz": a[:, 4:8],
-            "vel_enu": a[:, 8:11], "speed_mps": a[:, 11], "steer_rad": a[:, 12],
-        }
+        """Vehicle truth at ``pose_hz``: t_ns (int64), pos_enu (N,3), quat_wxyz (N,4) vehicle ->
+        site, vel_enu (N,3), speed_mps (N,) signed, steer_rad (N,)."""
+        if not self._pose_chunks:
+            z = np.zeros((0, 3))
+            return {"t_ns": np.zeros(0, dtype=np.int64), "pos_enu": z, "quat_wxyz": np.zeros((0, 4)), "vel_enu": z,
+                    "speed_mps": np.zeros(0), "steer_rad": np.zeros(0)}
+        cols = [np.concatenate([c[i] for c in self._pose_chunks]) for i in range(6)]
+        return dict(zip(("t_ns", "pos_enu", "quat_wxyz", "vel_enu", "speed_mps", "steer_rad"), cols))
+
+    def surfaces(self) -> dict[str, np.ndarray]:
+        return {"t_ns": np.array(self._surf_t, dtype=np.int64),
+                "surface_z": np.array(self._surf, dtype=np.float32).reshape(-1, self.grid.nu, self.grid.nv)}
+
+    def series(self) -> dict[str, np.ndarray]:
+        a = np.array(self._series, dtype=float).reshape(-1, 5)
+        return {"t_ns": a[:, 0].astype(np.int64), "volume_m3": a[:, 1], "mass_kg": a[:, 2],
+                "mass_in_kg": a[:, 3], "mass_out_kg": a[:, 4]}
+
+    def events(self) -> list[dict]:
+        return list(self._events)
+
+    def layer_history(self) -> list[dict]:
+        return list(self._layer_log)
 
     def volume_m3(self) -> float:
         """True heap volume above the floor inside the walls, now."""
@@ -103,3 +264,75 @@ class Truth:
 
     def passes_grid(self) -> np.ndarray:
         return self.passes.copy()
+
+    # ------------------------------------------------------------------ file
+
+    def save(self, path, **meta) -> Path:
+        """Write everything to ``path`` (.npz, compressed); ``meta`` (JSON-able) is stored too."""
+        path = Path(path)
+        h = self.pose_history()
+        s = self.surfaces()
+        se = self.series()
+        g = self.grid
+        info = {"t0_ns": self.t0_ns, "pose_hz": self.pose_hz, "grid": {"u0_m": g.u0_m, "v0_m": g.v0_m, "cell_m": g.cell_m,
+                "nu": g.nu, "nv": g.nv}, "final_volume_m3": self.volume_m3(), "final_mass_kg": self.mass_kg(), **meta}
+        np.savez_compressed(
+            path,
+            pose_t_ns=h["t_ns"], pose_pos_enu=h["pos_enu"], pose_quat_wxyz=h["quat_wxyz"], pose_vel_enu=h["vel_enu"],
+            pose_speed_mps=h["speed_mps"], pose_steer_rad=h["steer_rad"],
+            surface_t_ns=s["t_ns"], surface_z=s["surface_z"],
+            series_t_ns=se["t_ns"], series_volume_m3=se["volume_m3"], series_mass_kg=se["mass_kg"],
+            series_mass_in_kg=se["mass_in_kg"], series_mass_out_kg=se["mass_out_kg"],
+            passes=self.passes_grid(), layers=self.layers, passes_since_layer=self.passes_since_layer,
+            wall_mask=self.wall_mask_grid(), final_surface_z=self.surface_z_grid().astype(np.float32),
+            events_json=np.array(json.dumps(self._events)), layers_json=np.array(json.dumps(self._layer_log)),
+            info_json=np.array(json.dumps(info)),
+        )
+        return path
+
+
+class TruthRecord(_Queries):
+    """A saved truth (``load_truth``): the same queries as :class:`Truth`, from the file."""
+
+    def __init__(self, data: dict):
+        self._d = data
+        self.info = json.loads(str(data["info_json"]))
+        self.passes = data["passes"]
+        self.layers = data["layers"]
+        self.passes_since_layer = data["passes_since_layer"]
+        self.wall_mask = data["wall_mask"]
+        self.final_surface_z = data["final_surface_z"]
+
+    def pose_history(self) -> dict[str, np.ndarray]:
+        d = self._d
+        return {"t_ns": d["pose_t_ns"], "pos_enu": d["pose_pos_enu"], "quat_wxyz": d["pose_quat_wxyz"],
+                "vel_enu": d["pose_vel_enu"], "speed_mps": d["pose_speed_mps"], "steer_rad": d["pose_steer_rad"]}
+
+    def surfaces(self) -> dict[str, np.ndarray]:
+        return {"t_ns": self._d["surface_t_ns"], "surface_z": self._d["surface_z"]}
+
+    def series(self) -> dict[str, np.ndarray]:
+        d = self._d
+        return {"t_ns": d["series_t_ns"], "volume_m3": d["series_volume_m3"], "mass_kg": d["series_mass_kg"],
+                "mass_in_kg": d["series_mass_in_kg"], "mass_out_kg": d["series_mass_out_kg"]}
+
+    def events(self) -> list[dict]:
+        return json.loads(str(self._d["events_json"]))
+
+    def layer_history(self) -> list[dict]:
+        return json.loads(str(self._d["layers_json"]))
+
+    def volume_m3(self) -> float:
+        return float(self.info["final_volume_m3"])
+
+    def mass_kg(self) -> float:
+        return float(self.info["final_mass_kg"])
+
+    def passes_grid(self) -> np.ndarray:
+        return self.passes.copy()
+
+
+def load_truth(path) -> TruthRecord:
+    """Read a ``truth.npz`` written by :meth:`Truth.save`."""
+    with np.load(path, allow_pickle=False) as z:
+        return TruthRecord({k: z[k] for k in z.files})

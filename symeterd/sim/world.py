@@ -25,7 +25,25 @@ fraction ``k`` of the way to ``h_f``::
     h <- h_f + (1 - k) (h - h_f)        =>  after n passes  h_n = h_f + (1 - k)^n (h_0 - h_f)
 
 Loose forage is laid at ``rho_0`` (``lay_layer``), so a fresh layer of thickness ``d`` adds
-``m = rho_0 d`` and, fully packed, ``rho_0/rho_f d`` of thickness.
+``m = rho_0 d`` and, fully packed, ``rho_0/rho_f d`` of thickness. ``n`` counts *tyre*
+passages (every tyre loads the forage; the front and rear tyre of one run are two), which
+differs from the tractor passes of the truth (see :mod:`symeterd.sim.truth`). The law is the
+exponential approach of a layer's thickness to a final value with the number of passes; its
+parameters ``k`` (``COMPACTION_PER_PASS``), ``rho_0`` and ``rho_f`` are simulator choices,
+not published coefficients.
+
+Moving forage (mass is conserved exactly, to rounding)
+------------------------------------------------------
+* ``dump_load``: a trailer load of mass ``M`` tipped as a parabolic mound (elliptic base,
+  loose density) on the footprint; the mound's mass per node is normalised with the
+  trapezoid weights so that it integrates to exactly ``M``.
+* ``remove_mass``: takes mass from given nodes, lowering each node's thickness at the node's
+  own density (``dh = dm / (m / h)``), so a node's density is unchanged by removal.
+* ``spread``: a fraction of a dumped load is taken off its mound (``remove_mass``) and laid
+  as a layer over a strip ``u0..u1`` between the walls, its thickness scaled so the layer
+  holds exactly the removed mass (a pushing tractor / loader spreading the load).
+* ``cut_face``: feed-out; everything at ``u < u_face`` is taken away (vertical face).
+* Without walls (``walls=False``: a drive-over pile) the heap also tapers across ``v``.
 """
 
 from __future__ import annotations
@@ -103,6 +121,9 @@ class SiloWorld:
         compaction_per_pass: float = COMPACTION_PER_PASS,
         loose_top_m: float = 0.0,
         ramp_slope: float = RAMP_SLOPE,
+        walls: bool = True,
+        wall_edge_drop_m: float = 0.0,
+        wall_edge_width_m: float = 0.6,
     ):
         self.grid = grid
         self.L = float(grid.length_m)
@@ -114,6 +135,11 @@ class SiloWorld:
         self.rho_0 = float(loose_density_kg_m3 if loose_density_kg_m3 is not None else LOOSE_DENSITY_FRACTION * self.rho_f)
         self.k_pass = float(compaction_per_pass)
         self.ramp_slope = float(ramp_slope)
+        self.walls = bool(walls)
+        self.wall_edge_drop_m = float(wall_edge_drop_m)
+        self.wall_edge_width_m = float(wall_edge_width_m)
+        self.mass_in_kg = 0.0  # laid or dumped since construction
+        self.mass_out_kg = 0.0  # cut away (feed-out)
 
         # node grid: 0, L and +-W/2 are nodes, so the trapezoid rule over the footprint is the
         # exact integral of the bilinear interpolant
@@ -142,7 +168,7 @@ class SiloWorld:
         self._w_fp = wu[:, None] * wv[None, :]
         self.zmin = min(0.0, self.slope * self.L)
         self._floor_max = max(0.0, self.slope * self.L)
-        self._boxes = self._wall_boxes()
+        self._boxes = self._wall_boxes() if self.walls else (np.zeros((0, 3)), np.zeros(0), 0)
         self.heap_height_m = float(heap_height_m)
         self.heap_toe_u_m = HEAP_TOE_U_M
         if heap_height_m > 0:
@@ -172,16 +198,30 @@ class SiloWorld:
             return np.zeros_like(u)
         R = H / self.ramp_slope
         h = np.clip((u - self.heap_toe_u_m) / R, 0.0, 1.0) * H
-        if not self.grid.back_wall:
+        if not self.grid.back_wall or not self.walls:
             h = np.minimum(h, np.clip((self.L - u) / R, 0.0, 1.0) * H)
         return np.where(u <= self.L + 1e-9, h, 0.0)
+
+    def heap_profile_v(self, v) -> np.ndarray:
+        """Across-silo factor on the initial heap: 1 between walls except an optional gully
+        along each wall (``wall_edge_drop_m`` deep at the wall face, ``wall_edge_width_m``
+        wide: steep ground next to the walls); without walls a 1:``ramp_slope`` taper."""
+        v = np.asarray(v, dtype=float)
+        d = self.W / 2 - np.abs(v)  # distance to the wall face
+        H = max(self.heap_height_m, 1e-9)
+        if not self.walls:
+            return np.clip(d / (H / self.ramp_slope), 0.0, 1.0)
+        if self.wall_edge_drop_m > 0:
+            return 1.0 - (self.wall_edge_drop_m / H) * np.clip(1.0 - d / self.wall_edge_width_m, 0.0, 1.0)
+        return np.ones_like(v)
 
     def _init_heap(self, H: float, loose_top_m: float) -> None:
         # the ramp starts 1 m inside the open end, so a tractor at u = -2 stands level on the apron
         self.heap_toe_u_m = HEAP_TOE_U_M
         h = self.heap_profile_u(self.u_nodes)
         th = np.zeros((self.NU, self.NV))
-        th[self._interior] = h[1:-1, None]
+        fv = self.heap_profile_v(self.v_nodes)
+        th[self._interior] = np.maximum(h[1:-1, None] * fv[None, 1:-1], 0.0)
         self.thick = th
         loose = np.minimum(th, loose_top_m)
         self.mass = self.rho_f * (th - loose) + self.rho_0 * loose
@@ -203,7 +243,100 @@ class SiloWorld:
         sl = self._interior
         self.thick[sl] += add[1:-1, None]
         self.mass[sl] += self.rho_0 * add[1:-1, None]
+        self.mass_in_kg += float(self.rho_0 * (add[self._fp[0]][:, None] * self._w_fp).sum())
         self._update_bounds()
+
+    # ------------------------------------------------------------------ loads
+
+    def _fp_flat(self) -> np.ndarray:
+        iu = np.arange(self._fp[0].start, self._fp[0].stop)
+        iv = np.arange(self._fp[1].start, self._fp[1].stop)
+        return (iu[:, None] * self.NV + iv[None, :]).reshape(-1)
+
+    def _fp_weights_flat(self) -> np.ndarray:
+        return self._w_fp.reshape(-1)
+
+    def dump_load(self, u_c: float, v_c: float, mass_kg: float, radius_u_m: float = 4.0, radius_v_m: float = 4.5) -> tuple[np.ndarray, np.ndarray]:
+        """Tip a load: a parabolic mound ``1 - (du/Ru)^2 - (dv/Rv)^2`` (>= 0) at loose density on
+        the footprint, integrating to exactly ``mass_kg``. Returns (flat node indices, mass
+        per area added) — the handle :meth:`spread` takes it back from."""
+        idx = self._fp_flat()
+        w = self._fp_weights_flat()
+        u = self.u_nodes[idx // self.NV]
+        v = self.v_nodes[idx % self.NV]
+        shape = np.maximum(0.0, 1.0 - ((u - u_c) / radius_u_m) ** 2 - ((v - v_c) / radius_v_m) ** 2)
+        keep = shape > 0
+        idx, w, shape = idx[keep], w[keep], shape[keep]
+        if not len(idx):
+            raise ValueError("the load's mound lies outside the silo footprint")
+        m = shape * (mass_kg / float((shape * w).sum()))
+        self.mass.reshape(-1)[idx] += m
+        self.thick.reshape(-1)[idx] += m / self.rho_0
+        self.mass_in_kg += float(mass_kg)
+        self._update_bounds()
+        return idx, m
+
+    def remove_mass(self, idx: np.ndarray, m_kg_m2: np.ndarray) -> np.ndarray:
+        """Take mass per area ``m_kg_m2`` from nodes ``idx`` (at most what they hold); each
+        node's thickness drops at its own density. Returns the mass per area removed."""
+        mass = self.mass.reshape(-1)
+        th = self.thick.reshape(-1)
+        take = np.minimum(np.asarray(m_kg_m2, dtype=float), mass[idx])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rho = np.where(mass[idx] > 0, mass[idx] / np.maximum(th[idx], 1e-12), self.rho_0)
+        th[idx] = np.maximum(th[idx] - take / rho, 0.0)
+        mass[idx] -= take
+        return take
+
+    def strip_profile(self, u0_m: float, u1_m: float, taper_m: float = 1.0) -> np.ndarray:
+        """(NU,) layer profile over ``u0..u1`` (0..1, tapered), zero outside the footprint."""
+        u = self.u_nodes
+        d = np.minimum(u - u0_m, u1_m - u)
+        prof = np.clip(d / taper_m, 0.0, 1.0) if taper_m > 0 else (d >= 0).astype(float)
+        prof[(u > self.L + 1e-9) | (u < -1e-9)] = 0.0
+        return prof
+
+    def lay_mass(self, u0_m: float, u1_m: float, mass_kg: float, taper_m: float = 1.0) -> float:
+        """Lay exactly ``mass_kg`` of loose forage as a layer over the strip; returns its
+        (full-width) thickness."""
+        prof = self.strip_profile(u0_m, u1_m, taper_m)
+        area = float((prof[self._fp[0]][:, None] * self._w_fp).sum())
+        if area <= 0 or mass_kg <= 0:
+            return 0.0
+        d = mass_kg / (self.rho_0 * area)
+        add = d * prof
+        # footprint columns only, so all the mass lands inside the walls (volume counted)
+        sl = (slice(1, self.NU - 1), self._fp[1])
+        self.thick[sl] += add[1:-1, None]
+        self.mass[sl] += self.rho_0 * add[1:-1, None]
+        self._update_bounds()
+        return d
+
+    def spread(self, load: tuple[np.ndarray, np.ndarray], fraction: float, u0_m: float, u1_m: float, taper_m: float = 1.0) -> float:
+        """Move ``fraction`` of a dumped load (``dump_load``'s handle) from its mound into a
+        layer over ``u0..u1``; returns the mass moved (kg)."""
+        idx, m = load
+        taken = self.remove_mass(idx, fraction * m)
+        moved = float((taken * self._w_fp.reshape(-1)[self._fp_index_of(idx)]).sum())
+        self.lay_mass(u0_m, u1_m, moved, taper_m)
+        return moved
+
+    def _fp_index_of(self, idx: np.ndarray) -> np.ndarray:
+        iu = idx // self.NV - self._fp[0].start
+        iv = idx % self.NV - self._fp[1].start
+        return iu * (self._fp[1].stop - self._fp[1].start) + iv
+
+    def cut_face(self, u_face_m: float) -> float:
+        """Feed-out: remove all forage at ``u < u_face_m`` (a vertical face); returns the
+        mass removed from the footprint (kg)."""
+        before = self.true_mass_kg()
+        cut = self.u_nodes < u_face_m
+        self.thick[cut, :] = 0.0
+        self.mass[cut, :] = 0.0
+        self._update_bounds()
+        removed = before - self.true_mass_kg()
+        self.mass_out_kg += removed
+        return removed
 
     def compact_nodes(self, flat_idx: np.ndarray, passes: int = 1) -> None:
         """Apply ``passes`` tyre passes to the nodes ``flat_idx`` (flat indices into (NU, NV))."""
@@ -239,8 +372,13 @@ class SiloWorld:
     # ------------------------------------------------------------------ queries
 
     def _bilinear(self, arr: np.ndarray, u, v) -> np.ndarray:
-        fi = (np.asarray(u, dtype=float) - self.u_start) * (1.0 / self.hu)
-        fj = (np.asarray(v, dtype=float) - self.v_start) * (1.0 / self.hv)
+        u = np.asarray(u, dtype=float)
+        v = np.asarray(v, dtype=float)
+        if u.ndim == 0 or v.ndim == 0:  # scalars: the in-place arithmetic below needs arrays
+            shape = np.broadcast(u, v).shape
+            return self._bilinear(arr, np.broadcast_to(u, shape).reshape(-1), np.broadcast_to(v, shape).reshape(-1)).reshape(shape)
+        fi = (u - self.u_start) * (1.0 / self.hu)
+        fj = (v - self.v_start) * (1.0 / self.hv)
         # clamping onto the outer (pad) ring: points outside the grid take edge values
         np.minimum(np.maximum(fi, 0.0, out=fi), self.NU - 1.000001, out=fi)
         np.minimum(np.maximum(fj, 0.0, out=fj), self.NV - 1.000001, out=fj)
@@ -284,6 +422,8 @@ class SiloWorld:
         av = np.abs(np.asarray(v, dtype=float))
         side = (av >= self.W / 2) & (av <= self.W / 2 + self.T) & (u >= 0) & (u <= self.L)
         back = np.zeros_like(side)
+        if not self.walls:
+            return side & False
         if self.grid.back_wall:
             back = (u >= self.L) & (u <= self.L + self.T) & (av <= self.W / 2 + self.T)
         return side | back
@@ -338,21 +478,41 @@ class SiloWorld:
         ``t_in = max over entering planes``, ``t_out = min over exiting planes``, hit if
         ``t_in <= t_out`` and ``t_out >= 0``."""
         n, d, nb = self._boxes
+        if nb == 0:
+            return np.full(len(O), np.inf), np.zeros((len(O), 3))
         den = D @ n.T  # (N, P)
         # a ray parallel to a plane: count it as entering at -inf (origin inside the half
         # space) or +inf (outside: never inside the box)
         den[den == 0.0] = -1e-300
         t = (d[None, :] - O @ n.T) / den
-        t_in = np.where(den < 0, t, -np.inf).reshape(-1, nb, _PLANES_PER_BOX).max(axis=2)
+        t_en = np.where(den < 0, t, -np.inf).reshape(-1, nb, _PLANES_PER_BOX)
+        k_in = t_en.argmax(axis=2)  # the entering plane: the face that is hit
+        t_in = np.take_along_axis(t_en, k_in[..., None], axis=2)[..., 0]
         t_out = np.where(den > 0, t, np.inf).reshape(-1, nb, _PLANES_PER_BOX).min(axis=2)
         th = np.where((t_in <= t_out) & (t_out >= 0), np.maximum(t_in, 0.0), np.inf)
-        return th.min(axis=1)
+        b = th.argmin(axis=1)
+        rows = np.arange(len(O))
+        plane = b * _PLANES_PER_BOX + k_in[rows, b]
+        nrm = n[plane]
+        return th[rows, b], nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
 
     def _terrain_gap(self, u, v, z) -> np.ndarray:
         """Height of a point above floor + heap (negative below)."""
         return z - self._bilinear(self._zs, u, v)
 
-    def cast_rays(self, origins, dirs, max_range_m: float = 30.0, step_m: float = 0.25, n_bisect: int = 6) -> np.ndarray:
+    def terrain_normal(self, u, v) -> np.ndarray:
+        """(N, 3) unit upward normal of floor + heap from central differences of the bilinear
+        surface over one node spacing."""
+        u = np.asarray(u, dtype=float)
+        v = np.asarray(v, dtype=float)
+        hu, hv = 0.5 * self.hu, 0.5 * self.hv
+        gu = (self._bilinear(self._zs, u + hu, v) - self._bilinear(self._zs, u - hu, v)) / (2 * hu)
+        gv = (self._bilinear(self._zs, u, v + hv) - self._bilinear(self._zs, u, v - hv)) / (2 * hv)
+        nrm = np.column_stack([-gu, -gv, np.ones_like(gu)])
+        return nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+    def cast_rays(self, origins, dirs, max_range_m: float = 30.0, step_m: float = 0.25, n_bisect: int = 6,
+                  return_cos: bool = False):
         """Ranges (m) from ``origins`` (N, 3) along ``dirs`` (N, 3) in the silo frame to the
         first surface (floor, heap, walls); NaN where nothing is hit within ``max_range_m``.
 
@@ -365,12 +525,16 @@ class SiloWorld:
         smooth heap). Walls: exact convex-box clipping. Features thinner than ``step_m``
         seen at grazing incidence can be stepped over: the same limitation as a real
         sensor's footprint, far below the lidar's noise for this scene.
+
+        ``return_cos=True`` also returns ``|cos|`` of the incidence angle between the ray and
+        the surface normal at the hit (NaN where nothing is hit): terrain normal from
+        :meth:`terrain_normal`, wall normal of the face hit.
         """
         O = np.ascontiguousarray(origins, dtype=float).reshape(-1, 3)
         D = np.asarray(dirs, dtype=float).reshape(-1, 3)
         D = D / np.linalg.norm(D, axis=1, keepdims=True)
         N = len(O)
-        t_wall = self._cast_walls(O, D)
+        t_wall, n_wall = self._cast_walls(O, D)
         t_lim = np.minimum(t_wall, max_range_m)
         oz, dz = O[:, 2], D[:, 2]
         # the slab is padded by 1 mm so that even a flat floor (zmin = zmax) brackets its hit
@@ -421,7 +585,17 @@ class SiloWorld:
                     f = np.where(g_lo - g_hi > 0, g_lo / (g_lo - g_hi), 0.0)
                 t_hit[rays[rr]] = lo + f * (hi - lo)
         r = np.minimum(t_hit, t_wall)
-        return np.where(r <= max_range_m, r, np.nan)
+        r = np.where(r <= max_range_m, r, np.nan)
+        if not return_cos:
+            return r
+        cos = np.full(N, np.nan)
+        wall = np.isfinite(r) & (t_wall <= t_hit)
+        cos[wall] = np.abs((D[wall] * n_wall[wall]).sum(axis=1))
+        ter = np.isfinite(r) & ~wall
+        if ter.any():
+            P = O[ter] + r[ter, None] * D[ter]
+            cos[ter] = np.abs((D[ter] * self.terrain_normal(P[:, 0], P[:, 1])).sum(axis=1))
+        return r, cos
 
     def silo_from_site(self, xyz) -> np.ndarray:
         """Site ENU points/vectors (..., 3) -> silo frame (u, v, z) (pure rotation about z)."""
@@ -429,6 +603,6 @@ class SiloWorld:
         ua, va = self.grid.u_axis, self.grid.v_axis
         return np.stack([xyz[..., 0] * ua[0] + xyz[..., 1] * ua[1], xyz[..., 0] * va[0] + xyz[..., 1] * va[1], xyz[..., 2]], axis=-1)
 
-    def cast_rays_site(self, origins_enu, dirs_enu, max_range_m: float = 30.0, **kw) -> np.ndarray:
+    def cast_rays_site(self, origins_enu, dirs_enu, max_range_m: float = 30.0, **kw):
         """:meth:`cast_rays` for rays given in the site ENU frame (ranges are frame-free)."""
         return self.cast_rays(self.silo_from_site(origins_enu), self.silo_from_site(dirs_enu), max_range_m, **kw)

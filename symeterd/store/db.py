@@ -7,7 +7,11 @@ power cut loses at most the last transaction. Tables:
 * ``sessions``    one packing session: silo, tractor, crop, settings, start/stop, state
 * ``snapshots``   periodic compressed copies of the grid layers of a session
 * ``timeseries``  volume, uncertainty, coverage and mass over time
-* ``events``      sensor faults, fix changes, operator actions
+* ``events``      sensor faults, fix changes, operator actions (alert acknowledgements too)
+* ``loads``       load masses the operator entered for a session (fresh kg)
+* ``session_inputs`` crop DM fraction and tractor ballast entered for a session (latest wins)
+* ``session_results`` measured density and packing factor of a stopped session (model calibration)
+* ``floors``      floor height grids measured by empty-silo surveys (latest per silo is used)
 
 The :class:`Store` is not thread-safe: the daemon uses it from one dedicated thread.
 """
@@ -100,12 +104,34 @@ class Store:
             foreign_keys=[("session_id", "sessions")], if_not_exists=True,
         )
         db["timeseries"].create_index(["session_id", "t_ns"], if_not_exists=True)
+        db["floors"].create(
+            {
+                "id": int, "silo_id": int, "session_id": int, "utc": str, "nu": int, "nv": int,
+                "cell_m": float, "u0_m": float, "v0_m": float, "height": bytes,
+            },
+            pk="id", foreign_keys=[("silo_id", "silos")], if_not_exists=True,
+        )
         db["events"].create(
             {
                 "id": int, "session_id": int, "t_ns": int, "utc": str, "source": str, "kind": str,
                 "severity": str, "message": str, "data_json": str,
             },
             pk="id", if_not_exists=True,
+        )
+        # operator inputs (compaction, docs/compaction.md)
+        db["loads"].create(
+            {"id": int, "session_id": int, "t_ns": int, "utc": str, "mass_kg": float, "count": int,
+             "nominal_t": float, "source": str},
+            pk="id", foreign_keys=[("session_id", "sessions")], if_not_exists=True,
+        )
+        db["session_inputs"].create(
+            {"id": int, "session_id": int, "t_ns": int, "utc": str, "dm_fraction": float, "ballast_kg": float},
+            pk="id", foreign_keys=[("session_id", "sessions")], if_not_exists=True,
+        )
+        db["session_results"].create(
+            {"session_id": int, "utc": str, "dm_density_kg_m3": float, "packing_factor": float,
+             "height_m": float, "figures_json": str},
+            pk="session_id", foreign_keys=[("session_id", "sessions")], if_not_exists=True,
         )
 
     # ------------------------------------------------------------------ silos and sessions
@@ -175,6 +201,25 @@ class Store:
         row["layers"] = decode_layers(row["layers"])
         return row
 
+    def save_floor(self, silo_id: int, session_id: int | None, grid, height: np.ndarray) -> int:
+        """Store the floor measured by an empty-silo survey (height layer on the silo grid)."""
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(height, dtype=np.float32))
+        return int(self.db["floors"].insert({
+            "silo_id": silo_id, "session_id": session_id, "utc": utc_now_iso(), "nu": int(grid.nu),
+            "nv": int(grid.nv), "cell_m": float(grid.cell_m), "u0_m": float(grid.u0_m), "v0_m": float(grid.v0_m),
+            "height": zlib.compress(buf.getvalue(), 6),
+        }).last_pk)
+
+    def latest_floor(self, silo_id: int, grid) -> np.ndarray | None:
+        """The newest stored floor of the silo laid on this grid (same cells), else None."""
+        rows = self.db["floors"].rows_where(
+            "silo_id = ? and nu = ? and nv = ? and abs(cell_m - ?) < 1e-9 and abs(u0_m - ?) < 1e-9 and abs(v0_m - ?) < 1e-9",
+            [silo_id, grid.nu, grid.nv, grid.cell_m, grid.u0_m, grid.v0_m], order_by="id desc", limit=1)
+        for row in rows:
+            return np.load(io.BytesIO(zlib.decompress(row["height"])))
+        return None
+
     def add_timeseries(self, session_id: int, t_ns: int, volume, mass_t: float) -> None:
         self.db["timeseries"].insert({
             "session_id": session_id, "t_ns": int(t_ns), "utc": utc_now_iso(),
@@ -194,6 +239,38 @@ class Store:
             }
             for e in events
         )
+
+    # ------------------------------------------------------------------ operator inputs
+
+    def add_load(self, session_id: int, t_ns: int, mass_kg: float, count: int = 1, nominal_t: float | None = None,
+                 source: str = "tablet") -> int:
+        return int(self.db["loads"].insert({
+            "session_id": session_id, "t_ns": int(t_ns), "utc": utc_now_iso(), "mass_kg": float(mass_kg),
+            "count": int(count), "nominal_t": nominal_t, "source": source}).last_pk)
+
+    def loads(self, session_id: int) -> list[dict]:
+        return [dict(r) for r in self.db["loads"].rows_where("session_id = ?", [session_id], order_by="id")]
+
+    def set_session_inputs(self, session_id: int, t_ns: int, dm_fraction: float, ballast_kg: float) -> int:
+        return int(self.db["session_inputs"].insert({
+            "session_id": session_id, "t_ns": int(t_ns), "utc": utc_now_iso(), "dm_fraction": float(dm_fraction),
+            "ballast_kg": float(ballast_kg)}).last_pk)
+
+    def session_inputs(self, session_id: int) -> dict | None:
+        rows = list(self.db["session_inputs"].rows_where("session_id = ?", [session_id], order_by="id desc", limit=1))
+        return dict(rows[0]) if rows else None
+
+    def set_session_result(self, session_id: int, dm_density: float | None, pf: float | None,
+                           height_m: float | None, figures: dict) -> None:
+        self.db["session_results"].upsert({
+            "session_id": session_id, "utc": utc_now_iso(), "dm_density_kg_m3": dm_density, "packing_factor": pf,
+            "height_m": height_m, "figures_json": json.dumps(figures, default=str)}, pk="session_id")
+
+    def calibration_samples(self) -> list[tuple[float, float, float]]:
+        """(measured DM density, PF, H) of every stored session that has all three."""
+        rows = self.db.execute("select dm_density_kg_m3, packing_factor, height_m from session_results where "
+                               "dm_density_kg_m3 is not null and packing_factor is not null and height_m is not null")
+        return [tuple(r) for r in rows.fetchall()]
 
     def count(self, table: str, where: str | None = None, args: list[Any] | None = None) -> int:
         return self.db[table].count_where(where, args) if where else self.db[table].count

@@ -177,8 +177,16 @@ async def test_stream_damage_is_skipped_without_reconnect(rig_factory, kind, par
     rig.fake.inject(kind, **params)
     await rig.more_samples(30)
     after = rig.driver.status()["counters"]
-    assert [e.kind for e in rig.events()] == ["connected"]  # no fault events, no reconnect
+    # no fault events, no reconnect; the damage itself is reported once, with what was skipped
+    await rig.wait_for(lambda: rig.events("data_errors"), 2.0, "data_errors event")
+    assert [e.kind for e in rig.events()] == ["connected", "data_errors"]
+    ev = rig.events("data_errors")[0]
+    assert ev.source == "imu" and "stream continues" in ev.message
     assert after["resyncs"] > before["resyncs"]
+    if kind == "garbage":
+        assert ev.data.get("garbage_bytes", 0) >= 1
+    else:
+        assert ev.data.get("bad_checksum", 0) + ev.data.get("lost_samples", 0) >= 1
     if kind != "garbage":
         assert after["bad_checksum"] >= before["bad_checksum"] + 1
         assert after["gaps"] >= before["gaps"] + 1  # the lost samples show as counter gaps

@@ -6,8 +6,12 @@ import base64
 import math
 
 import pytest
+import random
+
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from tests import fuzz_cases
 
 from symeterd.config import GnssConfig, NtripConfig
 from symeterd.drivers.gnss import (
@@ -312,3 +316,17 @@ def test_intact_sentences_and_frames_in_garbage_are_decoded(noise, chunk):
     fixes += dec.flush()
     assert [f.utc_ns for f in fixes] == [UTC0 + i * 100_000_000 for i in range(3)]
     assert [f.raw for f in frames] == [frame, frame]
+
+
+
+# ------------------------------------------------------------------ CI fuzz: 10^4 cases (issue 3)
+
+
+@settings(max_examples=10_000, derandomize=True, database=None, deadline=None,
+          suppress_health_check=list(HealthCheck))
+@given(st.integers(0, 2**64 - 1))
+def test_ci_fuzz_gnss(seed):
+    """10^4 deterministic cases (derandomize) of tests/fuzz_cases.py: garbage, intact frames and a
+    mutated valid stream in random chunks; nothing raises, every intact frame is decoded.
+    bench/drivers.py runs 10^5+ cases of the same generator."""
+    fuzz_cases.gnss_case(random.Random(seed))

@@ -13,8 +13,12 @@ import struct
 
 import numpy as np
 import pytest
+import random
+
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from tests import fuzz_cases
 
 from symeterd import geo
 from symeterd.drivers import mt
@@ -434,3 +438,17 @@ def test_mutated_streams_never_raise_and_yield_only_valid_frames(frames, mutatio
     out = list(mt.iter_frames(bytes(stream)))
     for f in out:
         assert sum(f.raw[1:]) % 256 == 0 and f.raw[0] == 0xFA and f.raw[1] == 0xFF
+
+
+
+# ------------------------------------------------------------------ CI fuzz: 10^4 cases (issue 3)
+
+
+@settings(max_examples=10_000, derandomize=True, database=None, deadline=None,
+          suppress_health_check=list(HealthCheck))
+@given(st.integers(0, 2**64 - 1))
+def test_ci_fuzz_mt(seed):
+    """10^4 deterministic cases (derandomize) of tests/fuzz_cases.py: garbage, intact frames and a
+    mutated valid stream in random chunks; nothing raises, every intact frame is decoded.
+    bench/drivers.py runs 10^5+ cases of the same generator."""
+    fuzz_cases.mt_case(random.Random(seed))

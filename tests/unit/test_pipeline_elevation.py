@@ -187,3 +187,50 @@ def test_rising_surface_is_still_learnt_next_to_the_wall():
         e.update(merge(patch_points(*area, z, 0.01, rng=rng), wall_face_points(z, 3.0, rng)))
     # the band follows its interior reference cell, which is updated first in each scan
     assert np.max(np.abs(e.snapshot_arrays()["height_m"][band] - 1.3)) < 0.05
+
+
+def test_process_noise_lets_a_long_observed_cell_follow_a_small_drop():
+    """A 3 cm settlement stays under a 3σ gate of a cell seen 40 times; with the random walk
+    P += q·Δt the cell follows it within a few scans anyway."""
+    area = (1.0, 2.0, -0.5, 0.5)
+    sel = cells(*area)
+    res = {}
+    for q in (0.0, 1e-4):
+        rng = np.random.default_rng(4)
+        e = ElevationGrid(GRID, process_noise_m2_per_s=q)
+        t = 1
+        for _ in range(40):
+            e.update(patch_points(*area, 1.0, 0.02, per_cell=2, rng=rng, t_ns=t))
+            t += 1_000_000_000  # one scan per second over the cell
+        for _ in range(4):
+            e.update(patch_points(*area, 0.97, 0.02, per_cell=2, rng=rng, t_ns=t))
+            t += 1_000_000_000
+        res[q] = np.mean(e.snapshot_arrays()["height_m"][sel])
+    assert res[0.0] > 0.99  # without process noise the drop is barely seen
+    assert abs(res[1e-4] - 0.97) < 0.01
+
+
+def test_neighbour_support_learns_a_moving_front_at_first_sight():
+    """Scans that each see a new row (a moving lidar line): after the first row, a 10 cm rise
+    is learnt at each cell's first departing scan because the previous row departed alike."""
+    e = ElevationGrid(GRID)
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        e.update(patch_points(0.5, 4.5, -1.0, 1.0, 1.0, 0.01, rng=rng))
+    c = GRID.cell_m
+    for k in range(10):
+        u0 = 1.0 + k * c
+        e.update(patch_points(u0, u0 + c, -1.0, 1.0, 1.10, 0.01, rng=rng))
+    h = e.snapshot_arrays()["height_m"][cells(1.0 + c, 2.0, -1.0, 1.0)]
+    assert np.mean(np.abs(h - 1.10) < 0.02) > 0.95
+    assert np.all(np.abs(e.snapshot_arrays()["height_m"][cells(1.0, 1.0 + c, -1.0, 1.0)] - 1.0) < 0.02)
+
+
+def test_pose_variance_is_not_averaged_down_within_a_scan():
+    p = patch_points(1.0, 1.5, 0.0, 0.5, 0.5, 0.01, per_cell=16)
+    pts = Points(p.xyz_site, p.var_z + 0.02**2, p.t_ns, var_pose=np.full(len(p), 0.02**2))
+    e = ElevationGrid(GRID)
+    e.update(pts)
+    var = e.snapshot_arrays()["variance_m2"][cells(1.0, 1.5, 0.0, 0.5)]
+    expect = (0.01**2 + 0.02**2) / 16 + 0.02**2
+    np.testing.assert_allclose(var, expect, rtol=1e-9)

@@ -114,3 +114,35 @@ def test_out_of_order_pose_counted():
     m.update(pose(20 * MS))
     m.update(pose(10 * MS))
     assert m.counters["poses_out_of_order"] == 1
+
+
+def test_scans_with_a_poor_pose_are_refused_and_reported():
+    m = Mapper(CFG)
+    grid = geo.SiloGrid.from_config(CFG.silo)
+    for k in range(5):
+        p = pose(k * 10 * MS)
+        m.update(Pose(p.t_ns, p.position_m, p.quat_wxyz, p.velocity_mps, np.array([0.02, 0.02, 0.5]), p.att_std_rad, p.fix))
+    out = m.update(scan_of_plane(5 * MS, pose(0)))
+    assert m.counters["scans_refused_pose"] == 1 and m.counters["scans_fused"] == 0
+    assert [e.kind for e in out] == ["scan_refused_pose"]
+    snap = m.snapshot()
+    assert snap.scans_refused == 1 and np.all(np.isnan(snap.height_m)) and grid.nu == snap.height_m.shape[0]
+
+
+def test_snapshot_carries_floor_session_volume_and_common_std():
+    m = Mapper(CFG)
+    for k in range(5):
+        m.update(pose(k * 10 * MS))
+    m.update(scan_of_plane(5 * MS, pose(0)))
+    m.reset_passes()  # a session starts: the surface now is its base
+    for k in range(5, 10):
+        m.update(pose(k * 10 * MS))
+    m.update(scan_of_plane(55 * MS, pose(0), z0=SURFACE_Z + 0.2))
+    m.update(scan_of_plane(80 * MS, pose(0), z0=SURFACE_Z + 0.2))
+    for k in range(10, 14):
+        m.update(pose(k * 10 * MS))
+    snap = m.snapshot()
+    assert snap.floor_source == "plane" and snap.floor_m.shape == snap.height_m.shape
+    assert snap.min_m is not None and snap.max_m is not None
+    assert snap.volume_session is not None and snap.volume_session.volume_m3 > 0
+    assert snap.volume.std_common_m3 > snap.volume.std_independent_m3 > 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from symeterd import geo
 from symeterd.config import MountConfig
@@ -203,3 +204,32 @@ def test_height_variance_closed_form():
     y_hit = 3.1 * math.tan(th[i1]) / 0.5
     expect1 = (0.05 * 0.5 * math.cos(th[i1])) ** 2 + su**2 + (sa * y_hit) ** 2 + (sa * x_hit) ** 2
     assert math.isclose(pts.var_z[1], expect1, rel_tol=1e-5)
+
+
+def test_dust_and_body_returns_are_dropped():
+    from symeterd.pipeline.scan_points import BodyMask
+
+    h = 3.1
+    th = ANGLE0 + STEP * np.arange(N_BEAMS)
+    front = np.abs(th) < math.radians(60)
+    r = np.where(front, h / (0.5 * np.cos(th)), np.nan)
+    r[540] = 1.0  # a dust puff 1 m in front of the lidar: nearer than both neighbours
+    r[100] = 0.8  # a return on the cab roof, behind-left of the lidar (vehicle frame x < 1.6)
+    r[99] = r[101] = np.nan
+    p = pose(0, [0, 0, 0])
+    body = BodyMask(x_min_m=-1.0, x_max_m=1.6, half_width_m=1.3, z_min_m=0.3, z_max_m=3.5)
+    pts = scan_to_points(make_scan(0, r), static_history(p), LIDAR, 0.1, 30.0, body=body, dust_jump_m=0.5)
+    assert pts.n_dust == 2 and pts.n_body == 0  # the roof return is isolated too (NaN neighbours)
+    np.testing.assert_allclose(pts.xyz_site[:, 2], 0.0, atol=1e-5)
+    pts = scan_to_points(make_scan(0, r), static_history(p), LIDAR, 0.1, 30.0, body=body, dust_jump_m=0.0)
+    assert pts.n_body == 1 and pts.n_dust == 0
+    assert np.sum(np.abs(pts.xyz_site[:, 2]) > 0.1) == 1  # only the dust puff is left above the floor
+
+
+def test_pose_part_of_the_variance_and_pose_quality_are_reported():
+    p = pose(0, [0, 0, 0], pos_std=0.02, att_std=math.radians(0.3))
+    th = ANGLE0 + STEP * np.arange(N_BEAMS)
+    r = np.where(np.abs(th) < math.radians(60), 3.1 / (0.5 * np.cos(th)), np.nan)
+    pts = scan_to_points(make_scan(0, r), static_history(p), LIDAR, 0.1, 30.0)
+    assert pts.pose_std_up_m == pytest.approx(0.02) and pts.pose_att_std_rad == pytest.approx(math.radians(0.3))
+    assert np.all(pts.var_pose >= 0.02**2) and np.all(pts.var_z > pts.var_pose)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from symeterd import geo
 from symeterd.config import SiloConfig
@@ -59,3 +60,27 @@ def test_unobserved_cells_are_not_filled():
     v = compute_volume(h, np.full_like(h, 1e-4), GRID)
     assert math.isclose(v.volume_m3, 2.0 * (160.0 - 8.0), rel_tol=1e-9)
     assert math.isclose(v.unobserved_area_m2, 8.0, rel_tol=1e-9)
+
+
+def test_common_mode_std_and_survey_floor():
+    from symeterd.pipeline.volume import FloorModel, volume_between
+
+    h = np.where(INSIDE, FLOOR + 1.0, np.nan)
+    P = np.full_like(h, 1e-4)
+    v = compute_volume(h, P, GRID, common_std_m=0.01)
+    n = int(INSIDE.sum())
+    assert math.isclose(v.std_common_m3, A * n * 0.01, rel_tol=1e-9)
+    assert math.isclose(v.std_independent_m3, A * math.sqrt(n * 1e-4), rel_tol=1e-9)
+    assert math.isclose(v.std_m3, math.hypot(v.std_common_m3, v.std_independent_m3), rel_tol=1e-9)
+    # a survey that found the floor 10 cm higher than the plane over half the silo
+    survey = np.where(INSIDE & (U < 10.0), FLOOR + 0.1, FLOOR)
+    survey[(U > 15.0) & (U < 16.0)] = np.nan  # unseen by the survey: the fitted plane is used
+    fm = FloorModel.from_survey(GRID, survey)
+    assert fm.source == "survey" and np.all(np.isfinite(fm.z))
+    v2 = compute_volume(h, P, GRID, floor=fm)
+    assert v.volume_m3 - v2.volume_m3 == pytest.approx(10.0 * 8.0 * 0.1, rel=0.02)
+    assert FloorModel.from_survey(GRID, np.full_like(h, np.nan)).source == "plane"
+    # a layer: the volume between the surface and the surface below
+    lower = np.where(INSIDE, FLOOR + 0.7, np.nan)
+    lay = volume_between(h, P, lower, GRID)
+    assert math.isclose(lay.volume_m3, 0.3 * 160.0, rel_tol=1e-9)

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import random
+
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from tests import fuzz_cases
 
 from symeterd.drivers import scip
 
@@ -247,6 +251,14 @@ def test_reader_drops_bad_block_and_resyncs():
     assert all(np.array_equal(scip.decode_scan(r).ranges, full_scan()) for r in replies)
 
 
+def test_reader_rejects_a_non_ascii_status_whose_sum_happens_to_match():
+    # found by the CI fuzz test: the status line was decoded as ASCII and raised
+    status = bytes([0xC1, 0x30])
+    reader = scip.ScipReader()
+    assert reader.feed(b"QT\n" + scip.with_sum(status) + b"\n\n") == [] and reader.malformed == 1
+    assert reader.feed(scip.encode_status_reply(b"QT", "00"))[0].status == "00"
+
+
 def test_reader_malformed_and_oversize():
     reader = scip.ScipReader()
     assert reader.feed(b"only-echo\n\nXX\n0E\n\n") == []  # no status / 2-char status
@@ -328,3 +340,17 @@ def test_garbage_glued_to_echo_still_decodes(prefix):
     replies, _ = feed_all(b"\n\n" + prefix + block)
     assert len(replies) == 1
     assert np.array_equal(scip.decode_scan(replies[0]).ranges, full_scan(4))
+
+
+
+# ------------------------------------------------------------------ CI fuzz: 10^4 cases (issue 3)
+
+
+@settings(max_examples=10_000, derandomize=True, database=None, deadline=None,
+          suppress_health_check=list(HealthCheck))
+@given(st.integers(0, 2**64 - 1))
+def test_ci_fuzz_scip(seed):
+    """10^4 deterministic cases (derandomize) of tests/fuzz_cases.py: garbage, intact frames and a
+    mutated valid stream in random chunks; nothing raises, every intact frame is decoded.
+    bench/drivers.py runs 10^5+ cases of the same generator."""
+    fuzz_cases.scip_case(random.Random(seed))

@@ -1,5 +1,7 @@
 """Simulation: determinism, due-time order and rates, truth (passes, volume), end-to-end frames."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -63,7 +65,7 @@ def test_rates_order_and_due_times():
 
 def test_lidar_points_land_on_the_true_surface():
     """Ranges + truth poses + the lidar mount reproduce the world: the whole frame chain."""
-    cfg = Config().replace(sim={"lidar_range_noise_m": 0.0})
+    cfg = Config().replace(sim={"lidar_range_noise_m": 0.0, "lidar_range_noise_far_m": 0.0})
     sim = Simulation(cfg, 3)
     sim.lidar.dust_prob = 0.0
     # check each scan against the world as it was when measured (the tyres keep packing it)
@@ -97,6 +99,7 @@ def test_tyre_traversal_counts_entries():
 def test_truth_passes_poses_and_compaction():
     cfg = Config()
     sim = Simulation(cfg, 1)
+    sim.spec = dataclasses.replace(sim.spec, layers=())  # packing only: no loads
     v0 = sim.truth.volume_m3()
     m0 = sim.truth.mass_kg()
     sim.step_until(sim.t0_ns + 45 * S)
@@ -104,28 +107,38 @@ def test_truth_passes_poses_and_compaction():
     assert p.shape == (sim.grid.nu, sim.grid.nv)
     assert p.max() >= 2 and (p > 0).sum() > 1000
     assert p[~sim.grid.inside_mask() & (sim.grid.cell_centres()[0] > 0)].sum() == 0  # never on the walls
-    # the packed top 0.25 m sinks under the wheels while the mass stays (no layer before 60 s)
+    # the packed top 0.25 m sinks under the wheels while the mass stays
     assert sim.truth.volume_m3() < v0 - 1.0
     assert sim.truth.mass_kg() == pytest.approx(m0, rel=1e-12)
     h = sim.truth.pose_history()
-    assert len(h["t_ns"]) == 45 * S // TICK_NS + 1
+    assert len(h["t_ns"]) == 45 * 100 + 5  # 100 Hz truth, up to the end of the last 50 ms tick
+    assert np.all(np.diff(h["t_ns"]) == 10_000_000)
     np.testing.assert_allclose(np.linalg.norm(h["quat_wxyz"], axis=1), 1.0)
     st = sim.vehicle_state_ns(sim.t0_ns + 44 * S)
     np.testing.assert_allclose(st.rot, quat_to_matrix(st.quat_wxyz), atol=1e-12)
     assert sim.truth.surface_z_grid().shape == (sim.grid.nu, sim.grid.nv)
 
 
-def test_filling_day_lays_layers_and_empty_survey_has_no_heap():
+def test_filling_day_dumps_and_spreads_loads_with_mass_conserved_and_empty_survey_has_no_heap():
     cfg = Config()
     sim = Simulation(cfg, 1)
     assert sim.scenario == "filling-day" and sim.spec.layers
     job = sim.spec.layers[0]
-    sim.step_until(sim.t0_ns + int((job.t_start_s - 1) * S))
+    assert job.load_kg > 0
+    sim.step_until(sim.t0_ns + int((job.t_start_s - job.dump_lead_s - 1) * S))
     m1 = sim.truth.mass_kg()
+    sim.step_until(sim.t0_ns + int((job.t_start_s - 1) * S))
+    assert sim.truth.mass_kg() - m1 == pytest.approx(job.load_kg, rel=1e-9)  # the load is tipped
+    mound = sim.world.heap_thickness(job.dump_u_m, job.dump_v_m)
     sim.step_until(sim.t0_ns + int((job.t_start_s + job.duration_s + 1) * S))
-    added = sim.truth.mass_kg() - m1
-    full = cfg.silo.width_m * job.thickness_m * (job.u1_m - job.u0_m - 1.0) * sim.world.rho_0
-    assert added == pytest.approx(full, rel=0.08)
+    # spread: the mound is gone, the strip got a layer, the mass is the same (compaction keeps it)
+    assert sim.truth.mass_kg() - m1 == pytest.approx(job.load_kg, rel=1e-9)
+    assert sim.world.heap_thickness(job.dump_u_m, job.dump_v_m) < mound - 0.3  # the 0.6 m mound, partly packed
+    u_mid = 0.5 * (job.u0_m + job.u1_m)
+    assert sim.world.heap_thickness(u_mid, 0.0) == pytest.approx(cfg.sim.heap_height_m + job.thickness_m, abs=0.05)
+    kinds = [e["kind"] for e in sim.truth.layer_history()]
+    assert kinds[:2] == ["dump", "spread"]
+    assert sim.truth.layers.max() >= 1
     empty = Simulation(cfg, 1, scenario="empty-silo-survey")
     assert empty.truth.volume_m3() == 0.0
     empty.step_until(empty.t0_ns + 2 * S)

@@ -201,16 +201,40 @@ def test_lidar_mount_yaw_turns_the_scan_left():
 
 
 def test_lidar_noise_statistics_and_dust():
-    cfg, w, lidar, pos, rot = lidar_setup(noise=0.015)
+    cfg, w, lidar, pos, rot = lidar_setup(noise=0.015, pitch_deg=9.0)  # floor ahead at ~20 m: far beams
+    cfg = cfg.replace(sim={"lidar_range_noise_far_m": 0.025})
+    lidar = LidarModel(cfg, np.random.default_rng(2), dust_prob=0.0)
     true = w.cast_rays_site(*lidar.rays_site(pos, rot))
-    ok = ~np.isnan(true)
-    d = np.concatenate([lidar.measure_poses(0, pos, rot, w).range_mm[ok] * 1e-3 - true[ok] for _ in range(30)])
-    assert d.std() == pytest.approx(0.015, rel=0.05)
-    assert abs(d.mean()) < 0.001
+    near = ~np.isnan(true) & (true <= 10.0)
+    far = ~np.isnan(true) & (true > 10.0)
+    scans = [lidar.measure_poses(0, pos, rot, w).range_mm for _ in range(40)]
+    d_near = np.concatenate([r[near & (r >= 23)] * 1e-3 - true[near & (r >= 23)] for r in scans])
+    valid_far = [(r >= 23) & far for r in scans]
+    d_far = np.concatenate([r[v] * 1e-3 - true[v] for r, v in zip(scans, valid_far)])
+    assert len(d_far) > 2000 and len(d_near) > 2000
+    assert d_near.std() == pytest.approx(0.015, rel=0.05)
+    assert d_far.std() == pytest.approx(0.025, rel=0.06)
+    assert abs(d_near.mean()) < 0.001
     dusty = LidarModel(cfg, np.random.default_rng(3), dust_prob=0.05)
     r = dusty.measure_poses(0, pos, rot, w).range_mm
     spurious = (r >= 23) & (r < 5000) & (np.abs(r * 1e-3 - np.nan_to_num(true, nan=99)) > 0.1)
     assert 20 < spurious.sum() < 110
+
+
+def test_lidar_grazing_incidence_returns_nothing():
+    # nearly level lidar 1 m up: the floor ahead is met 87 deg from its normal at 19 m
+    cfg, w, lidar, pos, rot = lidar_setup(pitch_deg=3.0, z_m=1.0, x_m=0.0)
+    true, cos = w.cast_rays_site(*lidar.rays_site(pos, rot), return_cos=True)
+    assert true[540] == pytest.approx(1.0 / math.sin(math.radians(3.0)), rel=1e-4)
+    assert cos[540] == pytest.approx(math.sin(math.radians(3.0)), rel=1e-3)  # closed form: incidence = 90 - 3 deg
+    assert lidar.measure_poses(0, pos, rot, w).range_mm[540] == LidarModel.NO_OBJECT
+    lenient = LidarModel(cfg.replace(sim={"lidar_grazing_max_deg": 90.0, "lidar_range_noise_far_m": 0.0}), np.random.default_rng(2), dust_prob=0.0)
+    assert lenient.measure_poses(0, pos, rot, w).range_mm[540] == int(round(true[540] * 1000))
+    # a wall face met head-on: cos = 1
+    cfg2, w2, _, pos2, rot2 = lidar_setup(pitch_deg=0.0, yaw_deg=90.0, z_m=1.0)
+    l2 = LidarModel(cfg2, np.random.default_rng(2), dust_prob=0.0)
+    _, cos2 = w2.cast_rays_site(*l2.rays_site(pos2, rot2), return_cos=True)
+    assert cos2[540] == pytest.approx(1.0, abs=1e-9)
 
 
 def test_lidar_beams_use_their_own_time():

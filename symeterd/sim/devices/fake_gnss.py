@@ -12,11 +12,14 @@ single after ``single_after_s``.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import os
 import random
 import tempfile
+import time
 import tty
+from collections.abc import Callable
 from pathlib import Path
 
 from symeterd.drivers.gnss import (encode_gga, encode_gst, encode_rmc, encode_vtg, encode_zda)
@@ -30,8 +33,10 @@ EARTH_M_PER_DEG_LAT = 111_320.0
 class FakeGnss:
     def __init__(self, clock: Clock, link_dir: str | None = None, *, talker: str = "GN",
                  degrade_without_rtcm: bool = False, float_after_s: float = 5.0, single_after_s: float = 30.0,
-                 gst: bool = True, seed: int = 1):
+                 gst: bool = True, seed: int = 1, rate_hz: float = 10.0):
         self.clock = clock
+        self.rate_hz = rate_hz  # output rate of run_paced (the simulator pushes at its own rate)
+        self._utc_jump_ns = 0
         self.talker = talker
         self.degrade_without_rtcm = degrade_without_rtcm
         self.float_after_s = float_after_s
@@ -194,6 +199,8 @@ class FakeGnss:
             return
         q, age, station, sl, so, sa = self._effective(e)
         self.last_quality = q
+        if self._utc_jump_ns:
+            e = dataclasses.replace(e, utc_ns=e.utc_ns + self._utc_jump_ns)
         lat = e.lat_deg
         if self._jump_epochs != 0:
             lat += self._jump_m / EARTH_M_PER_DEG_LAT
@@ -217,15 +224,22 @@ class FakeGnss:
                 parts[parts.index(gga)] = bytes(bad)
             elif kind == "truncate":
                 parts[parts.index(gga)] = gga[: len(gga) // 2]  # cut mid-sentence, no line end
+            elif kind == "bitflip":
+                bad = bytearray(gga)
+                pos = self._rng.randrange(1, len(gga) - 5)  # inside the body, between "$" and "*"
+                bad[pos] ^= 1 << self._rng.randrange(7)
+                parts[parts.index(gga)] = bytes(bad)
         self._write(b"".join(parts))
         self.epochs_written += 1
 
     # ---------------------------------------------------------------- faults
     def inject(self, kind: str, **params) -> None:
-        """Faults: "unplug" (seconds=1.0), "stall" (seconds=1.0), "garbage" (n=200), "ubx"
-        (count=3 UBX-framed binary messages), "bad_checksum" / "truncate" (next epoch's GGA),
-        "jump" (metres=5.0 north, epochs=1; epochs=-1 = from now on)."""
-        if kind == "unplug":
+        """Faults: "unplug" / "disconnect" (seconds=1.0), "stall" (seconds=1.0), "garbage"
+        (n=200), "ubx" (count=3 UBX-framed binary messages), "bad_checksum" / "truncate" /
+        "bitflip" (next epoch's GGA), "clock_jump" (seconds=30.0: the receiver's UTC jumps
+        from now on, as after a wrong-time start or a leap-second fix), "jump" (a position
+        outlier: metres=5.0 north, epochs=1; epochs=-1 = from now on)."""
+        if kind in ("unplug", "disconnect"):
             seconds = float(params.get("seconds", 1.0))
             self._unplugged = True
             self._close_pty()
@@ -242,13 +256,38 @@ class FakeGnss:
         elif kind == "ubx":
             for _ in range(int(params.get("count", 3))):
                 self._write(self._ubx_frame())
-        elif kind in ("bad_checksum", "truncate"):
+        elif kind in ("bad_checksum", "truncate", "bitflip"):
             self._pending_faults.append(kind)
+        elif kind == "clock_jump":
+            self._utc_jump_ns += int(float(params.get("seconds", 30.0)) * 1e9)
         elif kind == "jump":
             self._jump_m = float(params.get("metres", 5.0))
             self._jump_epochs = int(params.get("epochs", 1))
         else:
             raise ValueError(f"unknown fault {kind!r}")
+
+    async def run_paced(self, epoch: Callable[[int, int], SimGnssEpoch] | None = None) -> None:
+        """Stand-alone mode (no simulator): one epoch every 1/``rate_hz`` s on UTC-aligned
+        absolute clock deadlines. ``epoch(t_ns, utc_ns)`` describes it; the default is a still
+        RTK-fixed rover (station 5). With ``degrade_without_rtcm`` the fix follows the RTCM it
+        receives. Runs until cancelled."""
+        if epoch is None:
+            def epoch(t_ns: int, utc_ns: int) -> SimGnssEpoch:
+                return SimGnssEpoch(t_ns=t_ns, utc_ns=utc_ns, lat_deg=52.0, lon_deg=10.0, alt_msl_m=100.0,
+                                    geoid_sep_m=45.0, gga_quality=4, num_sats=18, hdop=0.7, age_s=1.0,
+                                    station_id=5, std_lat_m=0.01, std_lon_m=0.012, std_alt_m=0.02,
+                                    speed_mps=0.0, course_deg=0.0)
+        period_ns = int(1e9 / self.rate_hz)
+        utc0 = (time.time_ns() // period_ns) * period_ns
+        t0 = self.clock.now_ns()
+        k = 0
+        while True:
+            k += 1
+            due = t0 + k * period_ns
+            await self.clock.sleep((due - self.clock.now_ns()) / 1e9)
+            self.push_epoch(epoch(due, utc0 + k * period_ns))
+            if self.clock.now_ns() - due > 4 * period_ns:  # the host fell far behind: do not burst
+                k += (self.clock.now_ns() - due) // period_ns
 
     async def _replug(self, seconds: float) -> None:
         await self.clock.sleep(seconds)

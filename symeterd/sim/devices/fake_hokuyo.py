@@ -122,6 +122,28 @@ class FakeHokuyo:
     def pending_bytes(self) -> int:
         return sum(c.buffered() for c in self._clients)
 
+    async def run_paced(self, sweep: Callable[[int], tuple[np.ndarray, np.ndarray | None]] | None = None) -> None:
+        """Stand-alone mode (no simulator): one sweep per scan period (25 ms = 40 Hz from PP
+        ``SCAN``), on absolute clock deadlines so the rate does not drift. ``sweep(k)`` gives
+        the ranges (mm) and intensities of sweep ``k``; the default is a fixed 5 m circle with
+        an error code at every 100th step. Runs until cancelled."""
+        if sweep is None:
+            steps = np.arange(self.geometry.amax + 1)
+            base = np.where(steps % 100 == 0, 1, 5000 + steps % 7).astype(np.int32)
+            inten = (steps % 1000).astype(np.int32)
+            sweep = lambda k: (base, inten)  # noqa: E731
+        period_ns = round(self.geometry.scan_period_ns)
+        k = 0
+        due = self.clock.now_ns() + period_ns
+        while True:
+            await self.clock.sleep((due - self.clock.now_ns()) / 1e9)
+            r, inten = sweep(k)
+            self.push_scan(SimLidarScan(due - self.sweep_ns, r, inten))  # the sweep that just ended
+            k += 1
+            due += period_ns
+            if self.clock.now_ns() - due > 4 * period_ns:  # the host fell far behind: do not burst
+                due = self.clock.now_ns() + period_ns
+
     # ------------------------------------------------------------------ connections
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:

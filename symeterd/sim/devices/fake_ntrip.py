@@ -6,13 +6,17 @@ requests get ``ICY 200 OK`` and raw bytes, v2 requests (``Ntrip-Version: Ntrip/2
 frame boundaries). ``GET /`` or an unknown mount point returns the source table (v1
 ``SOURCETABLE 200 OK``, v2 ``Content-Type: gnss/sourcetable``), bad credentials get 401. GGA
 sentences the client sends (v1 stream body, v2 ``Ntrip-GGA`` header) are recorded.
+Faults (:meth:`FakeNtripCaster.inject`): disconnect, stall, garbage, bitflip, bad_checksum,
+truncate, clock_jump.
 """
 
 from __future__ import annotations
 
 import asyncio
 import base64
+import random
 import re
+from collections import deque
 
 from symeterd.drivers.rtcm import scan_frames
 from symeterd.timebase import Clock, MonotonicClock
@@ -22,7 +26,7 @@ _GGA = re.compile(rb"\$[A-Z]{2}GGA,[^\r\n]*")
 
 class FakeNtripCaster:
     def __init__(self, host: str = "127.0.0.1", port: int = 0, mountpoints: dict[str, bytes] | None = None,
-                 user: str = "", password: str = "", rate_bytes_per_s: float = 4000.0, clock: Clock | None = None):
+                 user: str = "", password: str = "", rate_bytes_per_s: float = 4000.0, clock: Clock | None = None, seed: int = 3):
         self.host = host
         self.port = port
         self.user = user
@@ -38,6 +42,12 @@ class FakeNtripCaster:
         self._server: asyncio.base_events.Server | None = None
         self._clients: set[asyncio.StreamWriter] = set()
         self._tasks: set[asyncio.Task] = set()
+        self._rng = random.Random(seed)
+        self._stall_until_ns = 0
+        self._frame_faults: deque[str] = deque()
+        self._noise = bytearray()
+        self._burst_bytes = 0.0
+        self.faults_applied: list[tuple[str, int]] = []  # (fault, index of the frame in the stream)
 
     async def start(self) -> tuple[str, int]:
         self._server = await asyncio.start_server(self._handle, self.host, self.port)
@@ -54,12 +64,46 @@ class FakeNtripCaster:
         await asyncio.gather(*self._tasks, return_exceptions=True)
 
     def inject(self, kind: str, **params) -> None:
-        """"disconnect": drop every client connection (the server keeps listening)."""
-        if kind != "disconnect":
+        """Inject a fault into the mount-point streams.
+
+        * ``disconnect`` / ``unplug``: drop every client connection (the server keeps listening).
+        * ``stall`` (seconds=2.0): the connection stays open but nothing is sent.
+        * ``garbage`` (n=64 or data=bytes): noise bytes before the next frame.
+        * ``bitflip`` / ``bad_checksum`` / ``truncate`` (count=1): the next frame(s) get one
+          flipped payload bit / a wrong CRC-24Q byte / only their first half.
+        * ``clock_jump`` (seconds=2.0): the caster's pacing clock jumps ahead; the backlog of
+          ``seconds`` worth of RTCM goes out at once (a burst, as after a caster hiccup).
+        """
+        if kind in ("disconnect", "unplug"):
+            for w in list(self._clients):
+                w.transport.abort()
+            self._clients.clear()
+        elif kind == "stall":
+            self._stall_until_ns = self.clock.now_ns() + int(float(params.get("seconds", 2.0)) * 1e9)
+        elif kind == "garbage":
+            data = params.get("data")
+            self._noise += bytes(data) if data is not None else bytes(
+                self._rng.randrange(256) for _ in range(int(params.get("n", 64))))
+        elif kind in ("bitflip", "bad_checksum", "truncate"):
+            self._frame_faults.extend([kind] * int(params.get("count", 1)))
+        elif kind == "clock_jump":
+            self._burst_bytes += float(params.get("seconds", 2.0)) * self.rate_bytes_per_s
+        else:
             raise ValueError(f"unknown fault {kind!r}")
-        for w in list(self._clients):
-            w.transport.abort()
-        self._clients.clear()
+
+    def _damaged(self, frame: bytes, index: int) -> bytes:
+        if not self._frame_faults:
+            return frame
+        kind = self._frame_faults.popleft()
+        self.faults_applied.append((kind, index))
+        data = bytearray(frame)
+        if kind == "bitflip":
+            data[self._rng.randrange(3, len(data) - 3)] ^= 1 << self._rng.randrange(8)
+        elif kind == "bad_checksum":
+            data[-1] ^= 0x5A
+        else:  # truncate
+            del data[len(data) // 2:]
+        return bytes(data)
 
     def pending_bytes(self) -> int:
         return sum(w.transport.get_write_buffer_size() for w in self._clients)
@@ -118,6 +162,8 @@ class FakeNtripCaster:
                 gga_task.cancel()
         except (ConnectionError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, OSError):
             pass
+        except asyncio.CancelledError:
+            pass  # stop(): end quietly (Python 3.11's stream callback would log a cancelled handler)
         finally:
             self._clients.discard(writer)
             writer.transport.abort()
@@ -148,9 +194,12 @@ class FakeNtripCaster:
         carry = b""
         i = 0
         while True:
+            while (wait_ns := self._stall_until_ns - self.clock.now_ns()) > 0:
+                await self.clock.sleep(min(0.05, wait_ns / 1e9))
             # send 2 frames per write; in chunked mode cut the chunk 5 bytes short so that chunk
             # and frame boundaries differ (a client must reassemble frames across chunks)
-            block = carry + frames[i % len(frames)] + frames[(i + 1) % len(frames)]
+            noise, self._noise = bytes(self._noise), bytearray()
+            block = carry + noise + self._damaged(frames[i % len(frames)], i) + self._damaged(frames[(i + 1) % len(frames)], i + 1)
             i += 2
             self.frames_sent += 2
             if chunked:
@@ -162,4 +211,7 @@ class FakeNtripCaster:
                 writer.write(send)
             self.bytes_sent += len(send)
             await writer.drain()
+            if self._burst_bytes >= len(send):  # backlog after a clock jump: no pause
+                self._burst_bytes -= len(send)
+                continue
             await self.clock.sleep(len(send) / self.rate_bytes_per_s)

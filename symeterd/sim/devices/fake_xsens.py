@@ -185,6 +185,25 @@ class FakeXsens:
 
     # -------------------------------------------------------------- measurements
 
+    async def run_paced(self, sample: Callable[[int], SimImuSample] | None = None) -> None:
+        """Stand-alone mode (no simulator): measure one sample per configured output period
+        (``SetPeriod`` x (skip + 1) / 115200 s, re-read every sample so a new SetPeriod takes
+        effect at once), on absolute clock deadlines. ``sample(t_ns)`` gives the sample; the
+        default is a level, still device facing magnetic north. Runs until cancelled."""
+        if sample is None:
+            def sample(t_ns: int) -> SimImuSample:
+                return SimImuSample(t_ns, np.array([0.0, 0.0, 9.81]), np.zeros(3), np.array([1.0, 0.0, 0.0]),
+                                    np.array([1.0, 0.0, 0.0, 0.0]))
+        due = self.clock.now_ns()
+        while True:
+            skip = 0 if self.skip_factor == 0xFFFF else self.skip_factor
+            period_ns = int(self.period * (skip + 1) * 1e9 / mt.SAMPLE_CLOCK_HZ)
+            due += period_ns
+            await self.clock.sleep((due - self.clock.now_ns()) / 1e9)
+            self.push_sample(sample(due))
+            if self.clock.now_ns() - due > 8 * period_ns:  # the host fell far behind: do not burst
+                due = self.clock.now_ns()
+
     def push_sample(self, s: SimImuSample) -> None:
         """Send ``s`` as MTData if measuring and one output period has elapsed (see module doc)."""
         if self._last_push_t_ns is not None and s.t_ns > self._last_push_t_ns:
@@ -248,7 +267,8 @@ class FakeXsens:
           bit of the payload / the checksum byte.
         * ``truncate`` (count=1, keep=None): cut the next MTData frame(s) after ``keep`` bytes
           (default: half).
-        * ``counter_jump`` (jump=1000): the next sample counter jumps ahead by ``jump``.
+        * ``counter_jump`` / ``clock_jump`` (jump=1000): the next sample counter (the device's
+          only clock) jumps ahead by ``jump`` samples.
         * ``refuse`` (mid, code=0x04, count=None): answer ``mid`` with Error ``code``
           (``count`` times, forever if None; count=0 clears).
         * ``reset``: the device restarts (as after a Reset command), sending WakeUp.
@@ -266,7 +286,7 @@ class FakeXsens:
             self._corrupt[kind] += int(params.get("count", 1))
             if kind == "truncate":
                 self._truncate_keep = params.get("keep")
-        elif kind == "counter_jump":
+        elif kind in ("counter_jump", "clock_jump"):
             self._counter_jump += int(params.get("jump", 1000))
         elif kind == "refuse":
             mid = int(params["mid"])

@@ -1,0 +1,307 @@
+"""Mapping accuracy against the simulator's truth, and mapping speed/memory against OctoMap and
+Open3D on the same points. Last line of output: one JSON object (docs/benchmarks.md, Mapping).
+
+Accuracy (default silo 30 m x 10 m, 5 cm cells, the filling-day heap, truth poses with the
+localizer's RTK-fixed uncertainty declared): phase A packs the static heap (tyre compaction
+off) for ``--static-s``: ``height_rmse_m``/``height_bias_m`` over observed cells inside the
+walls, ``volume_error_pct`` vs the true volume, ``coverage_pct`` of the heap top. Phase B lays
+10 cm on the whole heap top: per cell, the time from its first scan after the change to the map
+being within 3 cm of the truth (median over cells: ``layer_response_s``; p90 also reported).
+Phase C settles the top 5 cm: ``drop_response_s`` likewise.
+
+Speed: the points of the run, on a 60 m x 20 m grid at 5 cm: the grid update alone, the chain
+from SCIP bytes (decode -> de-skewed points -> grid), OctoMap ``updateNodes`` and Open3D
+``voxel_down_sample`` per scan on the same points, and the mapper's CPU share at the live rate
+(40 scans/s, poses at 100 Hz, snapshots at 4 Hz).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import platform
+import resource
+import time
+
+import numpy as np
+
+from symeterd import geo
+from symeterd.config import Config
+from symeterd.drivers import scip
+from symeterd.messages import FixType, LidarScan, Pose
+from symeterd.pipeline.elevation import ElevationGrid
+from symeterd.pipeline.localization import PoseHistory
+from symeterd.pipeline.mapper import Mapper
+from symeterd.pipeline.scan_points import BodyMask, scan_to_points
+from symeterd.sim.scenario import Simulation
+from symeterd.sim.sensors import LidarModel
+from symeterd.sim.measurements import SimLidarScan
+
+POSE_DT_NS = 10_000_000
+CHUNK_NS = 50_000_000
+ANGLE0 = -135.0 * math.pi / 180.0
+STEP = 2 * math.pi / LidarModel.STEPS_PER_REV
+BEAM_DT = LidarModel.SCAN_PERIOD_NS / LidarModel.STEPS_PER_REV
+#: declared pose uncertainty (what the localizer reports with RTK fixed): E, N, U and roll, pitch, yaw
+POSE_STD_M = (0.01, 0.01, 0.015)
+
+
+def lidar_scan(m: SimLidarScan, name: str = "lidar") -> LidarScan:
+    mm = m.range_mm
+    r = mm.astype(np.float32) * np.float32(1e-3)
+    r[(mm < LidarModel.DMIN_MM) | (mm > 30000)] = np.nan
+    return LidarScan(int(m.t_ns), name, 0, r, ANGLE0, STEP, BEAM_DT)
+
+
+class Run:
+    """Simulation + mapper fed with truth poses; records messages for the speed part."""
+
+    def __init__(self, cfg: Config, seed: int = 1, record: bool = False):
+        self.cfg = cfg
+        self.sim = Simulation(cfg, seed, scenario="filling-day")
+        self.sim.spec = dataclasses.replace(self.sim.spec, layers=())  # the bench lays its own
+        self.sim.world.k_pass = 0.0  # static heap: tyres do not move the surface
+        self.mapper = Mapper(cfg)
+        self.grid = self.mapper.grid
+        self.t = self.sim.t0_ns
+        self.next_pose = self.sim.t0_ns
+        self.att_std = math.radians(cfg.sim.imu_att_noise_deg)
+        self.record = record
+        self.messages: list = []
+        self.sim_scans: list[SimLidarScan] = []
+
+    def _poses_until(self, t_ns: int) -> list[Pose]:
+        ts = np.arange(self.next_pose, t_ns + 1, POSE_DT_NS)
+        if ts.size == 0:
+            return []
+        self.next_pose = int(ts[-1]) + POSE_DT_NS
+        k = self.sim.tractor.kinematics(self.sim.sim_s(ts))
+        out = []
+        for i, t in enumerate(ts):
+            q = geo.matrix_to_quat(k["rot"][i])
+            out.append(Pose(int(t), k["pos_enu"][i].copy(), q, k["vel_enu"][i].copy(), np.array(POSE_STD_M),
+                            np.full(3, self.att_std), FixType.RTK_FIXED))
+        return out
+
+    def step(self, seconds: float, after_chunk=None) -> None:
+        end = self.t + int(seconds * 1e9)
+        while self.t < end:
+            self.t += CHUNK_NS
+            ms = self.sim.step_until(self.t)
+            for p in self._poses_until(self.t):
+                self.mapper.update(p)
+                if self.record:
+                    self.messages.append(p)
+            for m in ms:
+                if isinstance(m, SimLidarScan):
+                    s = lidar_scan(m)
+                    self.mapper.update(s)
+                    if self.record:
+                        self.messages.append(s)
+                        self.sim_scans.append(m)
+            if after_chunk is not None:
+                after_chunk(self)
+
+
+def truth_and_map(run: Run):
+    a = run.mapper.elevation.snapshot_arrays()
+    return run.sim.truth.surface_z_grid(), a["height_m"], a["last_seen_ns"]
+
+
+def response(run: Run, seconds: float, region: np.ndarray, t_change: int) -> tuple[float, float, float]:
+    """Per cell of ``region``: first scan after t_change -> map within 3 cm of truth."""
+    n = int(region.sum())
+    first = np.zeros(n, dtype=np.int64)
+    ok_at = np.zeros(n, dtype=np.int64)
+
+    def check(r: Run) -> None:
+        truth, h, last = truth_and_map(r)
+        seen = last[region] > t_change
+        newly = seen & (first == 0)
+        first[newly] = last[region][newly]
+        good = seen & (np.abs(h[region] - truth[region]) < 0.03) & (ok_at == 0)
+        ok_at[good] = r.t
+
+    run.step(seconds, check)
+    done = (first > 0) & (ok_at > 0)
+    dt = (ok_at[done] - first[done]) * 1e-9
+    seen = int(np.count_nonzero(first > 0))
+    frac = float(np.count_nonzero(done)) / seen if seen else 0.0
+    if dt.size == 0:
+        return math.inf, math.inf, frac
+    return float(np.median(dt)), float(np.percentile(dt, 90)), frac
+
+
+def accuracy(static_s: float, change_s: float, seed: int = 1, record: bool = False) -> tuple[dict, Run]:
+    cfg = Config()
+    run = Run(cfg, seed, record)
+    run.step(static_s)
+    g = run.grid
+    truth, h, _ = truth_and_map(run)
+    inside = g.inside_mask()
+    obs = inside & np.isfinite(h)
+    err = h[obs] - truth[obs]
+    snap = run.mapper.snapshot()
+    v_true = run.sim.truth.volume_m3()
+    thick = run.sim.truth.heap_thickness_grid()
+    H = cfg.sim.heap_height_m
+    top = inside & (thick >= H - 0.01)
+    top &= ~run.mapper.elevation.wall_band_mask  # the wall band is clipped by design
+    out = {
+        "height_rmse_m": float(np.sqrt(np.mean(err**2))),
+        "height_bias_m": float(np.mean(err)),
+        "height_p99_abs_m": float(np.percentile(np.abs(err), 99)),
+        "volume_m3": snap.volume.volume_m3,
+        "volume_std_m3": snap.volume.std_m3,
+        "volume_std_independent_m3": snap.volume.std_independent_m3,
+        "truth_volume_m3": v_true,
+        "volume_error_pct": 100.0 * (snap.volume.volume_m3 - v_true) / v_true,
+        "coverage_pct": 100.0 * float(np.count_nonzero(top & np.isfinite(h))) / max(1, int(top.sum())),
+        "footprint_coverage_pct": 100.0 * snap.volume.coverage,
+    }
+    # phase B: a new 10 cm layer over the whole heap top (region: its full-thickness part)
+    w = run.sim.world
+    u_top = 1.0 + H / 0.25
+    w.lay_layer(u_top, g.length_m, 0.10, taper_m=0.5)
+    region = top & (run.sim.truth.heap_thickness_grid() >= H + 0.099)
+    med, p90, frac = response(run, change_s, region, run.t)
+    out.update(layer_response_s=med, layer_response_p90_s=p90, layer_learnt_fraction=frac)
+    # phase C: the top settles by 5 cm
+    w.thick[w._interior] = np.where(w.thick[w._interior] >= H + 0.05, w.thick[w._interior] - 0.05, w.thick[w._interior])
+    w._update_bounds()
+    med, p90, frac = response(run, change_s, region, run.t)
+    out.update(drop_response_s=med, drop_response_p90_s=p90, drop_learnt_fraction=frac)
+    return out, run
+
+
+# ---------------------------------------------------------------------- speed
+
+
+def big_cfg() -> Config:
+    return Config().replace(silo={"length_m": 60.0, "width_m": 20.0})
+
+
+def speed(run: Run) -> dict:
+    cfg = big_cfg()
+    grid = geo.SiloGrid.from_config(cfg.silo)
+    hist = PoseHistory(capacity=1 << 16)
+    scans = []
+    for m in run.messages:
+        if isinstance(m, Pose):
+            hist.add(m)
+        else:
+            scans.append(m)
+    body = BodyMask.from_config(cfg.mapping)
+    pts = [p for p in (scan_to_points(s, hist, cfg.mounts.lidar, 0.1, 30.0, body=body,
+                                      dust_jump_m=cfg.mapping.dust_jump_m) for s in scans) if p is not None]
+    n_pts = sum(len(p) for p in pts)
+    mc = cfg.mapping
+
+    def new_grid() -> ElevationGrid:
+        return ElevationGrid(grid, k_sigma=mc.k_sigma, confirm_scans=mc.confirm_scans,
+                             process_noise_m2_per_s=mc.process_noise_m2_per_s)
+
+    e = new_grid()
+    t0 = time.perf_counter()
+    for p in pts:
+        e.update(p)
+    grid_s = time.perf_counter() - t0
+
+    # chain: SCIP bytes -> decode -> LidarScan -> de-skewed points -> grid
+    echo = scip.md(0, 1080).rstrip(b"\n")
+    blobs = [scip.encode_scan_block(echo, i * 25, m.range_mm) for i, m in enumerate(run.sim_scans)]
+    e2 = new_grid()
+    reader = scip.ScipReader()
+    n_chain = 0
+    t0 = time.perf_counter()
+    for blob, m in zip(blobs, run.sim_scans):
+        for reply in reader.feed(blob):
+            data = scip.decode_scan(reply)
+            mm = data.ranges
+            r = mm.astype(np.float32) * np.float32(1e-3)
+            r[(mm < LidarModel.DMIN_MM) | (mm > 30000)] = np.nan
+            s = LidarScan(int(m.t_ns), "lidar", 0, r, ANGLE0, STEP, BEAM_DT)
+            p = scan_to_points(s, hist, cfg.mounts.lidar, 0.1, 30.0, body=body, dust_jump_m=mc.dust_jump_m)
+            if p is not None:
+                n_chain += len(p)
+                e2.update(p)
+    chain_s = time.perf_counter() - t0
+
+    out = {"points": n_pts, "scans": len(pts), "grid_points_per_s": n_pts / grid_s,
+           "chain_points_per_s": n_chain / chain_s}
+    try:
+        import octomap
+
+        tree = octomap.OcTree(grid.cell_m)
+        t0 = time.perf_counter()
+        for p in pts:
+            tree.updateNodes(np.ascontiguousarray(p.xyz_site), True, lazy_eval=True)
+        tree.updateInnerOccupancy()
+        out["octomap_points_per_s"] = n_pts / (time.perf_counter() - t0)
+    except ImportError:
+        out["octomap_points_per_s"] = None
+    try:
+        import open3d as o3d
+
+        t0 = time.perf_counter()
+        for p in pts:
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.xyz_site))
+            pc.voxel_down_sample(grid.cell_m)
+        out["open3d_points_per_s"] = n_pts / (time.perf_counter() - t0)
+    except ImportError:
+        out["open3d_points_per_s"] = None
+    if out["octomap_points_per_s"]:
+        out["grid_vs_octomap"] = out["grid_points_per_s"] / out["octomap_points_per_s"]
+        out["chain_vs_octomap"] = out["chain_points_per_s"] / out["octomap_points_per_s"]
+
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(1) as pool:  # a fresh process: its peak RSS is the mapper's
+        cpu_fraction, rss_mb = pool.apply(live_mapper, (run.messages,))
+    out["mapping_cpu_fraction"] = cpu_fraction
+    out["peak_rss_mb"] = rss_mb
+    out["grid_cells"] = grid.nu * grid.nv
+    return out
+
+
+def live_mapper(messages: list) -> tuple[float, float]:
+    """The mapper at the live rate on the 60 m x 20 m grid: CPU time per simulated second
+    (snapshots at publish_hz), and the peak RSS of this process."""
+    cfg = big_cfg()
+    mapper = Mapper(cfg)
+    period = int(1e9 / cfg.daemon.publish_hz)
+    next_snap = None
+    c0 = time.process_time()
+    for m in messages:
+        mapper.update(m)
+        if next_snap is None:
+            next_snap = m.t_ns
+        if m.t_ns >= next_snap:
+            mapper.snapshot()
+            next_snap += period
+    cpu = time.process_time() - c0
+    sim_s = (messages[-1].t_ns - messages[0].t_ns) * 1e-9
+    return cpu / sim_s, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--static-s", type=float, default=60.0, help="simulated seconds of packing the static heap")
+    ap.add_argument("--change-s", type=float, default=20.0, help="simulated seconds after each change")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    acc, run = accuracy(args.static_s, args.change_s, args.seed, record=True)
+    sp = speed(run)
+    out = {"bench": "mapping", **acc, **sp,
+           "bench_process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+           "cell_m": Config().silo.cell_m, "static_s": args.static_s, "change_s": args.change_s,
+           "wall_s": time.perf_counter() - t0, "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+           "python": platform.python_version()}
+    print(json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in out.items()}))
+
+
+if __name__ == "__main__":
+    main()

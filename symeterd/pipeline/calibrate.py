@@ -1,0 +1,152 @@
+"""`symeterd calibrate`: IMU-to-vehicle rotation and antenna lever arm from a recorded drive.
+
+The drive (docs/localization.md, "Calibrating a tractor"): on level, open ground away from
+steel, ≥ 20 s standing still, straight runs forwards at ≥ 1 m/s, then left and right turns
+(figure of eight). Pure: takes the recorded messages, returns the estimates.
+
+* **Roll, pitch** of ``[mounts.imu]``: with the vehicle level, ``R_site_S = Rz(ψ) R_m``, so
+  the roll and pitch of the IMU's orientation output are those of the mount whatever the
+  heading ψ. Averaged over the standstill samples. Without orientation output, from the
+  accelerometer's gravity direction (``selftest.level_mount_from_gravity``; an accelerometer
+  bias b then tilts the result by ≈ b / g).
+* **Yaw**: while driving straight forwards the vehicle's heading is the GNSS course over
+  ground: ``yaw(R_m) = yaw(Rz(−ψ_cog) R_site_S)``, averaged over those epochs.
+* **Lever arm**: the error-state filter is run over the drive with the estimated IMU mount
+  and the lever arm as 3 extra states (``estimate_lever_arm``); turns make it observable
+  horizontally, the height only weakly (through roll/pitch changes), which its σ shows.
+
+Uncertainties are 1σ: the standard error of each mean with samples taken as independent
+every 0.1 s (the orientation output is filtered), and the filter's own covariance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .. import geo
+from ..config import Config
+from ..messages import GnssFix, ImuSample
+from .localization import EskfLocalizer
+from .selftest import level_mount_from_gravity
+
+
+@dataclasses.dataclass
+class Calibration:
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    roll_std_deg: float
+    pitch_std_deg: float
+    yaw_std_deg: float
+    lever_m: np.ndarray
+    lever_std_m: np.ndarray
+    static_samples: int
+    straight_epochs: int
+    notes: list
+
+    def toml(self, imu_xyz) -> str:
+        x, y, z = imu_xyz
+        lx, ly, lz = self.lever_m
+        sx, sy, sz = self.lever_std_m
+        return "\n".join([
+            "[mounts.imu]",
+            f"x_m = {x:g}",
+            f"y_m = {y:g}",
+            f"z_m = {z:g}",
+            f"roll_deg = {self.roll_deg:.2f}    # ± {self.roll_std_deg:.2f}",
+            f"pitch_deg = {self.pitch_deg:.2f}    # ± {self.pitch_std_deg:.2f}",
+            f"yaw_deg = {self.yaw_deg:.2f}    # ± {self.yaw_std_deg:.2f}",
+            "",
+            "[mounts.gnss]",
+            f"x_m = {lx:.3f}    # ± {sx:.3f}",
+            f"y_m = {ly:.3f}    # ± {sy:.3f}",
+            f"z_m = {lz:.3f}    # ± {sz:.3f}",
+        ])
+
+
+def _mean_rotation(mats: list[np.ndarray]) -> np.ndarray:
+    """Chordal L2 mean of rotation matrices (SVD projection of the arithmetic mean)."""
+    u, _, vt = np.linalg.svd(np.mean(np.array(mats), axis=0))
+    m = u @ vt
+    if np.linalg.det(m) < 0:
+        u[:, -1] *= -1
+        m = u @ vt
+    return m
+
+
+def calibrate(cfg: Config, messages) -> Calibration:
+    msgs = list(messages)
+    notes: list[str] = []
+    # --- standstill: IMU samples whose 0.25 s window is quiet and GNSS speed is ~0
+    imus = [m for m in msgs if isinstance(m, ImuSample) and m.acc_mps2 is not None and m.gyro_radps is not None]
+    fixes = [m for m in msgs if isinstance(m, GnssFix) and math.isfinite(m.lat_deg)]
+    if len(imus) < 1000 or len(fixes) < 100:
+        raise ValueError(f"recording too short ({len(imus)} IMU samples, {len(fixes)} GNSS fixes); drive for a few minutes")
+    ft = np.array([f.t_ns for f in fixes])
+    fspeed = np.array([f.speed_mps if math.isfinite(f.speed_mps) else 0.0 for f in fixes])
+    it = np.array([m.t_ns for m in imus])
+    acc = np.array([m.acc_mps2 for m in imus])
+    gyr = np.array([m.gyro_radps for m in imus])
+    k = np.clip(np.searchsorted(ft, it), 0, len(ft) - 1)
+    slow = fspeed[k] < 0.03
+    gn = np.linalg.norm(gyr, axis=1)
+    quiet = np.convolve(gn, np.ones(25) / 25, mode="same") < math.radians(0.5)
+    static = slow & quiet
+    have_q = imus[0].quat_enu_wxyz is not None
+    rot_s = None
+    if have_q:
+        rot_s = geo.quat_to_matrix(np.array([m.quat_enu_wxyz for m in imus]))
+    idx = np.nonzero(static)[0]
+    if len(idx) < 500:
+        raise ValueError("the drive has less than 5 s standing still; stand still for 20 s at the start")
+    n_eff = max(1, len(idx) // 10)
+    if have_q:
+        rp = np.array([geo.quat_to_euler(geo.matrix_to_quat(rot_s[i]))[:2] for i in idx[::10]])
+        roll, pitch = (float(np.degrees(np.arctan2(np.mean(np.sin(rp[:, j])), np.mean(np.cos(rp[:, j]))))) for j in (0, 1))
+        rs, ps = (float(np.degrees(np.std(rp[:, j]))) / math.sqrt(len(rp)) for j in (0, 1))
+    else:
+        roll, pitch = level_mount_from_gravity(acc[idx].mean(axis=0))
+        sa = acc[idx].std(axis=0) / math.sqrt(n_eff)
+        rs = ps = float(np.degrees(np.max(sa) / cfg.localization.gravity_mps2))
+        notes.append("no orientation output: roll/pitch from the accelerometer (bias adds about b/g)")
+    # --- straight forward driving: yaw
+    yaws = []
+    gyr_f = np.array([np.interp(ft, it, np.convolve(gyr[:, j], np.ones(51) / 51, mode="same")) for j in range(3)]).T
+    for i, f in enumerate(fixes):
+        if not (f.speed_mps > 1.0 and math.isfinite(f.course_deg)) or np.linalg.norm(gyr_f[i]) > math.radians(0.5):
+            continue
+        j = int(np.clip(np.searchsorted(it, f.t_ns), 0, len(it) - 1))
+        if not have_q:
+            break
+        psi = geo.azimuth_to_enu_yaw_rad(f.course_deg)
+        m = geo.quat_to_matrix(geo.euler_to_quat(0.0, 0.0, -psi)) @ rot_s[j]
+        y = float(geo.quat_to_euler(geo.matrix_to_quat(m))[2])
+        if abs(_wrap(y - math.radians(cfg.mounts.imu.yaw_deg))) > math.pi / 2:
+            continue  # reversing
+        yaws.append(y)
+    if len(yaws) < 20:
+        raise ValueError("the drive has too little straight driving at >= 1 m/s (need >= 2 s)")
+    ya = np.array(yaws)
+    yaw = math.degrees(math.atan2(np.mean(np.sin(ya)), np.mean(np.cos(ya))))
+    ys = math.degrees(float(np.std(ya))) / math.sqrt(len(ya))
+    # --- lever arm: the filter with the new IMU mount and the lever arm as states
+    m_imu = dataclasses.replace(cfg.mounts.imu, roll_deg=roll, pitch_deg=pitch, yaw_deg=yaw)
+    mounts = dataclasses.replace(cfg.mounts, imu=m_imu)
+    loc = dataclasses.replace(cfg.localization, estimate_lever_arm=True, selftests=False)
+    site = geo.SiteFrame(cfg.silo.datum_lat_deg, cfg.silo.datum_lon_deg, cfg.silo.datum_h_m)
+    est = EskfLocalizer(mounts, site, gnss=cfg.gnss, loc=loc)
+    for m in msgs:
+        est.update(m)
+    if not est.initialised:
+        raise ValueError("the filter never initialised on this recording (no standstill, or no GNSS fix)")
+    est._flush_cov()
+    lever = est.lever + est._r_imu
+    lever_std = np.sqrt(np.diag(est.P)[15:18])
+    return Calibration(roll, pitch, yaw, rs, ps, ys, lever, lever_std, int(len(idx)), len(yaws), notes)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi

@@ -1,0 +1,147 @@
+"""Density, porosity, dry-matter loss and the packing-factor model (docs/compaction.md).
+
+Measured (from the operator's load masses):
+
+    bulk density      ρ  = M / ΔV                 M fresh mass delivered, ΔV mapped volume gain
+    DM density        ρ_DM = D · ρ                D dry-matter fraction (0..1)
+    porosity          φ  = 1 − ρ_DM/ρ_s − ρ_DM·(1 − D)/(D·ρ_w)
+
+Porosity is the volume balance of one cubic metre of silage: the dry matter occupies
+ρ_DM/ρ_s (ρ_s particle density of the dry matter, ``[compaction] solids_density_kg_m3``,
+1500 kg/m³ by default), the water ρ_DM(1−D)/D / ρ_w (ρ_w = 1000 kg/m³); the rest is pores.
+
+Modelled (Muck & Holmes 2000, "Factors affecting bunker silo densities", Applied Engineering
+in Agriculture 16(6):613-619): packing factor PF = W·√(T·D)/L with W packing tractor mass,
+T packing time per tonne as fed, D DM fraction, L layer thickness, and density = a + b·PF + c·H
+(H silage height). The form is from the paper's abstract; its coefficients could not be
+checked against the paper here, so they are *not* shipped: the model is off
+(``model_enabled = false``) until :func:`calibrate` has fitted a, b, c to densities measured
+in earlier sessions (units of this code: W kg, T h/t, L m, H m, density kg DM/m³).
+
+DM loss: Ruppel (1992), alfalfa silage, 180 days, as tabulated by Holmes & Muck (UW Extension,
+"Factors affecting bunker silo densities", 1999, Table 1): density 10/14/15/16/18/22 lb DM/ft³
+-> loss 20.2/16.8/15.9/15.1/13.4/10.0 % of DM ensiled. The table is used as is (linear
+interpolation, clamped to its ends); it is an alfalfa relation applied to maize for guidance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+WATER_DENSITY_KG_M3 = 1000.0
+LB_FT3_TO_KG_M3 = 16.01846337
+#: Ruppel (1992) via Holmes & Muck (1999) Table 1: lb DM/ft³ -> % DM loss after 180 days
+RUPPEL_DENSITY_LB_FT3 = (10.0, 14.0, 15.0, 16.0, 18.0, 22.0)
+RUPPEL_LOSS_PCT = (20.2, 16.8, 15.9, 15.1, 13.4, 10.0)
+
+
+def bulk_density(mass_kg: float, volume_m3: float) -> float | None:
+    """Fresh (as-fed) bulk density M / V, kg/m³; None without a positive volume or mass."""
+    if not (volume_m3 and volume_m3 > 0 and mass_kg and mass_kg > 0):
+        return None
+    return float(mass_kg) / float(volume_m3)
+
+
+def dm_density(bulk_kg_m3: float | None, dm_fraction: float) -> float | None:
+    return None if bulk_kg_m3 is None else float(bulk_kg_m3) * float(dm_fraction)
+
+
+def porosity(dm_density_kg_m3: float | None, dm_fraction: float, solids_density_kg_m3: float = 1500.0,
+             water_density_kg_m3: float = WATER_DENSITY_KG_M3) -> float | None:
+    """Volume fraction of pores: 1 − ρ_DM/ρ_s − ρ_DM(1 − D)/(D ρ_w) (module docstring)."""
+    if dm_density_kg_m3 is None or not (0.0 < dm_fraction <= 1.0):
+        return None
+    r = float(dm_density_kg_m3)
+    d = float(dm_fraction)
+    return 1.0 - r / solids_density_kg_m3 - r * (1.0 - d) / (d * water_density_kg_m3)
+
+
+def dm_loss_pct(dm_density_kg_m3: float | None) -> float | None:
+    """Estimated DM loss after 180 days (%), Ruppel (1992) table, clamped to 10..22 lb/ft³."""
+    if dm_density_kg_m3 is None:
+        return None
+    lb = float(dm_density_kg_m3) / LB_FT3_TO_KG_M3
+    return float(np.interp(lb, RUPPEL_DENSITY_LB_FT3, RUPPEL_LOSS_PCT))
+
+
+def packing_factor(tractor_kg: float, packing_h_per_t: float, dm_fraction: float, layer_m: float) -> float | None:
+    """PF = W √(T D) / L (Muck & Holmes 2000 form); W kg, T h/t as fed, L m."""
+    if not (layer_m and layer_m > 0 and packing_h_per_t is not None and packing_h_per_t >= 0):
+        return None
+    return float(tractor_kg) * math.sqrt(float(packing_h_per_t) * float(dm_fraction)) / float(layer_m)
+
+
+def model_density(pf: float | None, height_m: float, a: float, b: float, c: float) -> float | None:
+    """density = a + b PF + c H (kg DM/m³ with calibrated coefficients)."""
+    if pf is None:
+        return None
+    return float(a) + float(b) * float(pf) + float(c) * float(height_m)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    a: float
+    b: float
+    c: float
+    n: int
+    r2: float
+    rmse: float
+
+
+def calibrate(samples: list[tuple[float, float, float]]) -> Calibration | None:
+    """Least squares of measured DM density on PF and H: ``samples`` = [(ρ_DM, PF, H), ...].
+
+    Needs at least 4 sessions and a design that determines all three coefficients (rank 3);
+    otherwise None (the model stays off)."""
+    rows = [(float(r), float(p), float(h)) for r, p, h in samples
+            if r is not None and p is not None and h is not None and all(map(math.isfinite, (r, p, h)))]
+    if len(rows) < 4:
+        return None
+    y = np.array([r[0] for r in rows])
+    X = np.column_stack([np.ones(len(rows)), [r[1] for r in rows], [r[2] for r in rows]])
+    if np.linalg.matrix_rank(X) < 3:
+        return None
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    res = y - X @ coef
+    ss = float(((y - y.mean()) ** 2).sum())
+    r2 = 1.0 - float((res ** 2).sum()) / ss if ss > 0 else 1.0
+    return Calibration(float(coef[0]), float(coef[1]), float(coef[2]), len(rows), r2, float(np.sqrt((res ** 2).mean())))
+
+
+def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: float, packing_s: float,
+                    elapsed_s: float, tractor_kg: float, mean_layer_m: float | None, mean_height_m: float | None,
+                    solids_density_kg_m3: float = 1500.0, model: dict | None = None) -> dict:
+    """Per-session figures (JSON-ready; None where an input is missing).
+
+    * ``packing_h_per_t``: packing time (tractor moving on the silo) per fresh tonne delivered;
+    * ``tractor_kg_per_t_h``: packing tractor mass per t/h delivered (guidance ~400 kg per t/h);
+    * measured bulk/DM density, porosity, DM loss, fresh and DM mass in the silo;
+    * ``model_dm_density_kg_m3`` only when ``model`` = {"a", "b", "c"} is given (calibrated).
+    """
+    t = loads_kg / 1000.0
+    rate_t_h = t / (elapsed_s / 3600.0) if elapsed_s > 0 and t > 0 else None
+    h_per_t = (packing_s / 3600.0) / t if t > 0 else None
+    bulk = bulk_density(loads_kg, volume_gain_m3)
+    dm = dm_density(bulk, dm_fraction)
+    pf = packing_factor(tractor_kg, h_per_t, dm_fraction, mean_layer_m) if (h_per_t is not None and mean_layer_m) else None
+    out = {
+        "loads_t": t, "delivery_t_h": rate_t_h, "packing_h_per_t": h_per_t,
+        "packing_min_per_t": h_per_t * 60.0 if h_per_t is not None else None,
+        "tractor_kg": tractor_kg, "tractor_kg_per_t_h": tractor_kg / rate_t_h if rate_t_h else None,
+        "volume_gain_m3": volume_gain_m3,
+        "bulk_density_kg_m3": bulk, "dm_density_kg_m3": dm,
+        "porosity": porosity(dm, dm_fraction, solids_density_kg_m3),
+        "dm_loss_pct": dm_loss_pct(dm),
+        "mass_fresh_t": t, "mass_dm_t": t * dm_fraction,
+        "packing_factor": pf, "model_dm_density_kg_m3": None,
+    }
+    if model is not None and pf is not None:
+        out["model_dm_density_kg_m3"] = model_density(pf, mean_height_m or 0.0, model["a"], model["b"], model["c"])
+    return out
+
+
+__all__ = ["Calibration", "bulk_density", "calibrate", "dm_density", "dm_loss_pct", "model_density",
+           "packing_factor", "porosity", "session_figures"]

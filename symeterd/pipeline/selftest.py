@@ -1,0 +1,182 @@
+"""Start-up self-tests of the frame contract on live data (DESIGN §5; docs/localization.md).
+
+Pure: fed the same messages as the localization filter (``update(msg, estimator, out)``),
+they append :class:`Event` s (source ``"selftest"``) and keep a result per test for the
+dashboard (``results()``). A failing test names the mount and the config line that fixes it.
+
+* ``gravity``: while static, the accelerometer's mean specific force, turned into the
+  vehicle frame by ``[mounts.imu]``, must point up (within ``GRAVITY_TOL_DEG``; a tractor on
+  a ramp is tilted by a few degrees, a wrong mount by tens). The roll/pitch that would make
+  it point up are computed from the sensor-frame vector f: roll = atan2(f_y, f_z),
+  pitch = atan2(−f_x, √(f_y² + f_z²)) (R = Rz Ry Rx, f = Rᵀ (0, 0, g) for a level vehicle).
+* ``heading``: while driving straight (speed > ``HEADING_MIN_SPEED``, yaw rate small) the
+  IMU's orientation heading, turned into the vehicle frame, must match the GNSS course over
+  ground modulo 180° (reversing is normal driving, so a 180° error cannot be told apart from
+  reversing here; the lever-arm test catches it in turns).
+* ``lever_arm``: the configured antenna position is plausible (above the IMU's ground, less
+  than 8 m from the rear axle) and, once driving, the GNSS innovations the filter accepts are
+  as small as the receiver's sigmas say (mean normalised innovation squared ≲ 3 per fix for a
+  3-D position; a wrong lever arm or IMU mount shows as a mean several times larger).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import geo
+from ..messages import Event, GnssFix, ImuSample, Severity
+
+GRAVITY_TOL_DEG = 15.0
+HEADING_TOL_DEG = 5.0
+HEADING_MIN_SPEED = 1.0
+HEADING_EPOCHS = 30
+NIS_FIXES = 200
+NIS_MAX_MEAN = 12.0  # 4x the expectation of a chi-square with 3 degrees of freedom
+
+
+def level_mount_from_gravity(f_s) -> tuple[float, float]:
+    """(roll_deg, pitch_deg) of a mount that makes sensor-frame specific force ``f_s`` point up."""
+    f = np.asarray(f_s, dtype=float)
+    return math.degrees(math.atan2(f[1], f[2])), math.degrees(math.atan2(-f[0], math.hypot(f[1], f[2])))
+
+
+def describe_up_axis(f_s) -> str:
+    """Which sensor axis points up, in words ("+z", "-z", ...)."""
+    f = np.asarray(f_s, dtype=float)
+    i = int(np.argmax(np.abs(f)))
+    return ("+" if f[i] > 0 else "-") + "xyz"[i]
+
+
+class SelfTests:
+    def __init__(self, mounts, loc=None):
+        self.mounts = mounts
+        m = mounts.imu
+        self._R_m = geo.quat_to_matrix(geo.mount_quat(m.roll_deg, m.pitch_deg, m.yaw_deg))
+        self._res: dict[str, dict] = {k: {"name": k, "state": "pending", "message": "", "fix": ""}
+                                      for k in ("gravity", "heading", "lever_arm")}
+        self._win: list[np.ndarray] = []
+        self._static: list[np.ndarray] = []
+        self._head: list[float] = []
+        self._nis_seen = 0
+        self._lever_config_checked = False
+
+    def results(self) -> list[dict]:
+        return [dict(v) for v in self._res.values()]
+
+    def _set(self, name: str, ok: bool, t: int, message: str, fix: str, out: list, **data) -> None:
+        self._res[name] = {"name": name, "state": "pass" if ok else "fail", "message": message, "fix": fix}
+        out.append(Event(int(t), "selftest", f"{name}_{'ok' if ok else 'failed'}",
+                         Severity.INFO if ok else Severity.ERROR, message + (f" Fix: {fix}" if fix else ""),
+                         {"test": name, "fix": fix, **data}))
+
+    def update(self, msg, est, out: list) -> None:
+        if isinstance(msg, ImuSample):
+            if self._res["gravity"]["state"] == "pending":
+                self._gravity(msg, out)
+        elif isinstance(msg, GnssFix):
+            if not self._lever_config_checked:
+                self._lever_config(msg.t_ns, out)
+            if self._res["heading"]["state"] == "pending":
+                self._heading(msg, est, out)
+            if self._res["lever_arm"]["state"] == "pending":
+                self._innovations(msg, est, out)
+
+    # ---------------------------------------------------------------- gravity
+
+    def _gravity(self, s: ImuSample, out: list) -> None:
+        if s.acc_mps2 is None or s.gyro_radps is None:
+            return
+        a = np.asarray(s.acc_mps2, dtype=float)
+        w = np.asarray(s.gyro_radps, dtype=float)
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(w))):
+            return
+        self._win.append(np.concatenate([a, w]))
+        if len(self._win) > 25:
+            del self._win[0]
+        W = np.array(self._win)
+        still = len(W) >= 25 and float(np.max(W[:, :3].std(axis=0))) < 0.5 and float(np.linalg.norm(W[:, 3:].mean(axis=0))) < math.radians(2.0)
+        if not still:
+            self._static = []
+            return
+        self._static.append(a)
+        if len(self._static) < 100:
+            return
+        f_s = np.mean(np.array(self._static), axis=0)
+        g = float(np.linalg.norm(f_s))
+        t = s.t_ns
+        if abs(g - 9.81) > 0.8:
+            self._set("gravity", False, t, f"Accelerometer reads {g:.2f} m/s² at rest instead of 9.81: the IMU output "
+                      "is not calibrated data in m/s².", "configure the MTi-28A output mode to calibrated data", out)
+            return
+        f_v = self._R_m @ f_s
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, f_v[2] / g))))
+        m = self.mounts.imu
+        if ang <= GRAVITY_TOL_DEG:
+            self._set("gravity", True, t, f"Gravity points {ang:.1f}° from the vehicle's up axis at rest: IMU mount plausible.",
+                      "", out, angle_deg=round(ang, 2))
+            return
+        roll, pitch = level_mount_from_gravity(f_s)
+        up = describe_up_axis(f_s)
+        what = "upside down" if ang > 150 else f"rotated by {ang:.0f}° (its {up} axis points up)"
+        fix = f"set [mounts.imu] roll_deg = {roll:.0f}, pitch_deg = {pitch:.0f} (keep yaw_deg = {m.yaw_deg:g})"
+        self._set("gravity", False, t, f"IMU appears mounted {what}: gravity is {ang:.0f}° from the vehicle's up axis "
+                  "with the configured [mounts.imu].", fix, out, angle_deg=round(ang, 1), up_axis=up,
+                  roll_deg=round(roll, 1), pitch_deg=round(pitch, 1))
+
+    # ---------------------------------------------------------------- heading
+
+    def _heading(self, f: GnssFix, est, out: list) -> None:
+        q = getattr(est, "_q_imu_vehicle", None)
+        w = getattr(est, "_w_last", None)
+        if q is None or not (math.isfinite(f.speed_mps) and math.isfinite(f.course_deg)) or f.speed_mps < HEADING_MIN_SPEED:
+            return
+        if w is not None and abs(float(w[2])) > math.radians(1.5):
+            self._head = []  # straight driving only
+            return
+        _, _, yaw = geo.quat_to_euler(q)
+        course_yaw = geo.azimuth_to_enu_yaw_rad(f.course_deg)
+        d = math.degrees(float(yaw) - course_yaw)
+        d = (d + 90.0) % 180.0 - 90.0  # modulo 180: reversing
+        self._head.append(d)
+        if len(self._head) < HEADING_EPOCHS:
+            return
+        med = float(np.median(self._head))
+        m = self.mounts.imu
+        if abs(med) <= HEADING_TOL_DEG:
+            self._set("heading", True, f.t_ns, f"IMU heading matches the GNSS course within {abs(med):.1f}° while driving straight.",
+                      "", out, offset_deg=round(med, 2))
+        else:
+            fix = f"set [mounts.imu] yaw_deg = {geo.wrap_deg(m.yaw_deg + med):.0f} (or check imu.magnetic_declination_deg)"
+            self._set("heading", False, f.t_ns, f"IMU heading is {med:.0f}° off the GNSS course while driving straight: "
+                      "the IMU's yaw mount (or the magnetic declination) is wrong.", fix, out, offset_deg=round(med, 1))
+
+    # ---------------------------------------------------------------- lever arm
+
+    def _lever_config(self, t: int, out: list) -> None:
+        self._lever_config_checked = True
+        g, i = self.mounts.gnss, self.mounts.imu
+        dist = math.sqrt(g.x_m ** 2 + g.y_m ** 2 + g.z_m ** 2)
+        if g.z_m <= 0.3 or dist > 8.0:
+            self._set("lever_arm", False, t, f"The antenna lever arm ({g.x_m:g}, {g.y_m:g}, {g.z_m:g}) m is implausible "
+                      "(below the cab or far from the rear axle).",
+                      "measure the antenna from the rear-axle centre on the ground and set [mounts.gnss] x_m, y_m, z_m", out)
+        del i
+
+    def _innovations(self, f: GnssFix, est, out: list) -> None:
+        nis = getattr(est, "_nis_recent", None)
+        if not nis or not (math.isfinite(f.speed_mps) and f.speed_mps > 0.5):
+            return
+        self._nis_seen += 1
+        if self._nis_seen < NIS_FIXES:
+            return
+        mean = float(np.mean(nis[-NIS_FIXES // 2:]))
+        if mean <= NIS_MAX_MEAN:
+            self._set("lever_arm", True, f.t_ns, f"GNSS innovations agree with the receiver's accuracy (mean χ² {mean:.1f} "
+                      "per fix, 3 expected): lever arm plausible.", "", out, mean_nis=round(mean, 2))
+        else:
+            self._set("lever_arm", False, f.t_ns, f"GNSS innovations are {mean / 3:.0f}× larger than the receiver's accuracy "
+                      "while driving: the antenna lever arm or the IMU mount is wrong.",
+                      "run `symeterd calibrate` on a recorded drive and copy its [mounts.gnss] / [mounts.imu] lines", out,
+                      mean_nis=round(mean, 2))

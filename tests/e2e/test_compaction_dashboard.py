@@ -1,0 +1,99 @@
+"""Compaction on the tablet against the real demo: the simulator lays a 0.3 m layer (twice the
+advised maximum) and the driver must see the alert, acknowledge it, and enter a load."""
+
+from __future__ import annotations
+
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+from playwright.sync_api import expect, sync_playwright
+
+from tests.e2e.test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, free_port
+from tests.e2e.test_demo_dashboard import _get_json
+
+pytestmark = pytest.mark.e2e
+
+
+@pytest.fixture
+def thick_demo(tmp_path):
+    web, view3d = free_port(), free_port()
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(f'[web]\nhost = "127.0.0.1"\nport = {web}\nview3d_port = {view3d}\nview3d = false\n'
+                   '[sim]\nscenario = "thick-layer"\n')
+    data = tmp_path / "data"
+    proc = subprocess.Popen([sys.executable, "-m", "symeterd", "demo", "--config", str(cfg), "--data-dir", str(data)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    base = f"http://127.0.0.1:{web}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            _get_json(base + "/api/health")
+            break
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                out = proc.stdout.read() if proc.poll() is not None else ""
+                proc.kill()
+                raise RuntimeError(f"symeterd demo did not serve the dashboard: {out[-2000:]}")
+            time.sleep(0.2)
+    yield base, data / "symeter.sqlite", proc
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+
+
+def test_thick_layer_alert_ack_and_load_entry(thick_demo):
+    base, db, proc = thick_demo
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(base + "/")
+        expect(page.get_by_test_id("legend")).to_contain_text("ADVICE")
+        alert = page.get_by_test_id("alert-thick_layer")
+        expect(alert).to_be_visible(timeout=50_000)
+        expect(alert).to_contain_text("Layer too thick")
+        page.screenshot(path=str(db.parent / "alert.png"))
+        box = alert.get_by_test_id("alert-ack").bounding_box()
+        assert box["height"] >= 56 and box["width"] >= 120  # a gloved finger hits it
+        alert.get_by_test_id("alert-ack").click()
+        expect(alert).to_be_hidden(timeout=5_000)
+        acked = [a for a in _get_json(base + "/api/status")["alerts"] if a["kind"] == "thick_layer"]
+        assert acked and acked[0]["acked"] is True
+        # the map layers the driver can pick all draw, with units in the legend
+        for layer, text in (("thickness", "cm"), ("settlement", "cm"), ("density", "kg/m³"), ("passes", "PASSES")):
+            page.get_by_test_id(f"layer-{layer}").click()
+            expect(page.get_by_test_id("legend")).to_contain_text(text)
+        # a session, then a load and the crop's DM on the tablet
+        button = page.get_by_test_id("session-button")
+        button.click()
+        expect(button).to_have_attribute("data-running", "true", timeout=10_000)
+        session_id = _get_json(base + "/api/status")["session"]["id"]
+        page.get_by_test_id("inputs-open").click()
+        panel = page.get_by_test_id("inputs-panel")
+        expect(panel).to_be_visible()
+        page.get_by_test_id("input-load-mass").fill("abc")
+        page.get_by_test_id("add-load").click()
+        expect(page.get_by_test_id("input-message")).to_contain_text("must be a number")
+        page.get_by_test_id("input-load-mass").fill("12,5")
+        page.get_by_test_id("add-load").click()
+        expect(page.get_by_test_id("input-message")).to_contain_text("Stored: 12.5 t")
+        page.get_by_test_id("input-dm").fill("35")
+        page.get_by_test_id("save-inputs").click()
+        expect(page.get_by_test_id("input-message")).to_contain_text("DM 35 %")
+        page.get_by_test_id("inputs-close").click()
+        expect(page.get_by_test_id("loads-total")).to_contain_text("12.5 t", timeout=5_000)
+        page.wait_for_timeout(1500)  # events reach SQLite once a second
+        browser.close()
+    conn = sqlite3.connect(db)
+    assert conn.execute("select mass_kg from loads where session_id = ?", (session_id,)).fetchall() == [(12500.0,)]
+    assert conn.execute("select dm_fraction from session_inputs where session_id = ? order by id desc limit 1",
+                        (session_id,)).fetchone()[0] == pytest.approx(0.35)
+    kinds = {r[0] for r in conn.execute("select source || ':' || kind from events")}
+    assert {"compaction:alert_thick_layer", "operator:alert_ack", "operator:load"} <= kinds
+    assert proc.poll() is None

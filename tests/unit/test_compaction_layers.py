@@ -1,0 +1,159 @@
+"""CompactionState: layers from surface histories, passes per layer, advice, alerts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from symeterd import geo
+from symeterd.config import CompactionConfig, Config, SiloConfig
+from symeterd.pipeline.compaction import (ADVICE_DONE, ADVICE_NEEDS_PASSES, ADVICE_NONE, ADVICE_TOO_THICK,
+                                          CompactionState)
+from symeterd.pipeline.mapper import Mapper
+
+GRID = geo.SiloGrid.from_config(SiloConfig(length_m=10.0, width_m=4.0, cell_m=0.5, margin_m=1.0,
+                                           axis_azimuth_deg=90.0, floor_slope_pct=0.0))
+S = 1_000_000_000
+NC = GRID.nu * GRID.nv
+
+
+def flat(z) -> np.ndarray:
+    return np.full(NC, float(z))
+
+
+def cells_in(u0, u1) -> np.ndarray:
+    U, _ = GRID.cell_centres()
+    return np.flatnonzero(((U >= u0) & (U <= u1)).reshape(-1) & GRID.inside_mask().reshape(-1))
+
+
+def test_new_layer_thickness_settlement_and_history():
+    cs = CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.05))
+    c = cells_in(2.0, 8.0)
+    h = flat(1.0)
+    cs.on_surface(h, 0)
+    assert (cs.layer_index[c] == 0).all() and np.isnan(cs.thickness()[c]).all()
+    # the surface of layer 0 settles 3 cm: still layer 0, settlement 0.03
+    h[c] = 0.97
+    cs.on_surface(h, 1 * S)
+    assert (cs.layer_index[c] == 0).all()
+    np.testing.assert_allclose(cs.settlement()[c], 0.03, atol=1e-9)
+    # a 0.20 m layer spread in 1 cm steps: detected once it is 5 cm above the compacted 0.97
+    for k in range(1, 21):
+        h[c] = 0.97 + 0.01 * k
+        cs.on_surface(h, (1 + k) * S)
+    assert (cs.layer_index[c] == 1).all()
+    np.testing.assert_allclose(cs.thickness()[c], 0.20, atol=1e-9)
+    # packing: the layer sinks 6 cm (and a 1 cm bump back up is noise, not a layer)
+    for k, z in enumerate((1.15, 1.13, 1.11, 1.12, 1.11)):
+        h[c] = z
+        cs.on_surface(h, (30 + k) * S)
+    np.testing.assert_allclose(cs.thickness()[c], 0.20, atol=1e-9)
+    np.testing.assert_allclose(cs.settlement()[c], 0.06, atol=1e-9)
+    assert (cs.layer_index[c] == 1).all()
+    # the next layer closes layer 1 into the history
+    h[c] = 1.11 + 0.12
+    cs.on_surface(h, 100 * S)  # well after the spreading: a new layer, not growth
+    assert (cs.layer_index[c] == 2).all()
+    np.testing.assert_allclose(cs.thickness()[c], 0.12, atol=1e-9)
+    iu, iv = divmod(int(c[0]), GRID.nv)
+    hist = cs.layer_history(iu, iv)
+    assert [x["layer"] for x in hist] == [0, 1, 2]
+    assert np.isnan(hist[0]["loose_m"]) and hist[0]["settlement_m"] == pytest.approx(0.03)
+    assert hist[1]["loose_m"] == pytest.approx(0.20) and hist[1]["settlement_m"] == pytest.approx(0.06)
+    assert hist[2]["current"] and hist[2]["loose_m"] == pytest.approx(0.12)
+    # cells outside the strip never changed layer
+    other = np.setdiff1d(np.flatnonzero(GRID.inside_mask().reshape(-1)), c)
+    assert (cs.layer_index[other] == 0).all()
+
+
+def test_noise_below_threshold_is_not_a_layer():
+    cs = CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.06))
+    rng = np.random.default_rng(3)
+    for k in range(200):  # a fused cell estimate: a few mm of noise
+        cs.on_surface(1.0 + rng.normal(0.0, 0.004, NC), k * S)
+    assert cs.layer_index.max() == 0
+
+
+def test_passes_per_layer_and_last_pass_time():
+    cs = CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.05, target_passes=2))
+    c = cells_in(2.0, 4.0)
+    cs.on_surface(flat(1.0), 0)
+    cs.on_pose(1 * S, True, c)
+    cs.on_pose(2 * S, True, c[:3])
+    assert (cs.layer_passes[c[:3]] == 2).all() and (cs.layer_passes[c[3:]] == 1).all()
+    assert (cs.last_pass_ns[c[:3]] == 2 * S).all() and (cs.last_pass_ns[c[3:]] == 1 * S).all()
+    assert cs.packing_s == pytest.approx(1.0)  # from the first to the second moving pose
+    a = cs.advice()
+    assert (a[c[:3]] == ADVICE_DONE).all() and (a[c[3:]] == ADVICE_NEEDS_PASSES).all()
+    # a new layer: passes on it restart, the session total keeps counting
+    h = flat(1.0)
+    h[c] = 1.1
+    cs.on_surface(h, 3 * S)
+    assert (cs.layer_passes[c] == 0).all() and (cs.total_passes[c[:3]] == 2).all()
+    hist = cs.history[-1]
+    assert set(hist.cells) == set(c) and hist.passes.max() == 2
+
+
+def test_advice_thick_layer_alert_and_not_packed_alert():
+    cfg = CompactionConfig(new_layer_threshold_m=0.05, max_layer_m=0.15, target_passes=4, not_packed_alert_min=1.0,
+                           alert_min_area_m2=1.0)
+    cs = CompactionState(GRID, cfg)
+    thick, thin = cells_in(1.0, 3.0), cells_in(6.0, 8.0)
+    cs.on_surface(flat(1.0), 0)
+    for k in range(4):  # everything packed to target before the layers come
+        cs.on_pose(k * 1_000_000, False, np.arange(NC))
+    h = flat(1.0)
+    h[thick] = 1.25
+    h[thin] = 1.10
+    cs.on_surface(h, 1 * S)
+    a = cs.advice()
+    assert (a[thick] == ADVICE_TOO_THICK).all() and (a[thin] == ADVICE_NEEDS_PASSES).all()
+    assert (a.reshape(GRID.nu, GRID.nv)[~GRID.inside_mask()] != ADVICE_TOO_THICK).all()
+    kinds = {x["kind"]: x for x in cs.alerts(2 * S)}
+    assert set(kinds) == {"thick_layer"}
+    assert kinds["thick_layer"]["area_m2"] == pytest.approx(thick.size * GRID.cell_area_m2)
+    assert 1.0 <= kinds["thick_layer"]["u_m"] <= 3.0 and "25 cm" in kinds["thick_layer"]["message"]
+    # four passes over the thick strip: it is packed to target, the alert clears
+    for k in range(4):
+        cs.on_pose((2 + k) * S, True, thick)
+    assert (cs.advice()[thick] == ADVICE_DONE).all()
+    # the thin strip got no pass for more than a minute: not packed
+    kinds = {x["kind"] for x in cs.alerts(62 * S)}
+    assert kinds == {"not_packed"}
+    need = cs.most_in_need(block_m=1.0, n=3)
+    assert need and all(6.0 <= x["u_m"] <= 8.0 for x in need) and need[0]["deficit_passes"] == pytest.approx(4.0)
+    s = cs.summary(62 * S)
+    assert 0.0 < s["coverage_target"] < 1.0 and s["area_too_thick_m2"] == 0.0
+    assert s["mean_layer_thickness_m"] == pytest.approx((0.25 * thick.size + 0.10 * thin.size) / (thick.size + thin.size))
+
+
+def test_unobserved_cells_have_no_advice_and_volume_gain_counts_seen_cells():
+    cs = CompactionState(GRID)
+    h = np.full(NC, np.nan)
+    c = cells_in(2.0, 3.0)
+    h[c] = 1.0
+    cs.on_surface(h, 0)
+    a = cs.advice()
+    assert (a[c] == ADVICE_NEEDS_PASSES).all() and (np.delete(a, c) == ADVICE_NONE).all()
+    h[c] = 1.5
+    cs.on_surface(h, S)
+    assert cs.volume_gain_m3() == pytest.approx(0.5 * c.size * GRID.cell_area_m2)
+    assert cs.loose_volume_m3() == pytest.approx(0.5 * c.size * GRID.cell_area_m2)
+
+
+def test_mapper_snapshot_carries_the_compaction_layers():
+    from tests.unit.test_pipeline_mapper import CFG, pose
+
+    m = Mapper(CFG)
+    for k in range(600):
+        m.update(pose(k * 10_000_000, u=1.0 + 0.014 * k, speed=1.4))
+    snap = m.snapshot()
+    for name in ("layer_thickness_m", "settlement_m", "layer_passes", "advice", "layer_index", "last_pass_ns"):
+        arr = getattr(snap, name)
+        assert arr.shape == snap.height_m.shape and not arr.flags.writeable, name
+    assert snap.layer_passes.max() == 1 and (snap.last_pass_ns[snap.layer_passes > 0] > 0).all()
+    np.testing.assert_array_equal(snap.layer_passes > 0, snap.passes > 0)
+    assert snap.compaction["target_passes"] == Config().compaction.target_passes
+    assert snap.compaction["packing_s"] > 5.0
+    m.reset_passes()
+    assert m.snapshot().layer_passes.max() == 0

@@ -1,0 +1,69 @@
+"""Density, porosity, DM loss, packing factor and calibration against hand-computed values."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from symeterd.pipeline import density as d
+
+
+def test_bulk_and_dm_density():
+    assert d.bulk_density(10_000.0, 14.0) == pytest.approx(714.2857, rel=1e-6)
+    assert d.dm_density(714.2857142857, 0.33) == pytest.approx(235.7143, rel=1e-6)
+    assert d.bulk_density(10_000.0, 0.0) is None and d.bulk_density(0.0, 5.0) is None
+    assert d.dm_density(None, 0.33) is None
+
+
+def test_porosity_volume_balance():
+    # 240 kg DM/m3 at 33 % DM: solids 240/1500 = 0.16, water 240*0.67/0.33/1000 = 0.487273
+    assert d.porosity(240.0, 0.33) == pytest.approx(1 - 0.16 - 0.4872727, abs=1e-6)
+    # a denser solids value leaves more pores
+    assert d.porosity(240.0, 0.33, solids_density_kg_m3=1600.0) == pytest.approx(1 - 0.15 - 0.4872727, abs=1e-6)
+    assert d.porosity(None, 0.33) is None and d.porosity(200.0, 0.0) is None
+
+
+def test_dm_loss_reproduces_ruppel_table_and_clamps():
+    for lb, loss in zip(d.RUPPEL_DENSITY_LB_FT3, d.RUPPEL_LOSS_PCT):
+        assert d.dm_loss_pct(lb * d.LB_FT3_TO_KG_M3) == pytest.approx(loss)
+    # 240 kg/m3 = 14.983 lb/ft3, between 14 (16.8 %) and 15 (15.9 %)
+    assert d.dm_loss_pct(240.0) == pytest.approx(16.8 - 0.9 * (240.0 / 16.01846337 - 14.0), abs=1e-6)
+    assert d.dm_loss_pct(50.0) == pytest.approx(20.2) and d.dm_loss_pct(600.0) == pytest.approx(10.0)
+
+
+def test_packing_factor_and_model():
+    pf = d.packing_factor(12_000.0, 0.05, 0.33, 0.15)
+    assert pf == pytest.approx(12_000.0 * math.sqrt(0.05 * 0.33) / 0.15)
+    assert d.packing_factor(12_000.0, 0.05, 0.33, 0.0) is None
+    assert d.model_density(pf, 2.0, 100.0, 0.01, 5.0) == pytest.approx(100.0 + 0.01 * pf + 10.0)
+    assert d.model_density(None, 2.0, 1, 1, 1) is None
+
+
+def test_calibration_least_squares():
+    rng = np.random.default_rng(1)
+    pf = rng.uniform(3000, 12000, 12)
+    h = rng.uniform(1.0, 3.0, 12)
+    rho = 90.0 + 0.012 * pf + 8.0 * h
+    cal = d.calibrate(list(zip(rho, pf, h)))
+    assert cal.n == 12 and cal.a == pytest.approx(90.0) and cal.b == pytest.approx(0.012) and cal.c == pytest.approx(8.0)
+    assert cal.r2 == pytest.approx(1.0) and cal.rmse < 1e-9
+    assert d.calibrate(list(zip(rho, pf, h))[:3]) is None  # too few sessions: model stays off
+    assert d.calibrate([(200.0, 5000.0, 2.0)] * 6) is None  # all sessions alike: undetermined
+
+
+def test_session_figures_by_hand():
+    f = d.session_figures(loads_kg=30_000.0, volume_gain_m3=45.0, dm_fraction=0.35, packing_s=1800.0,
+                          elapsed_s=3600.0, tractor_kg=12_000.0, mean_layer_m=0.15, mean_height_m=2.0)
+    assert f["delivery_t_h"] == pytest.approx(30.0)
+    assert f["packing_h_per_t"] == pytest.approx(0.5 / 30.0) and f["packing_min_per_t"] == pytest.approx(1.0)
+    assert f["tractor_kg_per_t_h"] == pytest.approx(400.0)
+    assert f["bulk_density_kg_m3"] == pytest.approx(666.6667, rel=1e-6)
+    assert f["dm_density_kg_m3"] == pytest.approx(233.3333, rel=1e-6)
+    assert f["porosity"] == pytest.approx(1 - 233.3333 / 1500 - 233.3333 * 0.65 / 0.35 / 1000, abs=1e-5)
+    assert f["mass_fresh_t"] == pytest.approx(30.0) and f["mass_dm_t"] == pytest.approx(10.5)
+    assert f["model_dm_density_kg_m3"] is None  # no calibrated model
+    g = d.session_figures(loads_kg=30_000.0, volume_gain_m3=45.0, dm_fraction=0.35, packing_s=1800.0, elapsed_s=3600.0,
+                          tractor_kg=12_000.0, mean_layer_m=0.15, mean_height_m=2.0, model={"a": 100, "b": 0.01, "c": 5})
+    assert g["model_dm_density_kg_m3"] == pytest.approx(100 + 0.01 * g["packing_factor"] + 10)
