@@ -6,7 +6,12 @@ mass brought in since the last entry). Scored at the end:
 
 * ``pass_count_exact_pct``: cells away from tyre edges (truth count equal in the 3x3
   neighbourhood) that anyone drove over (truth or measured > 0), whose count is exact;
+  "Away from tyre edges" therefore means at least about one cell (5 cm) from any edge of
+  the truth's pass pattern: RTK-fixed poses (1-2 cm) must then count exactly;
 * ``pass_count_within1_pct``: all cells driven over, count within +-1;
+* ``pass_count_exact_pct_truth_poses``: the same as the first, with PassCounter fed the
+  simulator's true poses instead of the localizer's (the counting rule alone; the gap to
+  ``pass_count_exact_pct`` is localization error);
 * ``layer_thickness_rmse_m`` / ``settlement_rmse_m``: cells under the interior of the last
   layer spread (1 m from its tapered ends, 0.3 m from the walls) that the lidar saw after the
   spreading ended: measured loose thickness (peak - base) and settlement (peak - now) of
@@ -32,7 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from symeterd.config import Config
-from symeterd.messages import Pose
+from symeterd.messages import FixType, Pose
+from symeterd.pipeline.compaction import PassCounter
 from symeterd.sim.demo import FakeDevices, SimRunner, _wait_streaming
 from symeterd.sim.scenario import Simulation
 from symeterd.timebase import VirtualClock
@@ -40,6 +46,9 @@ from symeterd.timebase import VirtualClock
 TARGETS = {"pass_count_exact_pct": (">=", 98.0), "pass_count_within1_pct": (">=", 99.0),
            "layer_thickness_rmse_m": ("<=", 0.02), "settlement_rmse_m": ("<=", 0.015),
            "density_error_pct": ("<=", 5.0), "update_latency_ms": ("<=", 500.0)}
+
+
+_Z3 = np.zeros(3)
 
 
 def _edge_free(truth: np.ndarray) -> np.ndarray:
@@ -53,10 +62,10 @@ def _edge_free(truth: np.ndarray) -> np.ndarray:
 
 
 async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int = 1, load_every_s: float = 10.0,
-              data_dir: str | None = None) -> dict:
+              data_dir: str | None = None, dump: str | None = None, overrides: dict | None = None) -> dict:
     from symeterd.daemon import Daemon
 
-    cfg = Config().replace(sim={"scenario": scenario, "seed": seed})
+    cfg = Config().replace(sim={"scenario": scenario, "seed": seed}, **(overrides or {}))
     clock = VirtualClock()
     work = Path(tempfile.mkdtemp(prefix="symeter-bench-compaction-"))
     devices = FakeDevices(clock, work, seed=seed)
@@ -70,11 +79,15 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
     # latency instrumentation: wall time of each pose put, and of each publish
     puts: list[tuple[float, int]] = []
     pubs: list[tuple[float, int]] = []
+    poses: list[Pose] = []
+    heights: list[tuple[int, np.ndarray]] = []
     put0 = daemon.map_queue.put
 
     def put(item):
         if isinstance(item, Pose):
             puts.append((time.perf_counter(), int(item.t_ns)))
+            if dump:
+                poses.append(item)
         put0(item)
 
     daemon.map_queue.put = put
@@ -85,6 +98,8 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
         snap = daemon.map_snapshot()
         if snap is not None and snap.pose is not None:
             pubs.append((time.perf_counter(), int(snap.pose.t_ns)))
+        if dump and snap is not None:
+            heights.append((int(snap.t_ns), np.asarray(snap.height_m, dtype=np.float32)))
 
     daemon._publish = publish
 
@@ -123,6 +138,18 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                     "wall_seconds": round(time.monotonic() - wall0, 1), "machine": f"{platform.machine()} "
                     f"{platform.processor() or ''} {__import__('os').cpu_count()} cpu".strip(),
                     "alerts": [a["kind"] for a in daemon.alert_status(snap)]})
+        if dump:  # raw material for replaying PassCounter / CompactionState offline
+            ok = [p for p in poses if np.all(np.isfinite(p.position_m))]
+            np.savez(dump, pose_t_ns=np.array([p.t_ns for p in ok]), pose_pos=np.array([p.position_m for p in ok]),
+                     pose_quat=np.array([p.quat_wxyz for p in ok]), pose_vel=np.array([p.velocity_mps for p in ok]),
+                     pose_fix=np.array([int(p.fix) for p in ok]), h_t_ns=np.array([t for t, _ in heights]),
+                     h=np.array([h for _, h in heights]), truth_passes=sim.truth.passes_grid(),
+                     meas_passes=np.asarray(snap.passes), surf_t=np.array(surf_t), surf=np.array(surf),
+                     sim_t0_ns=sim.t0_ns, loads_kg=loads_kg, truth_gain=truth.volume_m3() - v_truth0,
+                     session_t0_ns=int(daemon._session_t0_ns or 0), last_seen_ns=np.asarray(snap.last_seen_ns),
+                     layer_index=np.asarray(snap.layer_index), layer_thickness_m=np.asarray(snap.layer_thickness_m),
+                     settlement_m=np.asarray(snap.settlement_m))
+            sim.save_truth(str(dump) + ".truth.npz")
         await daemon.stop_session()
         return out
     finally:
@@ -138,6 +165,16 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs) -> 
     core = driven & _edge_free(truth_p)
     exact = float(100.0 * np.mean(meas_p[core] == truth_p[core])) if core.any() else None
     within1 = float(100.0 * np.mean(np.abs(meas_p[driven] - truth_p[driven]) <= 1)) if driven.any() else None
+
+    # the same count from the truth's own poses (counting rule vs localization error)
+    pc = PassCounter(g, sim.cfg.tractor)
+    h = sim.truth.pose_history()
+    for t_ns, p, q, v in zip(h["t_ns"], h["pos_enu"], h["quat_wxyz"], h["vel_enu"]):
+        pc.update(Pose(int(t_ns), p, q.astype(float), v.astype(float), _Z3, _Z3, FixType.RTK_FIXED))  # exact
+    tpp = pc.passes.astype(np.int32)
+    drv_t = (truth_p > 0) | (tpp > 0)
+    core_t = drv_t & _edge_free(truth_p)
+    exact_tp = float(100.0 * np.mean(tpp[core_t] == truth_p[core_t])) if core_t.any() else None
 
     # layers: the last job that has finished spreading
     th_rmse = st_rmse = None
@@ -188,6 +225,7 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs) -> 
     r = lambda x, d: None if x is None else round(x, d)  # noqa: E731
     return {
         "pass_count_exact_pct": r(exact, 2), "pass_count_within1_pct": r(within1, 2),
+        "pass_count_exact_pct_truth_poses": r(exact_tp, 2),
         "layer_thickness_rmse_m": r(th_rmse, 4), "settlement_rmse_m": r(st_rmse, 4),
         "density_error_pct": r(dens_err, 2), "update_latency_ms": r(lat, 1),
         "cells_driven": int(driven.sum()), "cells_edge_free": int(core.sum()), "layer_cells_scored": n_layer_cells,
@@ -210,8 +248,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=150.0)
     ap.add_argument("--scenario", default="filling-day")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--dump", help="write poses, published heights and truth to this .npz (debugging)")
     args = ap.parse_args()
-    out = asyncio.run(run(args.seconds, args.scenario, args.seed))
+    out = asyncio.run(run(args.seconds, args.scenario, args.seed, dump=args.dump))
     out["targets_met"] = targets_met(out)
     print(json.dumps(out))
 

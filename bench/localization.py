@@ -64,7 +64,7 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
     t0 = sim.t0_ns
     jump_epochs = set()
     injected = 0
-    rejected_before = 0
+    checks: list[tuple[int, int]] = []  # (jump epoch, rejection counter before it)
     jumps_rejected = 0
     events = []
     counter = 0
@@ -95,10 +95,11 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
         for msg in msgs:
             if isinstance(msg, GnssFix) and msg.t_ns in jump_epochs:
                 injected += 1
-                rejected_before = est.counters.get("gnss_jumps", 0)
+                checks.append((msg.t_ns, est.counters.get("gnss_jumps", 0)))
             out = est.update(msg)
-            if isinstance(msg, GnssFix) and msg.t_ns in jump_epochs:
-                jumps_rejected += int(est.counters.get("gnss_jumps", 0) > rejected_before)
+            # a filter may hold a fix until the IMU reaches its time: judge it 50 ms later
+            while checks and isinstance(msg, ImuSample) and msg.t_ns >= checks[0][0] + 50_000_000:
+                jumps_rejected += int(est.counters.get("gnss_jumps", 0) > checks.pop(0)[1])
             for o in out:
                 if isinstance(o, Pose):
                     hist.add(o)

@@ -160,6 +160,12 @@ def accuracy(static_s: float, change_s: float, seed: int = 1, record: bool = Fal
         "volume_error_pct": 100.0 * (snap.volume.volume_m3 - v_true) / v_true,
         "coverage_pct": 100.0 * float(np.count_nonzero(top & np.isfinite(h))) / max(1, int(top.sum())),
         "footprint_coverage_pct": 100.0 * snap.volume.coverage,
+        "interpolated_area_m2": snap.volume.interpolated_area_m2,
+        "interpolated_volume_m3": snap.volume.interpolated_volume_m3,
+        "observed_area_m2": snap.volume.observed_area_m2,
+        "unobserved_area_m2": snap.volume.unobserved_area_m2,
+        # the volume without the gap filling (interpolated cells left out), for comparison
+        "volume_error_no_interp_pct": 100.0 * (snap.volume.volume_m3 - snap.volume.interpolated_volume_m3 - v_true) / v_true,
     }
     # phase B: a new 10 cm layer over the whole heap top (region: its full-thickness part)
     w = run.sim.world
@@ -199,15 +205,26 @@ def speed(run: Run) -> dict:
     n_pts = sum(len(p) for p in pts)
     mc = cfg.mapping
 
-    def new_grid() -> ElevationGrid:
-        return ElevationGrid(grid, k_sigma=mc.k_sigma, confirm_scans=mc.confirm_scans,
-                             process_noise_m2_per_s=mc.process_noise_m2_per_s)
+    def new_grid(batch: int = mc.grid_batch_scans) -> ElevationGrid:
+        return ElevationGrid(grid, k_sigma=mc.k_sigma, confirm_scans=mc.confirm_scans, wall_margin_m=mc.wall_margin_m,
+                             wall_tol_m=mc.wall_tol_m, process_noise_m2_per_s=mc.process_noise_m2_per_s,
+                             batch_scans=batch)
 
-    e = new_grid()
-    t0 = time.perf_counter()
-    for p in pts:
-        e.update(p)
-    grid_s = time.perf_counter() - t0
+    def time_grid(batch: int) -> tuple[float, float]:
+        """(wall s, CPU s) of fusing all points, best of two runs (the machine is shared)."""
+        best = (math.inf, math.inf)
+        for _ in range(2):
+            e = new_grid(batch)
+            t0, c0 = time.perf_counter(), time.process_time()
+            for p in pts:
+                e.update(p)
+            e.flush()
+            best = min(best, (time.perf_counter() - t0, time.process_time() - c0))
+        return best
+
+    grid_s, grid_cpu = time_grid(mc.grid_batch_scans)
+    grid1_s, grid1_cpu = time_grid(1)
+    grid_nbytes = new_grid().nbytes
 
     # chain: SCIP bytes -> decode -> LidarScan -> de-skewed points -> grid
     echo = scip.md(0, 1080).rstrip(b"\n")
@@ -215,7 +232,7 @@ def speed(run: Run) -> dict:
     e2 = new_grid()
     reader = scip.ScipReader()
     n_chain = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for blob, m in zip(blobs, run.sim_scans):
         for reply in reader.feed(blob):
             data = scip.decode_scan(reply)
@@ -227,10 +244,15 @@ def speed(run: Run) -> dict:
             if p is not None:
                 n_chain += len(p)
                 e2.update(p)
+    e2.flush()
     chain_s = time.perf_counter() - t0
+    chain_cpu = time.process_time() - c0
 
-    out = {"points": n_pts, "scans": len(pts), "grid_points_per_s": n_pts / grid_s,
-           "chain_points_per_s": n_chain / chain_s}
+    out = {"points": n_pts, "scans": len(pts), "grid_batch_scans": mc.grid_batch_scans,
+           "grid_points_per_s": n_pts / grid_s, "grid_points_per_cpu_s": n_pts / grid_cpu,
+           "grid_points_per_s_unbatched": n_pts / grid1_s, "grid_points_per_cpu_s_unbatched": n_pts / grid1_cpu,
+           "chain_points_per_s": n_chain / chain_s, "chain_points_per_cpu_s": n_chain / chain_cpu,
+           "elevation_grid_mb": grid_nbytes / 2**20}
     try:
         import octomap
 
@@ -259,16 +281,37 @@ def speed(run: Run) -> dict:
     import multiprocessing as mp
 
     with mp.get_context("spawn").Pool(1) as pool:  # a fresh process: its peak RSS is the mapper's
-        cpu_fraction, rss_mb = pool.apply(live_mapper, (run.messages,))
+        cpu_fraction, rss_mb, base_mb, mem = pool.apply(live_mapper, (run.messages,))
     out["mapping_cpu_fraction"] = cpu_fraction
     out["peak_rss_mb"] = rss_mb
+    out["rss_before_mapper_mb"] = base_mb
+    out.update(mem)
     out["grid_cells"] = grid.nu * grid.nv
     return out
 
 
-def live_mapper(messages: list) -> tuple[float, float]:
+def _peak_rss_mb() -> float:
+    """Peak RSS of this process: VmHWM (reset by exec, so a spawned worker reports its own
+    peak; ru_maxrss survives exec on Linux and would report the parent's RSS at the fork)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _state_mb(obj) -> float:
+    return sum(a.nbytes for a in vars(obj).values() if isinstance(a, np.ndarray)) / 2**20
+
+
+def live_mapper(messages: list) -> tuple[float, float, float, dict]:
     """The mapper at the live rate on the 60 m x 20 m grid: CPU time per simulated second
-    (snapshots at publish_hz), and the peak RSS of this process."""
+    (snapshots at publish_hz), the peak RSS of this process, its RSS before the mapper was
+    built (interpreter, numpy, the recorded messages) and the mapper's state by part."""
+    base_mb = _peak_rss_mb()
     cfg = big_cfg()
     mapper = Mapper(cfg)
     period = int(1e9 / cfg.daemon.publish_hz)
@@ -283,7 +326,11 @@ def live_mapper(messages: list) -> tuple[float, float]:
             next_snap += period
     cpu = time.process_time() - c0
     sim_s = (messages[-1].t_ns - messages[0].t_ns) * 1e-9
-    return cpu / sim_s, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    mem = {"mem_elevation_mb": mapper.elevation.nbytes / 2**20, "mem_compaction_mb": _state_mb(mapper.compaction),
+           "mem_passes_mb": _state_mb(mapper.passes),
+           "mem_compaction_arrays": {k: round(v.nbytes / 2**20, 2) for k, v in vars(mapper.compaction).items()
+                                     if isinstance(v, np.ndarray)}}
+    return cpu / sim_s, _peak_rss_mb(), base_mb, mem
 
 
 def main() -> None:

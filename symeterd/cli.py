@@ -58,6 +58,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    if args.list_scenarios:
+        from .sim.scenario import SCENARIO_DESCRIPTIONS, SCENARIOS
+
+        for name in SCENARIOS:
+            print(f"{name:<20} {SCENARIO_DESCRIPTIONS.get(name, '')}")
+        return 0
     cfg = _load(args.config)
     from .sim.demo import run_demo
 
@@ -122,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, help="random seed")
     d.add_argument("--data-dir", help="where the SQLite file goes (default: a new temporary directory)")
     d.add_argument("--port", type=int, help="dashboard port (default: web.port)")
+    d.add_argument("--list-scenarios", action="store_true", help="print the named scenarios, one a line, and exit")
     d.set_defaults(func=cmd_demo)
 
     k = sub.add_parser("calibrate", help="estimate the IMU mount and antenna lever arm from a recorded drive",

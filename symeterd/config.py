@@ -200,6 +200,8 @@ class MappingConfig:
     wall_margin_m: float = _f(0.2, "band inside the walls where only the lower envelope of points counts", lo=0, hi=2)
     wall_tol_m: float = _f(0.15, "wall band: points above the nearest interior cell by more than this are wall", lo=0, hi=2)
     gap_fill_m: float = _f(0.15, "volume: unhit gaps up to about twice this wide are interpolated from neighbours (reported)", lo=0, hi=2)
+    grid_batch_scans: int = _f(16, "scans fused into the grid together (one sort per batch; snapshots flush the batch)", lo=1, hi=64)
+    float_var_factor: float = _f(4.0, "RTK-float scans: their pose variance is multiplied by this (down-weighted, not refused)", lo=1, hi=100)
 
 
 @dataclass(frozen=True)
@@ -258,7 +260,7 @@ class LocalizationConfig:
     init_acc_bias_std_mps2: float = _f(0.05, "initial 1-sigma of the accelerometer bias", lo=1e-4, hi=10)
     init_heading_std_deg: float = _f(5.0, "initial 1-sigma of the heading taken from the IMU orientation", lo=0.01, hi=180)
     init_static_s: float = _f(1.0, "standstill needed to level from gravity at start-up", lo=0.1, hi=30)
-    fuse_imu_orientation: bool = _f(True, "fuse the MTi's own orientation output as a measurement")
+    fuse_imu_orientation: bool = _f(False, "fuse the MTi's own orientation output as a measurement (off: its roll/pitch carry dynamic errors under acceleration that cost the ESKF accuracy, docs/localization.md; the heading still initialises the filter)")
     imu_orientation_hz: float = _f(10.0, "rate at which the IMU orientation output is fused", lo=0.1, hi=100)
     imu_tilt_std_deg: float = _f(0.5, "1-sigma of the IMU's roll/pitch output as a measurement", lo=0.001, hi=30)
     imu_heading_std_deg: float = _f(3.0, "1-sigma of the IMU's (magnetic) heading as a measurement", lo=0.001, hi=180)
@@ -275,6 +277,8 @@ class LocalizationConfig:
     estimate_lever_arm: bool = _f(False, "estimate the antenna lever arm online (3 extra states)")
     selftests: bool = _f(True, "run the start-up self-tests on live data")
     record: bool = _f(False, "record decoded IMU and GNSS messages to daemon.data_dir/recordings (for calibrate)")
+    gyro_range_dps: float = _f(300.0, "gyro measurement range; readings beyond it are clipped (MTi-28A standard: 300 deg/s, Xsens MTi/MTx user manual)", lo=10, hi=5000)
+    acc_range_mps2: float = _f(50.0, "accelerometer measurement range; readings beyond it are clipped (MTi-28A standard: 50 m/s^2)", lo=5, hi=2000)
 
 
 LIDAR_NAMES = ("lidar", "lidar2")

@@ -310,6 +310,7 @@ class Daemon:
                 "floor": snap.floor_source, "scans_refused_pose": snap.scans_refused,
                 "session_volume_m3": snap.volume_session.volume_m3 if snap.volume_session is not None else None,
                 "observed_area_m2": v.observed_area_m2, "unobserved_area_m2": v.unobserved_area_m2,
+                "interpolated_area_m2": v.interpolated_area_m2, "interpolated_volume_m3": v.interpolated_volume_m3,
                 "mass_t": v.volume_m3 * self.cfg.silo.density_kg_m3 / 1000.0,
             }
         session = None

@@ -52,3 +52,10 @@ class DataErrorReporter:
                    {**delta, "totals": dict(self._reported)})
         self.emit(ev)
         return ev
+
+
+def deadline_sleep_s(remaining_ns: int) -> float:
+    """Seconds to sleep so that a watchdog whose condition is ``silence > limit`` wakes just past
+    its deadline (``remaining_ns = limit - silence``): one wake-up per deadline instead of
+    polling. Never less than 1 µs, so a clock that rounds cannot make it spin."""
+    return max(remaining_ns + 1_000, 1_000) * 1e-9

@@ -40,7 +40,8 @@ from pynmeagps import NMEAMessage
 from pynmeagps.nmeatypes_core import GET, VALNONE
 
 from symeterd.config import GnssConfig
-from symeterd.drivers._report import DataErrorReporter
+from symeterd.drivers._alarm import Alarm
+from symeterd.drivers._report import DataErrorReporter, deadline_sleep_s
 from symeterd.drivers.serialio import SerialStream
 from symeterd.messages import Event, FixType, GnssFix, Message, Severity
 from symeterd.timebase import Clock, OffsetEstimator
@@ -504,6 +505,8 @@ class GnssDriver:
         self.decoder = GnssStreamDecoder(cfg)
         # close an epoch after half a period of silence (module docstring, "Epoch assembly")
         self.hold_s = min(0.5, max(0.02, 0.5 / cfg.rate_hz))
+        self._hold_ns = int(self.hold_s * 1e9)
+        self._hold = Alarm(clock, self._on_hold)
         self.state = "idle"
         self.last_fix: GnssFix | None = None
         self._stream: SerialStream | None = None
@@ -575,6 +578,7 @@ class GnssDriver:
             try:
                 done, _ = await asyncio.wait({reader, watchdog}, return_when=asyncio.FIRST_COMPLETED)
             finally:
+                self._hold.cancel()
                 for t in (reader, watchdog):
                     t.cancel()
                 await asyncio.gather(reader, watchdog, return_exceptions=True)
@@ -647,22 +651,26 @@ class GnssDriver:
                 self._last_gga_ns = now
             for fix in fixes:
                 self._publish(fix)
+            if dec.assembler.pending:  # close the epoch after hold_s of quiet (one timer per epoch)
+                self._hold.at(now + self._hold_ns)
             nm = dec.nmea
             self._damage.check({"bad_checksum": nm.bad_checksum, "malformed": nm.malformed,
                                 "undecoded": nm.undecoded, "other_bytes": nm.other_bytes})
 
+    def _on_hold(self) -> None:
+        """The hold alarm: the line was quiet for ``hold_s`` after the last read."""
+        if self.decoder.assembler.pending and self.clock.now_ns() - self._last_rx_ns >= self._hold_ns:
+            for fix in self.decoder.flush():
+                self._publish(fix)
+
     async def _watchdog(self) -> None:
-        hold_ns = int(self.hold_s * 1e9)
+        """Returns once no GGA came for ``stall_timeout_s``: one sleep per deadline, no polling."""
         stall_ns = int(self.cfg.stall_timeout_s * 1e9)
-        tick = min(self.hold_s / 2, self.cfg.stall_timeout_s / 4)
         while True:
-            await self.clock.sleep(tick)
-            now = self.clock.now_ns()
-            if self.decoder.assembler.pending and now - self._last_rx_ns >= hold_ns:
-                for fix in self.decoder.flush():
-                    self._publish(fix)
-            if now - self._last_gga_ns > stall_ns:
+            silent = self.clock.now_ns() - self._last_gga_ns
+            if silent > stall_ns:
                 return
+            await self.clock.sleep(deadline_sleep_s(stall_ns - silent))
 
     def _publish(self, fix: GnssFix) -> None:
         resyncs = self.decoder.assembler.resyncs

@@ -30,7 +30,7 @@ import numpy as np
 
 from symeterd.config import LidarConfig
 from symeterd.drivers import scip
-from symeterd.drivers._report import DataErrorReporter
+from symeterd.drivers._report import DataErrorReporter, deadline_sleep_s
 from symeterd.messages import Event, LidarScan, Message, Severity
 from symeterd.timebase import Clock, OffsetEstimator
 
@@ -389,15 +389,15 @@ class HokuyoDriver:
 
     async def _watchdog(self) -> float:
         """Returns the silence in seconds once no scan came for ``stall_timeout_s`` (clock time)."""
-        limit_ns = self.cfg.stall_timeout_s * 1e9
-        period_s = min(0.1, self.cfg.stall_timeout_s / 4)
+        limit_ns = int(self.cfg.stall_timeout_s * 1e9)
         while True:
-            await self.clock.sleep(period_s)
+            # one sleep to the deadline of the latest scan, re-armed only when it moved (no polling)
             last = self._last_scan_ns if self._last_scan_ns is not None else self._stream_start_ns
             last = max(last, self._stream_start_ns)
             silent = self.clock.now_ns() - last
             if silent > limit_ns:
                 return silent / 1e9
+            await self.clock.sleep(deadline_sleep_s(limit_ns - silent))
 
     async def _read_scans(self, link: _Link) -> None:
         while True:

@@ -135,10 +135,15 @@ def decode_array(chars: bytes, width: int) -> np.ndarray:
     a = np.frombuffer(chars, dtype=np.uint8)
     if a.size % width:
         raise ScipError(f"{a.size} data characters is not a multiple of {width}")
-    d = a.astype(np.int64) - SUM_BASE
-    if d.size and (d.min() < 0 or d.max() > 63):
+    d = a - np.uint8(SUM_BASE)  # uint8 arithmetic wraps: bytes below 0x30 become >= 0xD0
+    if d.size and d.max() > 63:
         raise ScipError("data contains bytes outside the SCIP character range 0x30..0x6F")
-    return (d.reshape(-1, width) << _shifts(width)).sum(axis=1)
+    d = d.reshape(-1, width)
+    out = d[:, 0].astype(np.int64)
+    for k in range(1, width):  # Horner over the columns: a few whole-array ops per scan
+        out <<= 6
+        out |= d[:, k]
+    return out
 
 
 # --------------------------------------------------------------------------------------
@@ -302,12 +307,25 @@ def find_command(echo: bytes) -> Command | None:
     Searching from the end tolerates stray bytes glued in front of the echo (line noise
     between two blocks), which the sum-less echo line cannot reveal otherwise.
     """
+    cmd = _ECHO_CACHE.get(echo, _MISSING)
+    if cmd is not _MISSING:
+        return cmd  # a stream repeats the same echo in every block
+    cmd = None
     for m in _ECHO_TAIL.finditer(echo):
         try:
-            return parse_command(echo[m.start():])
+            cmd = parse_command(echo[m.start():])
+            break
         except ScipCommandError:
             continue
-    return None
+    if len(_ECHO_CACHE) >= _ECHO_CACHE_SIZE:
+        _ECHO_CACHE.clear()  # damaged echoes are all different: keep the cache bounded
+    _ECHO_CACHE[bytes(echo)] = cmd
+    return cmd
+
+
+_MISSING = object()
+_ECHO_CACHE: dict[bytes, Command | None] = {}  # Command is immutable: shared between blocks
+_ECHO_CACHE_SIZE = 256
 
 
 # --------------------------------------------------------------------------------------
@@ -362,11 +380,13 @@ class ScipReader:
         out: list[ScipReply] = []
         buf = self._buf
         buf += data
-        pos = 0
-        while (nl := buf.find(b"\n", pos)) >= 0:
-            self._on_line(bytes(buf[pos:nl]), out)
-            pos = nl + 1
-        del buf[:pos]
+        last = buf.rfind(b"\n")
+        if last >= 0:  # every complete line at once: one split instead of a find + copy per line
+            lines = bytes(buf[:last]).split(b"\n")
+            del buf[:last + 1]
+            on_line = self._on_line
+            for line in lines:
+                on_line(line, out)
         if len(buf) > MAX_LINE_BYTES:
             # no LF in sight: this cannot be SCIP; discard and wait for the next boundary
             self.oversize += 1
@@ -407,12 +427,20 @@ class ScipReader:
         cmd = find_command(lines[0])
         kv = cmd is not None and cmd.name in KV_COMMANDS
         data = []
-        for line in lines[2:]:
-            payload = verify_line(line, kv=kv)
-            if payload is None:
-                self.bad_checksum += 1
-                return None
-            data.append(payload)
+        if kv:
+            for line in lines[2:]:
+                payload = verify_line(line, kv=True)
+                if payload is None:
+                    self.bad_checksum += 1
+                    return None
+                data.append(payload)
+        else:  # verify_line(kv=False) inlined: ~50 lines per scan block
+            for line in lines[2:]:
+                s = line[-1]
+                if len(line) < 2 or ((sum(line) - s) & 0x3F) + SUM_BASE != s:
+                    self.bad_checksum += 1
+                    return None
+                data.append(line[:-1])
         self.blocks += 1
         raw = b"\n".join(lines) + b"\n\n"
         return ScipReply(lines[0], status.decode("ascii"), tuple(data), raw)

@@ -26,7 +26,11 @@ class SerialStream:
         self._port = port
         self._fd = port.fileno()
         self._loop = asyncio.get_running_loop()
-        self._chunks: asyncio.Queue[bytes | BaseException] = asyncio.Queue()
+        # bytes read since the last read() and the one waiter: no queue item per chunk; a burst
+        # of readable events before the reader runs is handed over as one chunk
+        self._inbuf = bytearray()
+        self._error: BaseException | None = None
+        self._waiter: asyncio.Future | None = None
         self._out = bytearray()
         self._closed = False
         self._writer_registered = False
@@ -65,12 +69,22 @@ class SerialStream:
             self._fail(SerialClosed(errno.EIO, f"{self.path}: end of file"))
             return
         self.bytes_in += len(data)
-        self._chunks.put_nowait(data)
+        self._inbuf += data
+        self._wake()
+
+    def _wake(self) -> None:
+        w = self._waiter
+        if w is not None:
+            self._waiter = None
+            if not w.done():
+                w.set_result(None)
 
     def _fail(self, exc: BaseException) -> None:
         if not self._closed:
             self._unregister()
-            self._chunks.put_nowait(exc)
+            if self._error is None:
+                self._error = exc
+            self._wake()
 
     def _unregister(self) -> None:
         try:
@@ -82,12 +96,21 @@ class SerialStream:
             pass
 
     async def read(self) -> bytes:
-        """The next chunk of bytes (at least one). Raises OSError when the port is gone."""
-        item = await self._chunks.get()
-        if isinstance(item, BaseException):
-            self._chunks.put_nowait(item)  # keep failing for later readers
-            raise item
-        return item
+        """All bytes received since the last call (at least one; waits for them). Raises
+        OSError when the port is gone (once the bytes read before that were returned)."""
+        while not self._inbuf:
+            if self._error is not None:
+                raise self._error  # keeps failing for later readers
+            if self._waiter is not None:
+                raise RuntimeError("SerialStream.read() is already being awaited")
+            self._waiter = self._loop.create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+        data = bytes(self._inbuf)
+        self._inbuf.clear()
+        return data
 
     def write(self, data: bytes) -> None:
         """Queue bytes for the port; never blocks the loop."""

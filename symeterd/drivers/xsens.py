@@ -44,7 +44,7 @@ import numpy as np
 from symeterd import geo
 from symeterd.config import ImuConfig
 from symeterd.drivers import mt
-from symeterd.drivers._report import DataErrorReporter
+from symeterd.drivers._report import DataErrorReporter, deadline_sleep_s
 from symeterd.drivers.serialio import SerialStream
 from symeterd.messages import Event, ImuSample, Message, Severity
 from symeterd.timebase import Clock, OffsetEstimator
@@ -132,7 +132,9 @@ class XsensDriver:
         self.period = mt.period_for_rate(cfg.rate_hz)
         self.output_mode, self.output_settings = output_config(cfg)
         self.layout = mt.mtdata_layout(self.output_mode, self.output_settings)
-        self._q_adapt = enu_from_nwu_quat(cfg.magnetic_declination_deg)
+        self._unpack = self.layout._struct.unpack
+        self._fast_ix = self._fast_index()
+        self._q_adapt = tuple(float(v) for v in enu_from_nwu_quat(cfg.magnetic_declination_deg))
         self._period_ns = self.period * 1_000_000_000 / mt.SAMPLE_CLOCK_HZ
         self._estimator = OffsetEstimator(
             window=200, fixed_delay_ns=mt.wire_time_ns(mt.frame_len(self.layout.length), cfg.baudrate)
@@ -325,9 +327,11 @@ class XsensDriver:
         self._ever_streamed = True
         stall_ns = int(self.cfg.stall_timeout_s * 1e9)
         while True:
-            await self.clock.sleep(self.cfg.stall_timeout_s / 4.0)
-            if self.clock.now_ns() - self._last_sample_rx_ns > stall_ns:
+            # one sleep to the deadline of the latest sample, re-armed when it moved (no polling)
+            silent = self.clock.now_ns() - self._last_sample_rx_ns
+            if silent > stall_ns:
                 raise StallError(f"no MTData for {self.cfg.stall_timeout_s:g} s")
+            await self.clock.sleep(deadline_sleep_s(stall_ns - silent))
 
     async def _configure(self) -> None:
         """The configuration sequence; each step awaits its ack (PROTOCOLS §2.3)."""
@@ -401,13 +405,48 @@ class XsensDriver:
         self._unwrapped = 0
         self._rate_times.clear()
 
+    def _decode(self, data: bytes):
+        """(sample counter, acc, gyr, mag, quaternion, euler, temperature, status) of one MTData.
+
+        Float layouts (the configured default) are unpacked with the layout's precompiled
+        Struct straight into tuples, without building an :class:`mt.MTData` per sample;
+        other layouts go through :func:`mt.decode_mtdata`. Raises ``mt.MTDataError``."""
+        ix = self._fast_ix
+        if ix is None:
+            d = mt.decode_mtdata(self.layout, data)
+            return (d.sample_counter, d.acc_mps2, d.gyr_radps, d.mag, d.quaternion, d.euler_deg, d.temperature_c,
+                    d.status)
+        if len(data) != self.layout.length:
+            raise mt.MTDataError(f"MTData payload of {len(data)} bytes, layout expects {self.layout.length}")
+        v = self._unpack(data)
+        out = []
+        for f in ix:
+            if f is None:
+                out.append(None)
+            elif f[1] == 1:
+                out.append(v[f[0]])
+            else:
+                out.append(v[f[0]:f[0] + f[1]])
+        return out
+
+    def _fast_index(self) -> tuple | None:
+        lay = self.layout
+        if lay.fixed_point:
+            return None
+        pos, where = 0, {}
+        for f in lay.fields:
+            where[f.name] = (pos, f.count)
+            pos += f.count
+        return tuple(where.get(n) for n in ("sample_counter", "acc", "gyr", "mag", "quaternion", "euler",
+                                            "temperature", "status"))
+
     def _on_mtdata(self, data: bytes, arrival_ns: int) -> None:
         try:
-            d = mt.decode_mtdata(self.layout, data)
+            sc, acc, gyr, mag, quat, euler, temp_c, status = self._decode(data)
         except mt.MTDataError:
             self.counters["bad_length"] += 1
             return
-        raw = int(d.sample_counter)
+        raw = int(sc)
         if self._last_raw is None:
             # first sample of a session: continue the published counter, gap by host time
             if self._last_counter_out is None:
@@ -450,10 +489,10 @@ class XsensDriver:
         counter = self._counter_base + self._unwrapped
         self._last_counter_out = counter
 
-        if d.quaternion is not None:
-            q = nwu_quat_to_enu_fast(self._q_adapt, d.quaternion)
-        elif d.euler_deg is not None:
-            r, p, y = d.euler_deg
+        if quat is not None:
+            q = nwu_quat_to_enu_fast(self._q_adapt, quat)
+        elif euler is not None:
+            r, p, y = euler
             q_nwu = geo.euler_to_quat(math.radians(r), math.radians(p), math.radians(y))
             q = nwu_quat_to_enu_fast(self._q_adapt, q_nwu)
         else:
@@ -462,12 +501,12 @@ class XsensDriver:
             ImuSample(
                 t_ns=t_ns,
                 counter=counter,
-                acc_mps2=None if d.acc_mps2 is None else np.array(d.acc_mps2, dtype=float),
-                gyro_radps=None if d.gyr_radps is None else np.array(d.gyr_radps, dtype=float),
-                mag=None if d.mag is None else np.array(d.mag, dtype=float),
+                acc_mps2=None if acc is None else np.array(acc, dtype=float),
+                gyro_radps=None if gyr is None else np.array(gyr, dtype=float),
+                mag=None if mag is None else np.array(mag, dtype=float),
                 quat_enu_wxyz=q,
-                temperature_c=d.temperature_c,
-                status=int(d.status or 0),
+                temperature_c=temp_c,
+                status=int(status or 0),
             )
         )
         self.counters["samples"] += 1
@@ -566,8 +605,8 @@ def nwu_quat_to_enu_fast(q_adapt: np.ndarray, q_nwu_wxyz) -> np.ndarray:
 
     The Hamilton product q_adapt * q is written out in plain floats: at 100 Hz the numpy
     call overhead on 4-vectors was the largest part of the IMU driver's CPU time."""
-    aw, ax, ay, az = (float(v) for v in q_adapt)
-    bw, bx, by, bz = (float(v) for v in q_nwu_wxyz)
+    aw, ax, ay, az = q_adapt  # floats (a tuple, or a numpy array's elements)
+    bw, bx, by, bz = q_nwu_wxyz
     w = aw * bw - ax * bx - ay * by - az * bz
     x = aw * bx + ax * bw + ay * bz - az * by
     y = aw * by - ax * bz + ay * bw + az * bx

@@ -53,6 +53,10 @@ from .. import geo
 from .scan_points import Points
 
 
+_NO_SCAN = -(1 << 30)
+SPAN_WEIGHT = 0.5
+
+
 class ElevationGrid:
     def __init__(
         self,
@@ -65,7 +69,10 @@ class ElevationGrid:
         envelope_tol_m: float = 0.02,
         process_noise_m2_per_s: float = 0.0,
         support_window_scans: int = 40,
+        batch_scans: int = 1,
     ):
+        self.batch_scans = max(1, int(batch_scans))
+        self._queue: list[Points] = []
         self.grid = grid
         self.q = float(process_noise_m2_per_s)
         self.support_window_scans = int(support_window_scans)
@@ -75,33 +82,46 @@ class ElevationGrid:
         self.wall_tol_m = float(wall_tol_m)
         self.envelope_tol_m = float(envelope_tol_m)
         self._nc = grid.nu * grid.nv
-        self._band_ref = self._make_band_ref()
+        self._band_ref = self._make_band_ref().astype(np.int32)
+        self._is_band = self._band_ref >= 0
+        self._ua, self._va = grid.u_axis, grid.v_axis
+        self._inv_c = 1.0 / grid.cell_m
         self.reset()
 
     def reset(self) -> None:
+        self._queue = []
         nc = self._nc
-        self._h = np.full(nc, np.nan)
-        self._var = np.full(nc, np.nan)
+        f32 = np.float32
+        self._h = np.full(nc, np.nan, dtype=np.float64)
+        self._var = np.full(nc, np.nan, dtype=np.float64)
         self._count = np.zeros(nc, dtype=np.int32)
-        self._zmin = np.full(nc, np.nan)
-        self._zmax = np.full(nc, np.nan)
+        self._zmin = np.full(nc, np.nan, dtype=f32)
+        self._zmax = np.full(nc, np.nan, dtype=f32)
         self._last = np.zeros(nc, dtype=np.int64)
-        self._p_sw = np.zeros(nc)
-        self._p_swz = np.zeros(nc)
-        self._p_n = np.zeros(nc, dtype=np.int16)
+        # pending accumulator (valid where _p_n > 0; the other fields are restarted, not cleared)
+        self._p_sw = np.zeros(nc, dtype=f32)
+        self._p_swz = np.zeros(nc, dtype=f32)
+        self._p_n = np.zeros(nc, dtype=np.uint8)
         self._p_count = np.zeros(nc, dtype=np.int32)
-        self._p_min = np.full(nc, np.inf)
-        self._p_max = np.full(nc, -np.inf)
+        self._p_min = np.full(nc, np.inf, dtype=f32)
+        self._p_max = np.full(nc, -np.inf, dtype=f32)
         # latest departure seen in each cell (pending or re-learnt): scan number, step, variance
-        self._dep_scan = np.full(nc, -(1 << 30), dtype=np.int32)
-        self._dep_d = np.zeros(nc, dtype=np.float32)
-        self._dep_var = np.zeros(nc, dtype=np.float32)
+        self._dep_scan = np.full(nc, _NO_SCAN, dtype=np.int32)
+        self._dep_d = np.zeros(nc, dtype=f32)
+        self._dep_var = np.zeros(nc, dtype=f32)
         self.scans = 0
         self.points_fused = 0
         self.points_outside = 0
         self.points_wall = 0
         self.points_pending = 0
         self.cells_relearnt = 0
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the per-cell state (the grid's memory)."""
+        return sum(a.nbytes for a in (self._h, self._var, self._count, self._zmin, self._zmax, self._last,
+                                      self._p_sw, self._p_swz, self._p_n, self._p_count, self._p_min, self._p_max,
+                                      self._dep_scan, self._dep_d, self._dep_var, self._band_ref, self._is_band))
 
     def _make_band_ref(self) -> np.ndarray:
         """Flat index of each wall-band cell's reference interior cell, −1 off the band."""
@@ -134,217 +154,351 @@ class ElevationGrid:
         return (self._band_ref >= 0).reshape(self.grid.nu, self.grid.nv)
 
     # ------------------------------------------------------------------ fusion
+    #
+    # One scan = one pass over its points: the cell of every point (flat index), one stable
+    # sort by cell, per-cell sums with one ``reduceat`` over a stacked (3, N) array, then the
+    # cell update vectorised over the touched cells only. The departure / pending / support
+    # logic runs only when some cell of the scan departs.
 
     def update(self, points: Points) -> int:
-        """Fuse one scan's points; returns how many points were fused into estimates."""
-        self.scans += 1
-        xyz = np.asarray(points.xyz_site, dtype=np.float64)
-        if xyz.shape[0] == 0:
+        """Fuse one scan's points; returns how many points were fused into estimates (with
+        ``batch_scans`` > 1 the scan is queued and the return counts the batch fused now)."""
+        if self.batch_scans <= 1:
+            return self._fuse_batch([points])
+        self._queue.append(points)
+        return self.flush() if len(self._queue) >= self.batch_scans else 0
+
+    def flush(self) -> int:
+        """Fuse the queued scans (the read-outs call this first)."""
+        if not self._queue:
             return 0
-        g = self.grid
-        var = np.asarray(points.var_z, dtype=np.float64)
-        vp = points.var_pose
-        vp = np.zeros(var.shape) if vp is None else np.asarray(vp, dtype=np.float64)
-        finite = np.isfinite(xyz).all(axis=1) & np.isfinite(var) & (var > 0)
-        if not finite.all():
-            xyz = np.where(finite[:, None], xyz, 0.0)  # placeholder, masked out below
-        iu, iv, ok = g.cell_of(g.site_to_silo(xyz))
-        z = xyz[:, 2]
-        ok &= finite
-        self.points_outside += int(xyz.shape[0] - np.count_nonzero(ok))
-        if not ok.any():
+        q, self._queue = self._queue, []
+        return self._fuse_batch(q)
+
+    def _fuse_batch(self, batch: list[Points]) -> int:
+        sc0 = self.scans + 1
+        self.scans += len(batch)
+        batch = [p for p in batch if p.xyz_site.shape[0]]
+        if not batch:
             return 0
-        flat = (iu * g.nv + iv)[ok]
-        order = np.argsort(flat, kind="stable")
-        flat = flat[order]
-        z = z[ok][order]
-        var = var[ok][order]
-        vp = vp[ok][order]
-        t = np.asarray(points.t_ns, dtype=np.int64)[ok][order]
-        starts = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]])
-        band_group = self._band_ref[flat[starts]] >= 0
-        fused = 0
-        # interior cells first, so the wall band below compares with this scan's interior
-        if not band_group.any():
-            fused += self._reduce_and_fuse(flat, z, var, vp, t, starts, None, None)
+        if len(batch) == 1:
+            p = batch[0]
+            xyz, var, t = p.xyz_site, np.asarray(p.var_z, dtype=np.float64), np.asarray(p.t_ns, dtype=np.int64)
+            vp = np.zeros(var.shape) if p.var_pose is None else np.asarray(p.var_pose, dtype=np.float64)
+            sc = None
         else:
-            if not band_group.all():
-                fused += self._reduce_and_fuse(flat, z, var, vp, t, starts, ~band_group, None)
-            fused += self._reduce_and_fuse(flat, z, var, vp, t, starts, band_group, self._band_keep)
-        return fused
+            xyz = np.concatenate([p.xyz_site for p in batch])
+            var = np.concatenate([p.var_z for p in batch]).astype(np.float64, copy=False)
+            t = np.concatenate([p.t_ns for p in batch]).astype(np.int64, copy=False)
+            vp = np.concatenate([np.zeros(len(p)) if p.var_pose is None else p.var_pose for p in batch])
+            sizes = [len(p) for p in batch]
+            sc = np.repeat(np.arange(len(batch), dtype=np.int64), sizes)
+        npt = xyz.shape[0]
+        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        fu = (x * self._ua[0] + y * self._ua[1] - self.grid.u0_m) * self._inv_c
+        fv = (x * self._va[0] + y * self._va[1] - self.grid.v0_m) * self._inv_c
+        with np.errstate(invalid="ignore"):
+            ok = (fu >= 0) & (fu < self.grid.nu) & (fv >= 0) & (fv < self.grid.nv) & (var > 0) & (var < np.inf)
+            ok &= np.isfinite(z)
+        n_ok = int(np.count_nonzero(ok))
+        self.points_outside += npt - n_ok
+        if n_ok == 0:
+            return 0
+        if n_ok < npt:
+            idx = np.flatnonzero(ok)
+            fu, fv, z, var, vp, t = fu[idx], fv[idx], z[idx], var[idx], vp[idx], t[idx]
+            if sc is not None:
+                sc = sc[idx]
+        flat = fu.astype(np.int64) * self.grid.nv + fv.astype(np.int64)  # fu, fv >= 0: trunc = floor
+        band = self._is_band[flat]
+        if not band.any():
+            return self._reduce_and_fuse(flat, z, var, vp, t, sc, sc0, len(batch), False)
+        # interior cells first, so the wall band below compares with this batch's interior
+        fused = 0
+        if not band.all():
+            inn = ~band
+            fused += self._reduce_and_fuse(flat[inn], z[inn], var[inn], vp[inn], t[inn],
+                                           None if sc is None else sc[inn], sc0, len(batch), False)
+        return fused + self._reduce_and_fuse(flat[band], z[band], var[band], vp[band], t[band],
+                                             None if sc is None else sc[band], sc0, len(batch), True)
+
+    @staticmethod
+    def _starts(flat: np.ndarray) -> np.ndarray:
+        brk = np.flatnonzero(flat[1:] != flat[:-1])
+        starts = np.empty(brk.size + 1, dtype=np.intp)
+        starts[0] = 0
+        np.add(brk, 1, out=starts[1:])
+        return starts
 
     def _band_keep(self, flat: np.ndarray, z: np.ndarray, var: np.ndarray, starts: np.ndarray) -> np.ndarray:
         """Lower-envelope rule for wall-band points (module docstring)."""
-        sizes = np.diff(np.r_[starts, flat.size])
+        sizes = np.diff(np.append(starts, flat.size))
         zmin_pt = np.repeat(np.minimum.reduceat(z, starts), sizes)
-        lim = zmin_pt + self.envelope_tol_m + 3.0 * np.sqrt(var)
+        sig3 = 3.0 * np.sqrt(var)
+        lim = zmin_pt + self.envelope_tol_m + sig3
         r = self._band_ref[flat]
         href, vref = self._h[r], self._var[r]
         known = np.isfinite(href)
         lim_ref = href + self.wall_tol_m + 3.0 * np.sqrt(var + np.where(known, vref, 0.0))
-        keep = known & (z <= np.minimum(lim, lim_ref))
+        with np.errstate(invalid="ignore"):
+            keep = known & (z <= np.minimum(lim, lim_ref))
         self.points_wall += int(keep.size - np.count_nonzero(keep))
         return keep
 
-    def _reduce_and_fuse(self, flat, z, var, vp, t, starts, groups, keep_fn) -> int:
-        """Per-cell sums over the selected groups of the sorted points, then the cell update."""
-        if groups is not None and not groups.all():
-            sizes = np.diff(np.r_[starts, flat.size])
-            pt = np.repeat(groups, sizes)
-            flat, z, var, vp, t = flat[pt], z[pt], var[pt], vp[pt], t[pt]
-            starts = np.r_[0, np.cumsum(sizes[groups])[:-1]]
-        keep = keep_fn(flat, z, var, starts) if keep_fn is not None else None
-        w = 1.0 / var if keep is None else np.where(keep, 1.0 / var, 0.0)
-        sw = np.add.reduceat(w, starts)
-        swz = np.add.reduceat(w * z, starts)
-        swp = np.add.reduceat(w * vp, starts)
+    def _reduce_and_fuse(self, flat, z, var, vp, t, sc, sc0: int, nb: int, band: bool) -> int:
+        """Per-(cell, scan) sums over the points (one sort), then the cell update in rounds:
+        round r takes every cell's r-th scan of the batch, so each cell sees its scans in order."""
+        key = flat if sc is None else flat * nb + sc
+        if key.size > 1:
+            order = np.argsort(key, kind="stable")
+            key, flat, z, var, vp, t = key[order], flat[order], z[order], var[order], vp[order], t[order]
+        starts = self._starts(key)
+        if band:
+            keep = self._band_keep(flat, z, var, starts)
+            if not keep.all():
+                key, flat, z, var, vp, t = key[keep], flat[keep], z[keep], var[keep], vp[keep], t[keep]
+                if flat.size == 0:
+                    return 0
+                starts = self._starts(key)
+        npt = flat.size
+        A = np.empty((3, npt))
+        np.divide(1.0, var, out=A[0])
+        np.multiply(A[0], z, out=A[1])
+        np.multiply(A[0], vp, out=A[2])
+        sw, swz, swp = np.add.reduceat(A, starts, axis=1)
+        zlo = np.minimum.reduceat(z, starts)
+        zhi = np.maximum.reduceat(z, starts)
         tmax = np.maximum.reduceat(t, starts)
+        n = np.diff(np.append(starts, npt)).astype(np.int32)
         cells = flat[starts]
-        if keep is None:
-            n = np.diff(np.r_[starts, flat.size]).astype(np.int32)
-            zlo = np.minimum.reduceat(z, starts)
-            zhi = np.maximum.reduceat(z, starts)
-        else:
-            n = np.add.reduceat(keep.astype(np.int32), starts)
-            zlo = np.minimum.reduceat(np.where(keep, z, np.inf), starts)
-            zhi = np.maximum.reduceat(np.where(keep, z, -np.inf), starts)
-            sel = sw > 0
-            if not sel.all():
-                cells, sw, swz, swp, n, zlo, zhi, tmax = (a[sel] for a in (cells, sw, swz, swp, n, zlo, zhi, tmax))
-        if cells.size == 0:
-            return 0
-        return self._fuse_cells(cells, sw, swz, swp, n, zlo, zhi, tmax)
+        if sc is None:
+            return self._fuse_cells(cells, sw, swz, swp, n, zlo, zhi, tmax, sc0)
+        scan_no = (key[starts] - cells * nb) + sc0
+        return self._fuse_batch_groups(cells, scan_no, sw, swz, swp, n, zlo, zhi, tmax)
 
-    def _fuse_cells(self, cells, sw, swz, swp, n, zlo, zhi, tmax) -> int:
-        k = self.k_sigma
+    def _fuse_batch_groups(self, cells, scan_no, sw, swz, swp, n, zlo, zhi, tmax) -> int:
+        """Several scans per cell (groups sorted by cell, then scan). A cell whose every scan of
+        the batch is consistent with its estimate at the start of the batch (for a new cell:
+        with its first scan) is updated once with the summed weights, which equals the
+        sequential inverse-variance updates (up to the random walk between the scans of the
+        batch, q·Δt over < 1 s). Cells with a departing scan are replayed scan by scan (rounds)."""
+        k2 = self.k_sigma * self.k_sigma
+        ng = cells.size
+        first = np.empty(ng, dtype=bool)
+        first[0] = True
+        np.not_equal(cells[1:], cells[:-1], out=first[1:])
+        fidx = np.flatnonzero(first)
+        cid = np.cumsum(first) - 1
+        uc = cells[fidx]
+        m = swz / sw
+        vs = (1.0 + swp) / sw
+        wm = sw / (1.0 + swp)
+        h0c = self._h[uc]
+        P0c = self._var[uc]
+        last0c = self._last[uc]
+        newc = np.isnan(h0c)
+        new = newc[cid]
+        href = np.where(new, m[fidx][cid], h0c[cid])
+        last0 = last0c[cid]
+        if self.q > 0:
+            Pref = P0c[cid] + (self.q * 1e-9) * (np.maximum(tmax - last0, 0) * (last0 > 0))
+        else:
+            Pref = P0c[cid]
+        Pref = np.where(new, vs[fidx][cid], Pref)
+        dm = m - href
+        with np.errstate(invalid="ignore"):
+            bad = ~(dm * dm <= k2 * (Pref + vs))
+        badc = np.logical_or.reduceat(bad, fidx)
+        fused = 0
+        simple = ~badc
+        if simple.any():
+            # per-cell sums; a new cell's first scan is its starting estimate, not an update
+            wx = np.where(first & new, 0.0, wm)
+            W = np.add.reduceat(wx, fidx)
+            S = np.add.reduceat(wx * dm, fidx)  # Σ w_j (m_j − h_ref)
+            N = np.add.reduceat(n, fidx)
+            ZL = np.minimum.reduceat(zlo, fidx)
+            ZH = np.maximum.reduceat(zhi, fidx)
+            TM = np.maximum.reduceat(tmax, fidx)
+            i = np.flatnonzero(simple)
+            c = uc[i]
+            W, S, N, ZL, ZH, TM = W[i], S[i], N[i], ZL[i], ZH[i], TM[i]
+            nw = newc[i]
+            fi = fidx[i]
+            P0 = P0c[i]
+            span = 0.0
+            if self.q > 0:
+                # random walk up to the cell's first scan of the batch before the update; the
+                # walk between its scans of the batch (span) after it, at half weight (the
+                # sequential filter shrinks the early part of it, not the late part)
+                l0 = last0c[i]
+                TF = np.minimum.reduceat(tmax, fidx)[i]
+                P0 = P0 + (self.q * 1e-9) * (np.maximum(TF - l0, 0) * (l0 > 0))
+                span = (self.q * 1e-9 * SPAN_WEIGHT) * np.maximum(TM - TF, 0)
+            Pstart = np.where(nw, vs[fi], P0)
+            hstart = np.where(nw, m[fi], h0c[i])
+            with np.errstate(invalid="ignore", divide="ignore"):
+                Pn = np.where(W > 0, 1.0 / (1.0 / Pstart + W), Pstart)
+                self._h[c] = hstart + Pn * S
+            Pn = Pn + span
+            self._var[c] = Pn
+            self._count[c] = np.where(nw, N, self._count[c] + N)
+            self._zmin[c] = np.fmin(self._zmin[c], ZL)
+            self._zmax[c] = np.fmax(self._zmax[c], ZH)
+            self._last[c] = np.maximum(last0c[i], TM)
+            self._p_n[c] = 0
+            self._dep_scan[c] = _NO_SCAN
+            fused = int(N.sum())
+            self.points_fused += fused
+        if badc.any():
+            g = np.flatnonzero(badc[cid])
+            gf = first[g]
+            ar = np.arange(g.size)
+            rank = ar - np.maximum.accumulate(np.where(gf, ar, 0))
+            order = np.argsort(rank, kind="stable")
+            lo = 0
+            for hi in np.cumsum(np.bincount(rank)):
+                i = g[order[lo:hi]]
+                fused += self._fuse_cells(cells[i], sw[i], swz[i], swp[i], n[i], zlo[i], zhi[i], tmax[i], scan_no[i])
+                lo = hi
+        return fused
+
+    def _fuse_cells(self, cells, sw, swz, swp, n, zlo, zhi, tmax, scan_no) -> int:
+        k2 = self.k_sigma * self.k_sigma
         m = swz / sw
         vs = (1.0 + swp) / sw  # 1/S + the (shared) pose variance
-        wm = 1.0 / vs  # weight of this scan's mean
+        wm = sw / (1.0 + swp)  # weight of this scan's mean
         h = self._h[cells]
         P = self._var[cells]
-        new = np.isnan(h)
+        last = self._last[cells]
         if self.q > 0:
-            last = self._last[cells]
-            dt = np.maximum(tmax - last, 0) * 1e-9
-            P = P + self.q * np.where(last > 0, dt, 0.0)
+            P = P + (self.q * 1e-9) * (np.maximum(tmax - last, 0) * (last > 0))
+        self._last[cells] = np.maximum(last, tmax)
+        dm = m - h
+        new = np.isnan(h)
         with np.errstate(invalid="ignore"):
-            dev = np.abs(m - h) / np.sqrt(P + vs)
-        consistent = ~new & (dev <= k)
-        depart = ~new & ~consistent
-        self._last[cells] = np.maximum(self._last[cells], tmax)
+            fus = new | (dm * dm <= k2 * (P + vs))  # first observation or consistent (|d| <= k)
+        all_fus = bool(fus.all())
+        if all_fus:
+            c, nf, mf, vsf, wmf, hf, Pf, newf, zlof, zhif = cells, n, m, vs, wm, h, P, new, zlo, zhi
+        else:
+            i = np.flatnonzero(fus)
+            c, nf, mf, vsf, wmf, hf, Pf, newf, zlof, zhif = (a[i] for a in (cells, n, m, vs, wm, h, P, new, zlo, zhi))
         fused = 0
-
-        # first observation: the scan is the estimate
-        c = cells[new]
         if c.size:
-            self._h[c], self._var[c], self._count[c] = m[new], vs[new], n[new]
-            self._zmin[c], self._zmax[c] = zlo[new], zhi[new]
-            fused += int(n[new].sum())
-
-        # consistent: inverse-variance update
-        c = cells[consistent]
-        if c.size:
-            Pc = P[consistent]
-            Pn = 1.0 / (1.0 / Pc + wm[consistent])
-            self._h[c] = Pn * (h[consistent] / Pc + m[consistent] * wm[consistent])
-            self._var[c] = Pn
-            self._count[c] += n[consistent]
-            self._zmin[c] = np.minimum(self._zmin[c], zlo[consistent])
-            self._zmax[c] = np.maximum(self._zmax[c], zhi[consistent])
-            fused += int(n[consistent].sum())
-        pend_clear = cells[new | consistent]
-        self._clear_pending(pend_clear)
-        self._dep_scan[pend_clear] = -(1 << 30)
-
-        # departure: pending accumulator, re-learn after confirm_scans agreeing scans
-        c = cells[depart]
-        if c.size:
-            md, vsd = m[depart], vs[depart]
-            swd, swzd = wm[depart], md * wm[depart]
-            d_step = md - h[depart]
-            v_step = vsd + P[depart]
-            support = self._neighbour_support(c, d_step, v_step)
-            pn = self._p_n[c]
-            psw = self._p_sw[c]
+            # first observation: the scan is the estimate; consistent: inverse-variance update
             with np.errstate(invalid="ignore", divide="ignore"):
-                pm = self._p_swz[c] / psw
-                agree = (pn > 0) & (np.abs(md - pm) <= k * np.sqrt(1.0 / psw + vsd))
-            self._p_sw[c] = np.where(agree, psw, 0.0) + swd
-            self._p_swz[c] = np.where(agree, self._p_swz[c], 0.0) + swzd
-            self._p_count[c] = np.where(agree, self._p_count[c], 0) + n[depart]
-            self._p_min[c] = np.minimum(np.where(agree, self._p_min[c], np.inf), zlo[depart])
-            self._p_max[c] = np.maximum(np.where(agree, self._p_max[c], -np.inf), zhi[depart])
-            self._p_n[c] = np.where(agree, pn + 1, 1)
-            self._dep_scan[c] = self.scans
-            self._dep_d[c] = d_step
-            self._dep_var[c] = v_step
-            done = (self._p_n[c] + support) >= self.confirm_scans
-            self.points_pending += int(n[depart][~done].sum())
-            r = c[done]
-            if r.size:
-                self._h[r] = self._p_swz[r] / self._p_sw[r]
-                self._var[r] = 1.0 / self._p_sw[r]
-                self._count[r] = self._p_count[r]
-                self._zmin[r] = self._p_min[r]
-                self._zmax[r] = self._p_max[r]
-                fused += int(n[depart][done].sum())
-                self.cells_relearnt += int(r.size)
-                self._clear_pending(r)
+                Pn = np.where(newf, vsf, 1.0 / (1.0 / Pf + wmf))
+                self._h[c] = np.where(newf, mf, Pn * (hf / Pf + mf * wmf))
+            self._var[c] = Pn
+            self._count[c] = np.where(newf, nf, self._count[c] + nf)
+            self._zmin[c] = np.fmin(self._zmin[c], zlof)
+            self._zmax[c] = np.fmax(self._zmax[c], zhif)
+            self._p_n[c] = 0
+            self._dep_scan[c] = _NO_SCAN
+            fused = int(nf.sum())
+        if not all_fus:
+            i = np.flatnonzero(~fus)
+            sn = scan_no if np.isscalar(scan_no) else scan_no[i]
+            fused += self._depart(cells[i], m[i], vs[i], wm[i], h[i], P[i], n[i], zlo[i], zhi[i], sn)
         self.points_fused += fused
         return fused
 
-    _NB = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
-
-    def _neighbour_support(self, c: np.ndarray, d: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """1 where a neighbour of cell c departed by the same step (within k σ) in an earlier
-        scan of the support window (read before this scan's departures are recorded)."""
-        g = self.grid
-        nv = g.nv
-        iu, iv = np.divmod(c, nv)
-        best = np.zeros(c.size, dtype=bool)
-        lo = self.scans - self.support_window_scans
-        k2 = self.k_sigma ** 2
-        for du, dv in self._NB:
-            ju, jv = iu + du, iv + dv
-            inb = (ju >= 0) & (ju < g.nu) & (jv >= 0) & (jv < nv)
-            j = np.where(inb, ju * nv + jv, 0)
-            s = self._dep_scan[j]
-            ok = inb & (s >= lo) & (s < self.scans)
-            if not ok.any():
-                continue
-            dd = d - self._dep_d[j]
-            best |= ok & (dd * dd <= k2 * (v + self._dep_var[j])) & (np.sign(d) == np.sign(self._dep_d[j]))
-        return best.astype(np.int16)
-
-    def _clear_pending(self, c: np.ndarray) -> None:
-        if c.size:
+    def _depart(self, c, md, vsd, wmd, hd, Pd, nd, zlod, zhid, scan_no) -> int:
+        """Departing scans: pending accumulator, re-learn after ``confirm_scans`` agreeing pieces."""
+        k2 = self.k_sigma * self.k_sigma
+        d_step = md - hd
+        v_step = vsd + Pd
+        # record this scan's departures first: the support test counts earlier scans only
+        self._dep_scan[c] = scan_no
+        self._dep_d[c] = d_step
+        self._dep_var[c] = v_step
+        support = self._neighbour_support(c, d_step, v_step, scan_no)
+        pn = self._p_n[c]
+        psw = self._p_sw[c].astype(np.float64)
+        pswz = self._p_swz[c].astype(np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dp = md - pswz / psw
+            agree = (pn > 0) & (dp * dp <= k2 * (1.0 / psw + vsd))
+        psw = np.where(agree, psw, 0.0) + wmd
+        pswz = np.where(agree, pswz, 0.0) + md * wmd
+        pcnt = np.where(agree, self._p_count[c], 0) + nd
+        pmin = np.minimum(np.where(agree, self._p_min[c], np.inf), zlod)
+        pmax = np.maximum(np.where(agree, self._p_max[c], -np.inf), zhid)
+        pn = np.where(agree, np.minimum(pn.astype(np.int32) + 1, 255), 1)
+        done = (pn + support) >= self.confirm_scans
+        fused = 0
+        if done.all():
+            r = c
             self._p_n[c] = 0
-            self._p_sw[c] = 0.0
-            self._p_swz[c] = 0.0
-            self._p_count[c] = 0
-            self._p_min[c] = np.inf
-            self._p_max[c] = -np.inf
+        else:
+            w = ~done
+            cw = c[w]
+            self._p_sw[cw] = psw[w]
+            self._p_swz[cw] = pswz[w]
+            self._p_count[cw] = pcnt[w]
+            self._p_min[cw] = pmin[w]
+            self._p_max[cw] = pmax[w]
+            self._p_n[cw] = pn[w]
+            self.points_pending += int(nd[w].sum())
+            r = c[done]
+            self._p_n[r] = 0
+        if r.size:
+            self._h[r] = (pswz / psw)[done]
+            self._var[r] = (1.0 / psw)[done]
+            self._count[r] = pcnt[done]
+            self._zmin[r] = pmin[done]
+            self._zmax[r] = pmax[done]
+            fused = int(nd[done].sum())
+            self.cells_relearnt += int(r.size)
+        return fused
+
+    _NB_DU = np.array([-1, -1, -1, 0, 0, 1, 1, 1])[:, None]
+    _NB_DV = np.array([-1, 0, 1, -1, 1, -1, 0, 1])[:, None]
+
+    def _neighbour_support(self, c: np.ndarray, d: np.ndarray, v: np.ndarray, scan_no) -> np.ndarray:
+        """1 where a neighbour of cell c departed by the same step (within k σ) in an earlier
+        scan of the support window (read before this scan's departures are recorded); the
+        8-neighbourhood as one (8, n) gather."""
+        g = self.grid
+        iu, iv = np.divmod(c, g.nv)
+        ju = iu[None, :] + self._NB_DU
+        jv = iv[None, :] + self._NB_DV
+        inb = (ju >= 0) & (ju < g.nu) & (jv >= 0) & (jv < g.nv)
+        j = np.where(inb, ju * g.nv + jv, 0)
+        s = self._dep_scan[j]
+        ok = inb & (s >= scan_no - self.support_window_scans) & (s < scan_no)
+        if not ok.any():
+            return np.zeros(c.size, dtype=np.int16)
+        dj = self._dep_d[j]
+        dd = d[None, :] - dj
+        ok &= (dd * dd <= (self.k_sigma ** 2) * (v[None, :] + self._dep_var[j])) & (d[None, :] * dj > 0)
+        return ok.any(axis=0).astype(np.int16)
 
     # ------------------------------------------------------------------ read-out
 
     def snapshot_arrays(self) -> dict[str, np.ndarray]:
         """Copies of the layers, shaped (nu, nv): height_m, variance_m2, count, min_m, max_m,
-        last_seen_ns (0 = never). Height/variance/min/max are NaN where never observed."""
+        last_seen_ns (0 = never). Height/variance/min/max are NaN where never observed.
+        Height/variance float64, min/max float32 (their storage)."""
+        self.flush()
         sh = (self.grid.nu, self.grid.nv)
         return {
             "height_m": self._h.reshape(sh).copy(),
             "variance_m2": self._var.reshape(sh).copy(),
             "count": self._count.reshape(sh).copy(),
-            "min_m": self._zmin.reshape(sh).copy(),
+            "min_m": self._zmin.reshape(sh).copy(),  # float32 (as stored)
             "max_m": self._zmax.reshape(sh).copy(),
             "pending": (self._p_n > 0).reshape(sh).copy(),
             "last_seen_ns": self._last.reshape(sh).copy(),
         }
 
     def height_at(self, iu: int, iv: int) -> float:
+        self.flush()
         return float(self._h[iu * self.grid.nv + iv])
 
     def variance_at(self, iu: int, iv: int) -> float:
+        self.flush()
         return float(self._var[iu * self.grid.nv + iv])
 
 

@@ -558,6 +558,7 @@ def _wrap(a: float) -> float:
 
 # error-state indices
 IP, IV, ITH, IBG, IBA, IL = 0, 3, 6, 9, 12, 15
+_COV_DT = 0.05  # covariance propagation batch (s)
 
 
 class EskfLocalizer:
@@ -596,7 +597,11 @@ class EskfLocalizer:
         self._q_bg = (c.gyro_bias_rw_dps_rts * d2r) ** 2
         self._q_ba = c.acc_bias_rw_mps2_rts ** 2
         self._I3 = np.eye(3)
-        self._F = np.eye(self.n)
+        self._R_m_t = tuple(tuple(float(x) for x in row) for row in self._R_m)
+        self._w_ie_t = tuple(float(x) for x in self._w_ie)
+        self._gmag = float(c.gravity_mps2)
+        self._acc_range = float(c.acc_range_mps2)
+        self._gyro_range = math.radians(c.gyro_range_dps)
         self._diag_idx = np.arange(IV, IBA + 3)
         self._q_diag = np.repeat([self._q_acc, self._q_gyro, self._q_bg, self._q_ba], 3)
         self._ev = EventLimiter("localization")
@@ -610,7 +615,7 @@ class EskfLocalizer:
         self._init_state()
         for k in ("imu", "gnss", "poses", "imu_rejected", "gnss_rejected", "gnss_no_fix", "gnss_jumps",
                   "gnss_offsets_accepted", "gnss_used", "zupt", "nhc", "cog", "imu_att_used", "imu_heading_rejected",
-                  "reinit", "diverged", "dead_reckoning_exceeded"):
+                  "imu_saturated", "reinit", "diverged", "dead_reckoning_exceeded"):
             self.counters[k] = 0
         self._last_imu_ns: int | None = None
         self._last_gnss_ns: int | None = None
@@ -626,6 +631,8 @@ class EskfLocalizer:
         self.P = np.zeros((n, n))
         self._Phi = np.eye(n)
         self._Phi_dt = 0.0
+        self._fn_dt = [0.0, 0.0, 0.0]
+        self._q_extra = np.zeros(n)
         self._std_cache: tuple[np.ndarray, np.ndarray] | None = None
         self._att_ready = False
         self._initialised = False
@@ -699,32 +706,50 @@ class EskfLocalizer:
             self._reject_imu(t, out, "imu_no_inertial",
                              "IMU samples carry no calibrated acc/gyro; configure the MTi output to calibrated data")
             return
-        acc = np.asarray(s.acc_mps2, dtype=float)
-        gyr = np.asarray(s.gyro_radps, dtype=float)
-        q = None if s.quat_enu_wxyz is None else np.asarray(s.quat_enu_wxyz, dtype=float)
-        if not (_finite_vec(acc, 3) and _finite_vec(gyr, 3)) or (q is not None and not _finite_vec(q, 4)):
+        acc = [float(x) for x in s.acc_mps2]
+        gyr = [float(x) for x in s.gyro_radps]
+        q = None if s.quat_enu_wxyz is None else [float(x) for x in s.quat_enu_wxyz]
+        if len(acc) != 3 or len(gyr) != 3 or not all(map(math.isfinite, acc + gyr)) or (
+                q is not None and (len(q) != 4 or not all(map(math.isfinite, q)))):
             self._reject_imu(t, out, "imu_invalid", "IMU sample with NaN/inf values ignored (check the serial link)")
             return
-        if float(np.max(np.abs(acc))) > 100.0 or float(np.max(np.abs(gyr))) > 20.0:
+        # saturation: a real sensor clips at its range; a value beyond it (a simulator or link
+        # artefact) is clipped the same way, and the unknown excess is added to the covariance.
+        # Beyond ten times the range it is no reading at all (a corrupted frame): rejected.
+        sat = 0, 0
+        ar, gr = self._acc_range, self._gyro_range
+        if max(map(abs, acc)) > 10.0 * ar or max(map(abs, gyr)) > 10.0 * gr:
             self._reject_imu(t, out, "imu_invalid", "IMU sample with absurd acc/gyro values ignored",
-                             acc=acc.tolist(), gyro=gyr.tolist())
+                             acc=acc, gyro=gyr)
             return
+        if max(map(abs, acc)) > ar or max(map(abs, gyr)) > gr:
+            na = sum(1 for x in acc if abs(x) >= ar)
+            ng = sum(1 for x in gyr if abs(x) >= gr)
+            acc = [min(max(x, -ar), ar) for x in acc]
+            gyr = [min(max(x, -gr), gr) for x in gyr]
+            sat = na, ng
+            self.counters["imu_saturated"] += 1
+            self._ev.make(t, "imu_saturated", Severity.WARNING,
+                          "IMU reading at its measurement range (a hard knock?); clipped and the uncertainty raised",
+                          out, acc=[round(x, 1) for x in acc], gyro=[round(x, 2) for x in gyr])
         if q is not None:
-            nq = float(np.linalg.norm(q))
+            nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
             if abs(nq - 1.0) > 0.05:
                 self._reject_imu(t, out, "imu_invalid", f"IMU orientation is not a unit quaternion (norm {nq:.3f}); ignored")
                 return
-            self._q_imu_vehicle = geo.quat_normalize(_qmul(q / nq, self._q_m_conj))
+            self._q_imu_vehicle = geo.quat_normalize(_qmul(np.array(q) / nq, self._q_m_conj))
         self._last_imu_ns = t
-        R_m = self._R_m
-        w = R_m @ gyr
-        f = R_m @ acc
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self._R_m_t
+        w = (m00 * gyr[0] + m01 * gyr[1] + m02 * gyr[2], m10 * gyr[0] + m11 * gyr[1] + m12 * gyr[2],
+             m20 * gyr[0] + m21 * gyr[1] + m22 * gyr[2])
+        f = (m00 * acc[0] + m01 * acc[1] + m02 * acc[2], m10 * acc[0] + m11 * acc[1] + m12 * acc[2],
+             m20 * acc[0] + m21 * acc[1] + m22 * acc[2])
         self._win_w.append(w)
         self._win_f.append(f)
         if len(self._win_w) > 25:
             del self._win_w[0], self._win_f[0]
         if not self._att_ready:
-            self._try_level(t, w, f, out)
+            self._try_level(t, np.array(w), np.array(f), out)
             self._prev_w, self._prev_f = w, f
             return
         dt = (t - self._t) * _NS
@@ -734,7 +759,15 @@ class EskfLocalizer:
             self._reinit(t, out, count=False)
             self._prev_w, self._prev_f = w, f
             return
-        self._propagate(dt, 0.5 * (w + self._prev_w), 0.5 * (f + self._prev_f))
+        pw, pf = self._prev_w, self._prev_f
+        self._propagate(dt, (0.5 * (w[0] + pw[0]), 0.5 * (w[1] + pw[1]), 0.5 * (w[2] + pw[2])),
+                        (0.5 * (f[0] + pf[0]), 0.5 * (f[1] + pf[1]), 0.5 * (f[2] + pf[2])))
+        if sat[0] or sat[1]:
+            # the clipped excess is unknown: assume up to half the range again on a saturated axis
+            sv = 0.5 * ar * dt
+            sth = 0.5 * gr * dt
+            self._q_extra[IV:IV + 3] += sat[0] * sv * sv
+            self._q_extra[ITH:ITH + 3] += sat[1] * sth * sth
         self._prev_w, self._prev_f = w, f
         self._t = t
         self._n_imu_since += 1
@@ -808,40 +841,79 @@ class EskfLocalizer:
             P[IL:IL + 3, IL:IL + 3] = np.eye(3) * 0.5 ** 2
         self.P = P
 
-    def _propagate(self, dt: float, w: np.ndarray, f: np.ndarray) -> None:
-        R = _rot(self.q)
-        w_ie = self._w_ie
-        wb = w - self.bg - R.T @ w_ie
-        fb = f - self.ba
-        fn = R @ fb
-        a = fn + self._g - 2.0 * np.cross(w_ie, self.v)
-        self.p = self.p + self.v * dt + 0.5 * dt * dt * a
-        self.v = self.v + a * dt
-        q = _qmul(self.q, _qexp(wb * dt))
-        self.q = q / math.sqrt(float(q @ q))
-        self._w_last = wb
-        # transition matrix Φ = I + F dt, accumulated over a few samples (Φ_k ... Φ_1) and applied
-        # to P at once (_flush_cov): the noise added over the batch is Q·Σdt, exact to first order
-        F = self._F
-        F[IP:IP + 3, IV:IV + 3] = self._I3 * dt
-        F[IV:IV + 3, ITH:ITH + 3] = -_skew(fn) * dt
-        F[IV:IV + 3, IBA:IBA + 3] = -R * dt
-        F[ITH:ITH + 3, ITH:ITH + 3] = self._I3 - _skew(w_ie) * dt
-        F[ITH:ITH + 3, IBG:IBG + 3] = -R * dt
-        self._Phi = F @ self._Phi
+    def _propagate(self, dt: float, w, f) -> None:
+        """Mechanisation of one IMU interval in plain float arithmetic (3-vectors and a
+        quaternion: numpy's per-call overhead would dominate); the covariance is propagated in
+        batches of ``_COV_DT`` s by :meth:`_flush_cov` with the mean specific force."""
+        qw, qx, qy, qz = self.q.tolist()
+        px, py, pz = self.p.tolist()
+        vx, vy, vz = self.v.tolist()
+        bgx, bgy, bgz = self.bg.tolist()
+        bax, bay, baz = self.ba.tolist()
+        r00 = 1 - 2 * (qy * qy + qz * qz); r01 = 2 * (qx * qy - qw * qz); r02 = 2 * (qx * qz + qw * qy)  # noqa: E702
+        r10 = 2 * (qx * qy + qw * qz); r11 = 1 - 2 * (qx * qx + qz * qz); r12 = 2 * (qy * qz - qw * qx)  # noqa: E702
+        r20 = 2 * (qx * qz - qw * qy); r21 = 2 * (qy * qz + qw * qx); r22 = 1 - 2 * (qx * qx + qy * qy)  # noqa: E702
+        ex, ey, ez = self._w_ie_t
+        wx = w[0] - bgx - (r00 * ex + r10 * ey + r20 * ez)
+        wy = w[1] - bgy - (r01 * ex + r11 * ey + r21 * ez)
+        wz = w[2] - bgz - (r02 * ex + r12 * ey + r22 * ez)
+        fx, fy, fz = f[0] - bax, f[1] - bay, f[2] - baz
+        nx = r00 * fx + r01 * fy + r02 * fz
+        ny = r10 * fx + r11 * fy + r12 * fz
+        nz = r20 * fx + r21 * fy + r22 * fz
+        # a = R f + g − 2 ω_ie × v
+        ax = nx - 2.0 * (ey * vz - ez * vy)
+        ay = ny - 2.0 * (ez * vx - ex * vz)
+        az = nz - self._gmag - 2.0 * (ex * vy - ey * vx)
+        h = 0.5 * dt * dt
+        self.p = np.array((px + vx * dt + h * ax, py + vy * dt + h * ay, pz + vz * dt + h * az))
+        self.v = np.array((vx + ax * dt, vy + ay * dt, vz + az * dt))
+        tx, ty, tz = wx * dt, wy * dt, wz * dt
+        a = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if a < 1e-12:
+            cw, sk = 1.0, 0.5
+        else:
+            cw, sk = math.cos(0.5 * a), math.sin(0.5 * a) / a
+        bw, bx, by, bz = cw, sk * tx, sk * ty, sk * tz
+        q0 = qw * bw - qx * bx - qy * by - qz * bz
+        q1 = qw * bx + qx * bw + qy * bz - qz * by
+        q2 = qw * by - qx * bz + qy * bw + qz * bx
+        q3 = qw * bz + qx * by - qy * bx + qz * bw
+        nq = 1.0 / math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        self.q = np.array((q0 * nq, q1 * nq, q2 * nq, q3 * nq))
+        self._w_last = np.array((wx, wy, wz))
+        acc = self._fn_dt
+        acc[0] += nx * dt
+        acc[1] += ny * dt
+        acc[2] += nz * dt
         self._Phi_dt += dt
-        if self._Phi_dt >= 0.05:
+        if self._Phi_dt >= _COV_DT:
             self._flush_cov()
 
     def _flush_cov(self) -> None:
+        """P ← Φ P Φᵀ + Q Δt over the accumulated interval Δt, Φ = I + F Δt (+ the δp–δθ
+        second-order term) with the mean site-frame specific force and the current R."""
         dt = self._Phi_dt
         if dt <= 0.0:
             return
+        fn = np.array(self._fn_dt) / dt
+        R = _rot(self.q)
         Phi = self._Phi
+        Sf = _skew(fn)
+        Phi[IP:IP + 3, IV:IV + 3] = self._I3 * dt
+        Phi[IP:IP + 3, ITH:ITH + 3] = -0.5 * dt * dt * Sf
+        Phi[IP:IP + 3, IBA:IBA + 3] = -0.5 * dt * dt * R
+        Phi[IV:IV + 3, ITH:ITH + 3] = -Sf * dt
+        Phi[IV:IV + 3, IBA:IBA + 3] = -R * dt
+        Phi[ITH:ITH + 3, ITH:ITH + 3] = self._I3 - _skew(self._w_ie) * dt
+        Phi[ITH:ITH + 3, IBG:IBG + 3] = -R * dt
         P = Phi @ self.P @ Phi.T
         P[self._diag_idx, self._diag_idx] += self._q_diag * dt
+        if self._q_extra.any():
+            P[np.arange(self.n), np.arange(self.n)] += self._q_extra
+            self._q_extra[:] = 0.0
         self.P = P
-        self._Phi = np.eye(self.n)
+        self._fn_dt = [0.0, 0.0, 0.0]
         self._Phi_dt = 0.0
 
     # ------------------------------------------------------------------ corrections
@@ -1143,8 +1215,7 @@ class EskfLocalizer:
         r = self._r_imu
         vel = self.v - R @ np.array([w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2], w[0] * r[1] - w[1] * r[0]])
         if self._std_cache is None or self._n_imu_since % 5 == 0:
-            self._flush_cov()
-            P = self.P
+            P = self.P  # the last propagated covariance (at most _COV_DT old)
             S = _skew(Rr)
             Pp = P[0:3, 0:3] + S @ P[6:9, 6:9] @ S.T  # origin = p − R r: δ = δp + [R r]× δθ
             pos_std = np.sqrt(np.maximum(np.diag(Pp), 0.0))

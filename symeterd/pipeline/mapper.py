@@ -52,12 +52,16 @@ class Mapper:
         mc = cfg.mapping
         self.elevation = ElevationGrid(
             self.grid, k_sigma=mc.k_sigma, confirm_scans=mc.confirm_scans, wall_margin_m=mc.wall_margin_m,
-            wall_tol_m=mc.wall_tol_m, process_noise_m2_per_s=mc.process_noise_m2_per_s)
+            wall_tol_m=mc.wall_tol_m, process_noise_m2_per_s=mc.process_noise_m2_per_s,
+            batch_scans=mc.grid_batch_scans)
+        self._grid_seen = (0, 0, 0, 0)  # grid counters already added to self.counters
+        self._float_t: collections.deque[int] = collections.deque(maxlen=1024)  # times of RTK-float poses
         self.body = BodyMask.from_config(mc)
         self.floor = FloorModel.plane(self.grid)
         self._session_base: np.ndarray | None = None  # surface at the start of the session
         self._pose_var_sum = 0.0  # Σ over fused scans of their mean vertical pose variance
-        self.passes = PassCounter(self.grid, cfg.tractor)
+        gl = cfg.mounts.gnss  # the pass counter re-bases the IMU heading on the course over ground
+        self.passes = PassCounter(self.grid, cfg.tractor, gnss_lever_m=(gl.x_m, gl.y_m, gl.z_m))
         self.compaction = CompactionState(self.grid, cfg.compaction)
         self._pending: collections.deque[LidarScan] = collections.deque(maxlen=max_pending_scans)
         self._ev = EventLimiter("pipeline")
@@ -66,7 +70,7 @@ class Mapper:
         self.counters: dict[str, int] = {k: 0 for k in (
             "poses", "poses_low_fix", "poses_out_of_order", "scans", "scans_fused", "scans_dropped_no_pose",
             "scans_dropped_overflow", "scans_unknown_lidar", "points_fused", "points_outside_grid",
-            "points_wall", "cells_relearnt", "scans_refused_pose", "points_dust", "points_body")}
+            "points_wall", "cells_relearnt", "scans_refused_pose", "points_dust", "points_body", "scans_fused_float")}
 
     def set_floor(self, floor: FloorModel) -> None:
         """The floor the volume is measured from (a stored empty-silo survey, or the plane)."""
@@ -74,7 +78,10 @@ class Mapper:
 
     def reset_map(self) -> None:
         """Forget the surface (an empty-silo survey starts from nothing)."""
+        self.elevation.flush()
+        self._sync_grid_counters()
         self.elevation.reset()
+        self._grid_seen = (0, 0, 0, 0)
         self.compaction.reset_layers()
         self._session_base = None
         self._pose_var_sum = 0.0
@@ -104,6 +111,8 @@ class Mapper:
             self.counters["poses_out_of_order"] += 1
             return
         self.counters["poses"] += 1
+        if pose.fix == FixType.RTK_FLOAT:
+            self._float_t.append(int(pose.t_ns))
         self.passes.update(pose)
         self.compaction.on_pose(int(pose.t_ns), self.passes.last_moved, self.passes.last_new_cells)
         self._flush(out)
@@ -169,22 +178,41 @@ class Mapper:
                           f"attitude ±{np.degrees(pts.pose_att_std_rad):.2f}°); is RTK fixed?", out,
                           refused_total=self.counters["scans_refused_pose"])
             return
+        if self._is_float(scan) and pts.var_pose is not None and len(pts):
+            # RTK float within the thresholds: fused, down-weighted (pose variance inflated)
+            k = mc.float_var_factor - 1.0
+            pts = dataclasses.replace(pts, var_z=pts.var_z + k * pts.var_pose, var_pose=pts.var_pose * mc.float_var_factor)
+            self.counters["scans_fused_float"] += 1
         if len(pts) and pts.var_pose is not None:
             self._pose_var_sum += float(np.mean(pts.var_pose))
-        e = self.elevation
-        before = (e.points_outside, e.points_wall, e.cells_relearnt)
-        fused = e.update(pts)
+        self.elevation.update(pts)  # queued: fused per batch of grid_batch_scans (flushed by snapshot)
         self.counters["scans_fused"] += 1
-        self.counters["points_fused"] += fused
-        self.counters["points_outside_grid"] += e.points_outside - before[0]
-        self.counters["points_wall"] += e.points_wall - before[1]
-        self.counters["cells_relearnt"] += e.cells_relearnt - before[2]
+        self._sync_grid_counters()
+
+    def _is_float(self, scan: LidarScan) -> bool:
+        """Whether a pose inside the scan's time span (±1 pose period) was RTK float."""
+        lo, hi = int(scan.t_ns) - 10_000_000, self._t_last(scan) + 10_000_000
+        for t in reversed(self._float_t):
+            if t < lo:
+                return False
+            if t <= hi:
+                return True
+        return False
+
+    def _sync_grid_counters(self) -> None:
+        e = self.elevation
+        now = (e.points_fused, e.points_outside, e.points_wall, e.cells_relearnt)
+        for key, a, b in zip(("points_fused", "points_outside_grid", "points_wall", "cells_relearnt"), now,
+                             self._grid_seen):
+            self.counters[key] += a - b
+        self._grid_seen = now
 
     # ------------------------------------------------------------------ output
 
     def snapshot(self) -> MapSnapshot:
         """Immutable copies of all layers plus the volume, the latest pose and the counters."""
-        a = self.elevation.snapshot_arrays()
+        a = self.elevation.snapshot_arrays()  # flushes the queued scans
+        self._sync_grid_counters()
         n_fused = max(self.counters["scans_fused"], 1)
         common = float(np.sqrt(self._pose_var_sum / n_fused))
         vol = compute_volume(a["height_m"], a["variance_m2"], self.grid, floor=self.floor, common_std_m=common,
@@ -200,11 +228,11 @@ class Mapper:
         arrays = {
             "height_m": a["height_m"].astype(np.float32),
             "variance_m2": a["variance_m2"].astype(np.float32),
-            "count": a["count"].astype(np.int32),
+            "count": a["count"].astype(np.int32, copy=False),
             "passes": self.passes.passes.copy(),
             "last_seen_ns": a["last_seen_ns"],
-            "min_m": a["min_m"].astype(np.float32),
-            "max_m": a["max_m"].astype(np.float32),
+            "min_m": a["min_m"].astype(np.float32, copy=False),
+            "max_m": a["max_m"].astype(np.float32, copy=False),
             "floor_m": self.floor.z.astype(np.float32),
         }
         arrays.update(comp)

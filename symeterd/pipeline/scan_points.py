@@ -112,6 +112,43 @@ def _mount_transform(mount: MountConfig) -> tuple[np.ndarray, np.ndarray]:
     return r, np.array([mount.x_m, mount.y_m, mount.z_m])
 
 
+@functools.lru_cache(maxsize=16)
+def _beam_dirs(r_vl: bytes, n: int, angle0: float, step: float) -> np.ndarray:
+    """Unit beam directions of all n steps in the vehicle frame (cached per mount and geometry)."""
+    R_VL = np.frombuffer(r_vl).reshape(3, 3)
+    th = angle0 + step * np.arange(n)
+    d = np.stack([np.cos(th), np.sin(th), np.zeros(n)], axis=-1) @ R_VL.T
+    d.flags.writeable = False
+    return d
+
+
+#: poses are interpolated exactly at every KNOT_BEAMS-th beam and linearly between (the
+#: history itself is linear in time between poses 10 ms apart; over 16 beams = 0.28 ms the
+#: rotation turns by < 1e-3 rad even at 3 rad/s, so the chord error is < 1e-7 rad)
+KNOT_BEAMS = 16
+
+
+def _sample_knots(poses: PoseHistory, scan: LidarScan, idx: np.ndarray):
+    """(position, rotation, pos std, att std) at the beams ``idx``; None when not covered."""
+    lo, hi = int(idx[0]), int(idx[-1])
+    kb = np.arange(lo, hi, KNOT_BEAMS)
+    kb = np.append(kb, hi)
+    tk = scan.t_ns + np.round(scan.beam_dt_ns * kb).astype(np.int64)
+    s = poses.sample(tk)
+    if not s.valid.all():
+        return None
+    if kb.size == 1:
+        m = idx.size
+        return (np.broadcast_to(s.position_m, (m, 3)), np.broadcast_to(s.rotation, (m, 3, 3)),
+                np.broadcast_to(s.pos_std_m, (m, 3)), np.broadcast_to(s.att_std_rad, (m, 3)))
+    j = np.minimum((idx - lo) // KNOT_BEAMS, kb.size - 2)
+    f = ((idx - kb[j]) / (kb[j + 1] - kb[j]))[:, None]
+    D = np.concatenate([s.position_m, s.rotation.reshape(-1, 9), s.pos_std_m, s.att_std_rad], axis=1)
+    a = D[j]
+    v = a + f * (D[j + 1] - a)
+    return v[:, 0:3], v[:, 3:12].reshape(-1, 3, 3), v[:, 12:15], v[:, 15:18]
+
+
 def empty_points() -> Points:
     return Points(np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64))
 
@@ -151,21 +188,14 @@ def scan_to_points(
     if idx.size == 0:
         return empty_points()
     r = r[idx]
-    theta = scan.angle0_rad + scan.angle_step_rad * idx
     t = scan.t_ns + np.round(scan.beam_dt_ns * idx).astype(np.int64)
-
-    s = poses.sample(t)
-    if not s.valid.all():
+    s = _sample_knots(poses, scan, idx)
+    if s is None:
         return None
+    pos, R, pos_std, att_std = s
     R_VL, t_L = _mount_transform(mount)
-    d_L = np.empty((idx.size, 3))
-    d_L[:, 0] = np.cos(theta)
-    d_L[:, 1] = np.sin(theta)
-    d_L[:, 2] = 0.0
-    d_V = d_L @ R_VL.T  # unit beam directions, vehicle frame
+    d_V = _beam_dirs(R_VL.tobytes(), n, scan.angle0_rad, scan.angle_step_rad)[idx]  # unit beams, vehicle frame
     p_V = t_L + r[:, None] * d_V
-    R = s.rotation
-    pos, pos_std, att_std = s.position_m, s.pos_std_m, s.att_std_rad
     n_body = 0
     if body is not None:
         on_body = body.inside(p_V)

@@ -3,7 +3,9 @@
 Over the footprint F = cells whose centre lies inside the walls (``SiloGrid.inside_mask``)
 and observed O ⊆ F (finite height):
 
-    V   = A Σ_{c ∈ O} max(h_c − f_c, 0)          A = cell area, f = floor height at the centre
+    V   = A Σ_{c ∈ O} c(h_c − f_c)               A = cell area, f = floor height at the centre
+    c(x) = x for x > −3 √P_c, else 0             (see ``_clamped``: max(x, 0) of a noisy bare
+                                                 floor reads 0.4 σ per cell as volume)
 
 Floor f (:class:`FloorModel`): the surface measured by an ``empty-silo-survey`` session
 stored with the silo (cells the survey did not see take the least-squares plane through the
@@ -23,7 +25,7 @@ at the floor contribute no variance (the clamp's derivative is zero there).
 Gaps: at 5 cm cells the beams of one scan (0.25° apart, 2–4 cm at 5–10 m) and successive
 scans (3–6 cm apart at packing speed) leave isolated cells unhit, in moiré stripes. A gap
 cell inside the footprint whose neighbours were observed is interpolated as the mean of its
-observed 3×3 neighbours, repeated ``gap_fill_cells`` times (so gaps up to about twice that
+observed 3×3 neighbours inside the footprint (a wall top is never a neighbour), repeated ``gap_fill_cells`` times (so gaps up to about twice that
 many cells wide close); its variance is its neighbours' mean plus ``GAP_EXTRA_STD_M``². The
 interpolated area and the volume standing on it are reported separately
 (``interpolated_area_m2``, ``interpolated_volume_m3``); larger unseen areas stay unobserved,
@@ -100,42 +102,89 @@ GAP_EXTRA_STD_M = 0.02  # extra 1-sigma of an interpolated cell (surface roughne
 def fill_gaps(height: np.ndarray, variance: np.ndarray, inside: np.ndarray, iterations: int
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(height, variance, interpolated mask) with small gaps inside the footprint filled from
-    their observed 3x3 neighbours, ``iterations`` times (vectorised box sums, no cell loop)."""
-    h = np.array(height, dtype=np.float64)
-    P = np.array(variance, dtype=np.float64)
-    filled = np.zeros(h.shape, dtype=bool)
+    their observed 3x3 neighbours inside the walls, ``iterations`` times. Vectorised; the sums
+    are taken only at the candidate cells (a gap with >= 2 observed neighbours), found with a
+    uint8 neighbour count, so a snapshot of a large, mostly unseen grid stays cheap."""
+    height = np.asarray(height, dtype=np.float64)
+    variance = np.asarray(variance, dtype=np.float64)
+    it = max(0, int(iterations))
+    known0 = np.isfinite(height) & inside
+    rows, cols = np.flatnonzero(known0.any(axis=1)), np.flatnonzero(known0.any(axis=0))
+    if rows.size == 0 or it == 0:
+        return height.copy(), variance.copy(), np.zeros(height.shape, dtype=bool)
+    # a gap more than ``iterations`` cells from every observed cell cannot be reached: work on
+    # the bounding box of the observed cells grown by that much
+    r0, r1 = max(rows[0] - it, 0), min(rows[-1] + it + 1, height.shape[0])
+    c0, c1 = max(cols[0] - it, 0), min(cols[-1] + it + 1, height.shape[1])
+    box = (slice(r0, r1), slice(c0, c1))
+    hb, pb, fb = _fill_box(height[box], variance[box], inside[box], it)
+    h_out, p_out = height.copy(), variance.copy()
+    filled = np.zeros(height.shape, dtype=bool)
+    h_out[box], filled[box] = hb, fb
+    p_out[box][fb] = pb[fb]
+    return h_out, p_out, filled
+
+
+def _fill_box(height: np.ndarray, variance: np.ndarray, inside: np.ndarray, iterations: int):
+    nu, nv = height.shape
+    W = nv + 2
+    # padded flat copies: the border ring is never known, so neighbour offsets need no bounds test
+    hp = np.full((nu + 2, W), np.nan)
+    hp[1:-1, 1:-1] = height
+    pp = np.zeros((nu + 2, W))
+    pp[1:-1, 1:-1] = np.where(np.isfinite(variance), variance, 0.0)
+    ins = np.zeros((nu + 2, W), dtype=bool)
+    ins[1:-1, 1:-1] = inside
+    known = np.isfinite(hp) & ins
+    hf, pf, kf = hp.reshape(-1), pp.reshape(-1), known.reshape(-1)
+    filled = np.zeros(hp.shape, dtype=bool)
+    offs = np.array([-W - 1, -W, -W + 1, -1, 1, W - 1, W, W + 1])
     for _ in range(max(0, int(iterations))):
-        known = np.isfinite(h)
-        gap = inside & ~known
-        if not gap.any():
+        k8 = known.view(np.uint8)
+        n = (k8[:-2, :-2] + k8[:-2, 1:-1] + k8[:-2, 2:] + k8[1:-1, :-2] + k8[1:-1, 2:]
+             + k8[2:, :-2] + k8[2:, 1:-1] + k8[2:, 2:])
+        # >= 2 observed neighbours (note: beyond a straight edge a cell has three, so the edge of
+        # the observed area grows by up to ``iterations`` cells: reported as interpolated area)
+        take = ins[1:-1, 1:-1] & ~known[1:-1, 1:-1] & (n >= 2)
+        iu, iv = np.nonzero(take)
+        if iu.size == 0:
             break
-        hk = np.where(known, h, 0.0)
-        pk = np.where(known & np.isfinite(P), P, 0.0)
-        n = _box3(known.astype(np.float64))
-        take = gap & (n >= 2)  # at least two observed neighbours: no extrapolation off an edge
-        if not take.any():
-            break
-        s_h = _box3(hk)
-        s_p = _box3(pk)
-        h[take] = s_h[take] / n[take]
-        P[take] = s_p[take] / n[take] + GAP_EXTRA_STD_M**2
-        filled |= take
-    return h, P, filled
+        c = (iu + 1) * W + (iv + 1)
+        j = c[None, :] + offs[:, None]
+        kj = kf[j]
+        cnt = kj.sum(axis=0)
+        sh = np.where(kj, hf[j], 0.0).sum(axis=0)
+        sp = np.where(kj, pf[j], 0.0).sum(axis=0)
+        hf[c] = sh / cnt
+        pf[c] = sp / cnt + GAP_EXTRA_STD_M**2
+        kf[c] = True
+        filled.reshape(-1)[c] = True
+    return hp[1:-1, 1:-1], pp[1:-1, 1:-1], filled[1:-1, 1:-1]
 
 
-def _box3(a: np.ndarray) -> np.ndarray:
-    """Sum over each cell's 3x3 neighbourhood (zero padding)."""
-    p = np.pad(a, 1)
-    return (p[:-2, :-2] + p[:-2, 1:-1] + p[:-2, 2:] + p[1:-1, :-2] + p[1:-1, 1:-1] + p[1:-1, 2:]
-            + p[2:, :-2] + p[2:, 1:-1] + p[2:, 2:])
+#: cells within this many sigma of the lower surface count un-clamped (see ``_clamped``)
+FLOOR_NOISE_K = 3.0
+
+
+def _clamped(dh: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Height above the lower surface, clamped at 0 only where the cell is clearly below it.
+
+    max(h − f, 0) of a noisy height over a bare floor has mean σ/√(2π) > 0 (0.4 σ: 0.6 cm per
+    cell at σ = 1.5 cm, over a whole empty silo several m³). Within ``FLOOR_NOISE_K`` σ of the
+    floor the signed difference is summed instead (noise cancels: unbiased on a bare floor);
+    only cells more than that below the floor are clamped (a real dip, or a floor model error)."""
+    with np.errstate(invalid="ignore"):
+        near = dh >= -FLOOR_NOISE_K * np.sqrt(np.where(np.isfinite(P), P, 0.0))
+    return np.where(dh > 0, dh, np.where(near, dh, 0.0))
 
 
 def _estimate(dh: np.ndarray, P: np.ndarray, observed: np.ndarray, n_in: int, a: float,
               common_std_m: float, interpolated: np.ndarray | None = None) -> VolumeEstimate:
-    above = dh > 0
-    vol = a * float(np.sum(dh[above]))
+    dc = _clamped(dh, P)
+    above = dc != 0
+    vol = a * float(np.sum(dc))
     n_interp = int(np.count_nonzero(interpolated)) if interpolated is not None else 0
-    v_interp = a * float(np.sum(np.maximum(dh[interpolated], 0.0))) if n_interp else 0.0
+    v_interp = a * float(np.sum(dc[interpolated])) if n_interp else 0.0
     pv = P[above]
     pv = pv[np.isfinite(pv)]
     s_ind = a * math.sqrt(float(np.sum(pv))) if pv.size else 0.0

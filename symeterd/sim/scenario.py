@@ -22,7 +22,8 @@ Scenarios (``SCENARIOS``; each is a function of the config returning a :class:`S
 
 * ``filling-day``: the initial heap of ``cfg.sim.heap_height_m`` (flat top, 1:4 ramp at the
   open end; its top 0.25 m still loose); the tractor packs back and forth; every 150 s from
-  10 s on, a 6 t trailer load is tipped near the foot of the ramp and, 10 s later, pushed up and spread
+  5 s on (never onto the tractor: a load waits until every tyre is 0.5 m clear of its mound), a
+  6 t trailer load is tipped on the ramp 5 m past its foot and, 10 s later, pushed up and spread
   over 40 s into a 0.3 m layer strip, strips laid from the back wall forwards, level after
   level, until the heap would overtop the walls by 0.5 m.
 * ``empty-silo-survey``: no heap, no loads; the tractor drives survey lanes over the floor.
@@ -32,6 +33,12 @@ Scenarios (``SCENARIOS``; each is a function of the config returning a :class:`S
 * ``steep-heap``: a 2.5 m heap with a 1:2 ramp and 0.8 m deep gullies along the walls
   (45 deg and more), driven at 4 km/h.
 * ``two-lidars``: filling-day with the rear-looking ``[lidar2]`` fitted.
+* ``feed-out``: the filling-day heap with vertical faces cut at u = 8, 9, 10 m after 2, 30,
+  60 s (``FEED_OUT_CUTS``); the tractor shuttles on the apron facing the face.
+* ``drive-over-pile``: no walls; the heap tapers 1:4 on all sides; packing lanes.
+
+A load is tipped, and a face cut, only when the tractor's tyres are clear of it
+(``TYRE_CLEARANCE_M``): nothing appears on or vanishes from under a tyre.
 """
 
 from __future__ import annotations
@@ -53,6 +60,10 @@ from .world import HEAP_TOE_U_M, RAMP_SLOPE, SiloWorld
 TICK_NS = 50_000_000
 LIDAR_PHASE_NS = 7_000_000  # first scan's step 0 after the start (sensors are not in phase)
 LIDAR2_PHASE_NS = 11_000_000  # the second lidar's sweeps are offset from the first's
+#: a load is tipped / a face cut only when every tyre contact is this far from the area (m)
+TYRE_CLEARANCE_M = 0.5
+#: (u, v) base radii of a tipped load's mound (``SiloWorld.dump_load``'s defaults)
+MOUND_RADII_M = (4.0, 4.5)
 
 
 @dataclass(frozen=True)
@@ -96,9 +107,12 @@ class ScenarioSpec:
 
 
 LOAD_KG = 6000.0
+#: loads are tipped on the ramp this far past its foot: the mound (4 m base radius along u)
+#: then lies clear of the tractor standing on the apron at the start
+DUMP_PAST_TOE_M = 5.0
 
 
-def _load_jobs(cfg, H: float, *, first_s: float = 20.0, period_s: float = 150.0, spread_s: float = 40.0,
+def _load_jobs(cfg, H: float, *, first_s: float = 15.0, period_s: float = 150.0, spread_s: float = 40.0,
                thick: float = 0.3, load_kg: float = LOAD_KG) -> tuple[LayerJob, ...]:
     """Loads spread into ``thick`` layers from the back wall forwards, level after level."""
     L, W = cfg.silo.length_m, cfg.silo.width_m
@@ -113,7 +127,7 @@ def _load_jobs(cfg, H: float, *, first_s: float = 20.0, period_s: float = 150.0,
     for level in range(n_levels):
         u1 = L
         while u1 - strip >= u_top - 1e-9:
-            jobs.append(LayerJob(t, spread_s, u1 - strip, u1, thick, load_kg, HEAP_TOE_U_M + 3.0, 0.0, 10.0))
+            jobs.append(LayerJob(t, spread_s, u1 - strip, u1, thick, load_kg, HEAP_TOE_U_M + DUMP_PAST_TOE_M, 0.0, 10.0))
             u1 -= strip - 1.0  # the tapers overlap
             t += period_s
     return tuple(jobs)
@@ -154,9 +168,41 @@ def _thick_layer(cfg) -> ScenarioSpec:
     return ScenarioSpec("thick-layer", H, min(0.25, H), (LayerJob(8.0, 8.0, u0, u1, 0.3),))
 
 
+#: feed-out: the tractor shuttles on the apron in front of the face (a face is not driven over)
+FEED_OUT_CUTS = ((2.0, 8.0), (30.0, 9.0), (60.0, 10.0))
+
+
+def _feed_out(cfg) -> ScenarioSpec:
+    """Feed-out from a closed silo: the filling-day heap, faces cut at u = 8, 9, 10 m after
+    2, 30, 60 s (the ramp and the front of the top taken away: a vertical face, 1.5 m high);
+    the tractor drives to and fro on the apron facing it."""
+    H = cfg.sim.heap_height_m
+    wp = ((-4.0, 0.0, 1, 3.0), (-0.5, 0.0, 1, 3.0), (-4.0, 0.0, -1, 3.0))
+    return ScenarioSpec("feed-out", H, min(0.25, H), (), waypoints=wp, face_cuts=FEED_OUT_CUTS)
+
+
+def _drive_over_pile(cfg) -> ScenarioSpec:
+    """A wall-less drive-over pile: the heap tapers 1:4 on all sides (a ridge where the width
+    is less than two tapers), no wall returns; the tractor packs lanes along it."""
+    H = cfg.sim.heap_height_m
+    return ScenarioSpec("drive-over-pile", H, min(0.25, H), (), walls=False)
+
+
 SCENARIOS = {"filling-day": _filling_day, "empty-silo-survey": _empty_survey, "rtk-dropout": _rtk_dropout,
              "steep-heap": _steep_heap, "two-lidars": _two_lidars,
-             "thick-layer": _thick_layer}
+             "thick-layer": _thick_layer, "feed-out": _feed_out, "drive-over-pile": _drive_over_pile}
+
+#: one line per scenario (``symeterd demo --list-scenarios``)
+SCENARIO_DESCRIPTIONS = {
+    "filling-day": "heap with a 1:4 ramp packed back and forth; a 6 t load tipped and spread into 0.3 m layers every 150 s",
+    "empty-silo-survey": "no heap; survey lanes over the empty floor",
+    "rtk-dropout": "filling-day on lanes 0.1 m off the walls, corrections lost 5-21 s (fixed -> float -> single -> fixed)",
+    "steep-heap": "2.5 m heap, 1:2 ramp, 0.8 m gullies along the walls, driven at 4 km/h",
+    "two-lidars": "filling-day with the rear-looking second lidar fitted",
+    "thick-layer": "filling-day heap with one 0.3 m loose layer laid 8-16 s (the compaction alert's case)",
+    "feed-out": "feed-out: vertical faces cut at u = 8, 9, 10 m after 2, 30, 60 s; the tractor shuttles on the apron",
+    "drive-over-pile": "wall-less pile tapering 1:4 on all sides, packed along lanes",
+}
 
 
 def scenario_config(cfg, name: str | None = None):
@@ -217,6 +263,7 @@ class Simulation:
         self._pose_period_ns = 1e9 / cfg.sim.truth_pose_hz
         self._laid = [0.0] * len(spec.layers)
         self._loads: dict[int, tuple] = {}
+        self._job_delay_s: dict[int, float] = {}  # a load tipped late (tractor in the way) starts late
         self._cuts_done = 0
         self._gnss_events_seen = 0
         self._pending: list[tuple[int, int, int, object]] = []
@@ -251,14 +298,19 @@ class Simulation:
     def _update_layers(self, tau: float, t_ns: int) -> None:
         w, truth = self.world, self.truth
         for i, job in enumerate(self.spec.layers):
-            if job.load_kg > 0 and i not in self._loads and tau >= job.t_start_s - job.dump_lead_s:
+            if job.load_kg > 0 and i not in self._loads:
+                t_due = job.t_start_s - job.dump_lead_s
+                if tau < t_due or not self._tyres_clear_of_mound(job):
+                    continue  # a trailer never tips onto the packing tractor: it waits
                 before = truth.heap_thickness_grid()
                 self._loads[i] = w.dump_load(job.dump_u_m, job.dump_v_m, job.load_kg)
+                self._job_delay_s[i] = tau - t_due
                 truth.layer_laid(t_ns, "dump", before, load=i, mass_kg=job.load_kg, u_m=job.dump_u_m, v_m=job.dump_v_m)
-            if tau < job.t_start_s or self._laid[i] >= 1.0:
+            t_start = job.t_start_s + self._job_delay_s.get(i, 0.0)
+            if tau < t_start or self._laid[i] >= 1.0:
                 continue
             # whole seconds of spreading are applied at once (cheap, still smooth to drive)
-            frac = min(1.0, math.floor(tau - job.t_start_s + 1e-9) / job.duration_s)
+            frac = min(1.0, math.floor(tau - t_start + 1e-9) / job.duration_s)
             if frac <= self._laid[i]:
                 continue
             if job.load_kg > 0:
@@ -281,9 +333,26 @@ class Simulation:
             self._laid[i] = frac
         while self._cuts_done < len(self.spec.face_cuts) and tau >= self.spec.face_cuts[self._cuts_done][0]:
             u_face = self.spec.face_cuts[self._cuts_done][1]
+            if not self._tyres_clear_of_cut(u_face):
+                break  # the cutter waits until the tractor is off the block being cut
             removed = w.cut_face(u_face)
             truth.log_layer_event(t_ns, "cut", u_face_m=u_face, mass_kg=removed)
             self._cuts_done += 1
+
+    def _tyres_clear_of_mound(self, job: LayerJob) -> bool:
+        """No tyre contact within ``TYRE_CLEARANCE_M`` of the load's mound footprint (the
+        ellipse of ``SiloWorld.dump_load``'s default radii)."""
+        tr = self.tractor
+        cp = tr._contacts_uv(tr.u, tr.v, tr.psi)
+        ru, rv = MOUND_RADII_M[0] + TYRE_CLEARANCE_M, MOUND_RADII_M[1] + TYRE_CLEARANCE_M
+        return bool(np.all(((cp[:, 0] - job.dump_u_m) / ru) ** 2 + ((cp[:, 1] - job.dump_v_m) / rv) ** 2 > 1.0))
+
+    def _tyres_clear_of_cut(self, u_face: float) -> bool:
+        """No tyre contact on forage within ``TYRE_CLEARANCE_M`` of the block ``u < u_face``."""
+        tr = self.tractor
+        cp = tr._contacts_uv(tr.u, tr.v, tr.psi)
+        near = cp[:, 0] < u_face + TYRE_CLEARANCE_M
+        return not np.any(near & (self.world.heap_thickness(cp[:, 0], cp[:, 1]) > 0.01))
 
     def _update_world(self, tau: float, t_ns: int) -> None:
         self._update_layers(tau, t_ns)
@@ -324,10 +393,14 @@ class Simulation:
         # lidar scans completing in [T0, T1)
         for li, lid in enumerate(self.lidars):
             sweep = lid.sweep_ns
+            starts = []
             while self._lidar_start_ns(self._lidar_j[li], li) + sweep < T1:
-                t_ns = self._lidar_start_ns(self._lidar_j[li], li)
-                self._push(t_ns + sweep, lid.measure(t_ns, self.sim_s(t_ns), self.tractor, self.world))
+                starts.append(self._lidar_start_ns(self._lidar_j[li], li))
                 self._lidar_j[li] += 1
+            if starts:
+                t_ns = np.array(starts, dtype=np.int64)
+                for t, scan in zip(starts, lid.measure_many(t_ns, self.sim_s(t_ns), self.tractor, self.world)):
+                    self._push(t + sweep, scan)
         # IMU samples in [T0, T1)
         j1 = self._imu_j
         while self._imu_t_ns(j1) < T1:

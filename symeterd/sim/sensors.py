@@ -103,6 +103,11 @@ class LidarModel:
     def measure_poses(self, t_ns: int, pos_enu: np.ndarray, rot: np.ndarray, world) -> SimLidarScan:
         """One scan from per-beam vehicle poses (N_STEPS, 3) and (N_STEPS, 3, 3)."""
         r, cos = self.true_ranges_m(pos_enu, rot, world, return_cos=True)
+        return self._scan_from_ranges(t_ns, r, cos)
+
+    def _scan_from_ranges(self, t_ns: int, r: np.ndarray, cos: np.ndarray) -> SimLidarScan:
+        """True ranges and incidence cosines of one scan -> the measured scan (the random
+        draws of one scan, always in the same order and number)."""
         rng = self.rng
         noise = rng.standard_normal(self.N_STEPS) * np.where(r > self.NEAR_LIMIT_M, self.sigma_far_m, self.sigma_m)
         dust_u = rng.random(self.N_STEPS)
@@ -140,6 +145,31 @@ class LidarModel:
         """Scan whose step 0 is at ``t_ns`` (= simulation time ``t_s``)."""
         pos, rot = self.beam_poses(t_s, tractor)
         return self.measure_poses(t_ns, pos, rot, world)
+
+    def measure_many(self, t_ns, t_s, tractor, world, n_knots: int = 12) -> list[SimLidarScan]:
+        """The scans whose step 0 is at ``t_ns[i]`` (= ``t_s[i]``), all against the same world:
+        one pose query and one ray cast for all their beams (the per-call overhead dominates
+        at 1081 rays). Each scan equals :meth:`measure`'s, random draws in scan order."""
+        t_s = np.asarray(t_s, dtype=float)
+        n = len(t_s)
+        if n == 0:
+            return []
+        span = (self.N_STEPS - 1) * self.step_s
+        knots = (t_s[:, None] + np.linspace(0.0, span, n_knots)[None, :]).reshape(-1)
+        k = tractor.kinematics(knots)
+        x = np.arange(self.N_STEPS) * self.step_s * ((n_knots - 1) / span)
+        i0 = np.minimum(x.astype(np.intp), n_knots - 2)
+        f = (x - i0)[None, :]
+        base = (np.arange(n) * n_knots)[:, None]
+        ia, ib = (base + i0[None, :]).reshape(-1), (base + i0[None, :] + 1).reshape(-1)
+        fw = np.broadcast_to(f, (n, self.N_STEPS)).reshape(-1)
+        pos = k["pos_enu"][ia] * (1 - fw)[:, None] + k["pos_enu"][ib] * fw[:, None]
+        rot = k["rot"][ia] * (1 - fw)[:, None, None] + k["rot"][ib] * fw[:, None, None]
+        origins = pos + rot @ self.r_m
+        dirs = np.einsum("nij,nj->ni", rot, np.tile(self.dirs_vehicle, (n, 1)))
+        r, cos = world.cast_rays_site(origins, dirs, self.MAX_RANGE_M, return_cos=True)
+        r, cos = r.reshape(n, -1), cos.reshape(n, -1)
+        return [self._scan_from_ranges(int(t_ns[i]), r[i], cos[i]) for i in range(n)]
 
 
 # ---------------------------------------------------------------------- Xsens MTi-28A

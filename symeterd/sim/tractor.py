@@ -22,7 +22,9 @@ pitch ``-atan((z_front - z_rear) / L)`` (front axle centre = pendulum pivot), th
 z, pitch and roll follow their targets through second-order filters
 (tyre and seat suspension, 3 Hz, zeta 0.7, with target-rate feed-forward so a steady ramp
 gives no lag), which makes velocity and acceleration continuous for the IMU. Engine
-vibration adds small sinusoids with exact derivatives.
+vibration adds small sinusoids with exact derivatives. A contact's height is the mean of the
+surface over its tyre patch (``_contact_heights``), not a point sample: tyres bridge the
+small steps compaction leaves, so the IMU stays inside the MTi-28A's ranges.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ DT_S = 0.005
 #: contact patch lengths along the rolling direction (m)
 FRONT_PATCH_LENGTH_M = 0.40
 REAR_PATCH_LENGTH_M = 0.50
+#: surface samples along each contact patch for the terrain following (x 3 across)
+PATCH_SAMPLES = 5
 
 
 # ---------------------------------------------------------------------- Ackermann geometry
@@ -312,6 +316,7 @@ class Tractor:
         zt, pt, rt = self._targets(self.u, self.v, self.psi)
         self.z, self.zd, self.p, self.pd, self.r, self.rd = zt, 0.0, pt, 0.0, rt, 0.0
         self._tgt_prev = (zt, pt, rt)
+        self._tgt_rev = None
         self._cap = int(round(history_s / DT_S))
         self._hist = np.zeros((2 * self._cap + 8, _NCOL))
         self._n = 0
@@ -328,9 +333,34 @@ class Tractor:
         pts = ((L, hf), (L, -hf), (0.0, hr), (0.0, -hr))
         return np.array([(u + x * c - y * s, v + x * s + y * c) for x, y in pts])
 
+    def _patch_offsets(self) -> np.ndarray:
+        """(4, K, 2) vehicle-frame sample points of the four contact patches (front left,
+        front right, rear left, rear right), ``PATCH_SAMPLES`` along x 3 across."""
+        if getattr(self, "_patch_xy", None) is None:
+            tc = self.tc
+            hf, hr = 0.5 * tc.front_track_m, 0.5 * tc.rear_track_m
+            wheels = ((self.L, hf, FRONT_PATCH_LENGTH_M, tc.front_tyre_width_m), (self.L, -hf, FRONT_PATCH_LENGTH_M, tc.front_tyre_width_m),
+                      (0.0, hr, REAR_PATCH_LENGTH_M, tc.rear_tyre_width_m), (0.0, -hr, REAR_PATCH_LENGTH_M, tc.rear_tyre_width_m))
+            pts = []
+            for x, y, ln, wd in wheels:
+                ax, ay = np.meshgrid(np.linspace(-0.5 * ln, 0.5 * ln, PATCH_SAMPLES), np.linspace(-0.5 * wd, 0.5 * wd, 3), indexing="ij")
+                pts.append(np.column_stack([x + ax.reshape(-1), y + ay.reshape(-1)]))
+            self._patch_xy = np.array(pts)
+        return self._patch_xy
+
+    def _contact_heights(self, u: float, v: float, psi: float) -> np.ndarray:
+        """(4,) ground height under each tyre: the mean of the surface over its contact patch
+        (a tyre of ~0.7-0.9 m radius bridges the 5 cm steps that compaction leaves between
+        patches; a point contact would follow each step's kink and give the IMU spikes of
+        tens of m/s^2). The mean of a plane is its centre value, so ramps are unchanged."""
+        xy = self._patch_offsets()
+        c, s = math.cos(psi), math.sin(psi)
+        uu = u + xy[..., 0] * c - xy[..., 1] * s
+        vv = v + xy[..., 0] * s + xy[..., 1] * c
+        return self.world.surface_z(uu.reshape(-1), vv.reshape(-1)).reshape(4, -1).mean(axis=1)
+
     def _targets(self, u: float, v: float, psi: float) -> tuple[float, float, float]:
-        cp = self._contacts_uv(u, v, psi)
-        z = self.world.surface_z(cp[:, 0], cp[:, 1])
+        z = self._contact_heights(u, v, psi)
         zf = 0.5 * (z[0] + z[1])
         zr = 0.5 * (z[2] + z[3])
         pitch = -math.atan2(zf - zr, self.L)
@@ -382,6 +412,7 @@ class Tractor:
         limit = self.acc_max if abs(s_target) > abs(self.s) else self.dec_max
         a = min(max((s_target - self.s) / dt, -limit), limit)
         s_new = self.s + a * dt
+        prev_pose = (self.u, self.v, self.psi)
         # exact arc over the step with the mean speed and the mean steering angle
         s_mid = 0.5 * (self.s + s_new)
         steer_mid = self.steer + 0.5 * d_steer
@@ -398,8 +429,16 @@ class Tractor:
         psidd = (a * math.tan(self.steer) + self.s * steer_rate / math.cos(self.steer) ** 2) / self.L
         # vertical: second-order followers with target-rate feed-forward
         zt, pt, rt = self._targets(self.u, self.v, self.psi)
-        zp, pp, rp = self._tgt_prev
+        # the feed-forward rate is the change of the target along the motion, both on the current
+        # surface: a world edit under the tyres (a tipped load, a spread second, compaction) is a
+        # step of the target, whose difference quotient would be a one-step impulse of ~1/dt
+        rev = getattr(self.world, "revision", None)
+        if rev is not None and rev == self._tgt_rev:
+            zp, pp, rp = self._tgt_prev  # the surface is unchanged since the previous step
+        else:
+            zp, pp, rp = self._targets(*prev_pose)
         self._tgt_prev = (zt, pt, rt)
+        self._tgt_rev = rev
         w2, c = self.omega_n ** 2, 2 * self.zeta * self.omega_n
         zdd = w2 * (zt - self.z) + c * ((zt - zp) / dt - self.zd)
         pdd = w2 * (pt - self.p) + c * ((pt - pp) / dt - self.pd)

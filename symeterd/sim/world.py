@@ -347,6 +347,7 @@ class SiloWorld:
         hf = m[flat_idx] / self.rho_f
         th[flat_idx] = hf + (1.0 - self.k_pass) ** passes * (th[flat_idx] - hf)
         self._zs.reshape(-1)[flat_idx] = th[flat_idx] + self._floor_nodes[flat_idx // self.NV]
+        self.revision += 1
         # zmax stays a valid upper bound: compaction only lowers the surface
 
     def compact(self, centre_uv, yaw_rad: float, length_m: float, width_m: float, passes: int = 1) -> np.ndarray:
@@ -368,6 +369,7 @@ class SiloWorld:
         # clamped at its edges, is exactly floor + heap everywhere
         self._zs = self.thick + self._floor_nodes[:, None]
         self.zmax = max(float(self._zs.max()), self._floor_max)
+        self.revision = getattr(self, "revision", 0) + 1  # bumped on every change of the surface
 
     # ------------------------------------------------------------------ queries
 
@@ -471,12 +473,59 @@ class SiloWorld:
             planes += box(L, L + T, -W / 2 - T, W / 2 + T, (0, 0, 1), s * L + H)
         n = np.array([p[0] for p in planes], dtype=float)
         d = np.array([p[1] for p in planes], dtype=float)
-        return n, d, len(planes) // _PLANES_PER_BOX
+        # the same boxes as slabs for _cast_walls: u and v intervals and the top plane
+        # a u + z <= c (rows: boxes)
+        nb = len(planes) // _PLANES_PER_BOX
+        self._slabs = tuple(np.array(x, dtype=float) for x in (
+            [-d[5 * b] for b in range(nb)], [d[5 * b + 1] for b in range(nb)],
+            [-d[5 * b + 2] for b in range(nb)], [d[5 * b + 3] for b in range(nb)],
+            [n[5 * b + 4, 0] for b in range(nb)], [d[5 * b + 4] for b in range(nb)]))
+        return n, d, nb
 
     def _cast_walls(self, O: np.ndarray, D: np.ndarray) -> np.ndarray:
-        """Distance to the nearest wall box along each ray (inf for none); Cyrus-Beck:
-        ``t_in = max over entering planes``, ``t_out = min over exiting planes``, hit if
-        ``t_in <= t_out`` and ``t_out >= 0``."""
+        """Distance to the nearest wall box along each ray (inf for none) and the unit normal
+        of the face hit (its sign is not fixed); Cyrus-Beck: ``t_in = max over entering
+        planes``, ``t_out = min over exiting planes``, hit if ``t_in <= t_out`` and
+        ``t_out >= 0``. The boxes are u and v slabs under a top plane ``a u + z <= c``, so
+        the planes are taken two by two (slab method) for all boxes at once."""
+        n, d, nb = self._boxes
+        if nb == 0:
+            return np.full(len(O), np.inf), np.zeros((len(O), 3))
+        u_lo, u_hi, v_lo, v_hi, a, c = self._slabs
+        ox, oy, oz = O[:, 0:1], O[:, 1:2], O[:, 2:3]
+        dx, dy, dz = D[:, 0:1], D[:, 1:2], D[:, 2:3]
+        # a ray parallel to a pair of planes: a tiny denominator gives +-huge t, i.e. no
+        # constraint when between them, no hit when outside (as the general form below)
+        ix = 1.0 / np.where(dx == 0.0, 1e-300, dx)
+        iy = 1.0 / np.where(dy == 0.0, 1e-300, dy)
+        t1, t2 = (u_lo - ox) * ix, (u_hi - ox) * ix
+        tu_in, tu_out = np.minimum(t1, t2), np.maximum(t1, t2)
+        t1, t2 = (v_lo - oy) * iy, (v_hi - oy) * iy
+        tv_in, tv_out = np.minimum(t1, t2), np.maximum(t1, t2)
+        den = a * dx + dz
+        den = np.where(den == 0.0, -1e-300, den)
+        tt = (c - (a * ox + oz)) / den
+        tt_in = np.where(den < 0, tt, -np.inf)
+        tt_out = np.where(den > 0, tt, np.inf)
+        t_in = np.maximum(np.maximum(tu_in, tv_in), tt_in)
+        t_out = np.minimum(np.minimum(tu_out, tv_out), tt_out)
+        th = np.where((t_in <= t_out) & (t_out >= 0), np.maximum(t_in, 0.0), np.inf)
+        b = th.argmin(axis=1)
+        rows = np.arange(len(O))
+        tb, tin = th[rows, b], t_in[rows, b]
+        face = np.where(tin == tu_in[rows, b], 0, np.where(tin == tv_in[rows, b], 1, 2))
+        nrm = np.zeros((len(O), 3))
+        nrm[face == 0, 0] = 1.0
+        nrm[face == 1, 1] = 1.0
+        top = face == 2
+        at = a[b[top]]
+        k = 1.0 / np.sqrt(1.0 + at * at)
+        nrm[top, 0] = at * k
+        nrm[top, 2] = k
+        return tb, nrm
+
+    def _cast_walls_planes(self, O: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """:meth:`_cast_walls` in the general half-space form (reference for the tests)."""
         n, d, nb = self._boxes
         if nb == 0:
             return np.full(len(O), np.inf), np.zeros((len(O), 3))

@@ -58,7 +58,7 @@ def test_filling_day_mass_is_the_heap_plus_the_load_tipped(runs):
     truth = load_truth(s["truth"])
     series = truth.series()
     dump = [e for e in truth.layer_history() if e["kind"] == "dump"]
-    assert len(dump) == 1  # tipped at 10 s
+    assert len(dump) == 1  # tipped at 5 s, the tractor still standing on the apron
     assert series["mass_kg"][-1] - series["mass_kg"][0] == pytest.approx(dump[0]["mass_kg"], rel=1e-9)
     assert s["scans_fused"] >= 0.9 * s["scans"]
     assert 0.0 < s["volume_m3"] <= 1.1 * s["truth_volume_m3"]

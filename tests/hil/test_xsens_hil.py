@@ -55,9 +55,13 @@ class Rig:
 async def _pusher(fake: FakeXsens, clock: MonotonicClock, rate_hz: float = 100.0) -> None:
     dt = 1.0 / rate_hz
     t0 = time.monotonic()
+    t0_ns = clock.now_ns()
     k = 0
     while True:
-        fake.push_sample(SimImuSample(clock.now_ns(), ACC, GYRO, MAG, Q_NWU, temperature_c=21.5, status=3))
+        # the sample's scheduled time, not the (possibly late) time this task ran: a busy host must
+        # not look like lost samples to the fake's counter (it advances by the periods elapsed)
+        t_ns = t0_ns + round(k * dt * 1e9)
+        fake.push_sample(SimImuSample(t_ns, ACC, GYRO, MAG, Q_NWU, temperature_c=21.5, status=3))
         k += 1
         await asyncio.sleep(max(0.0, t0 + k * dt - time.monotonic()))
 

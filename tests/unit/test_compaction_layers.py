@@ -36,31 +36,31 @@ def test_new_layer_thickness_settlement_and_history():
     h[c] = 0.97
     cs.on_surface(h, 1 * S)
     assert (cs.layer_index[c] == 0).all()
-    np.testing.assert_allclose(cs.settlement()[c], 0.03, atol=1e-9)
+    np.testing.assert_allclose(cs.settlement()[c], 0.03, atol=1e-6)
     # a 0.20 m layer spread in 1 cm steps: detected once it is 5 cm above the compacted 0.97
     for k in range(1, 21):
         h[c] = 0.97 + 0.01 * k
         cs.on_surface(h, (1 + k) * S)
     assert (cs.layer_index[c] == 1).all()
-    np.testing.assert_allclose(cs.thickness()[c], 0.20, atol=1e-9)
+    np.testing.assert_allclose(cs.thickness()[c], 0.20, atol=1e-6)
     # packing: the layer sinks 6 cm (and a 1 cm bump back up is noise, not a layer)
     for k, z in enumerate((1.15, 1.13, 1.11, 1.12, 1.11)):
         h[c] = z
         cs.on_surface(h, (30 + k) * S)
-    np.testing.assert_allclose(cs.thickness()[c], 0.20, atol=1e-9)
-    np.testing.assert_allclose(cs.settlement()[c], 0.06, atol=1e-9)
+    np.testing.assert_allclose(cs.thickness()[c], 0.20, atol=1e-6)
+    np.testing.assert_allclose(cs.settlement()[c], 0.06, atol=1e-6)
     assert (cs.layer_index[c] == 1).all()
     # the next layer closes layer 1 into the history
     h[c] = 1.11 + 0.12
     cs.on_surface(h, 100 * S)  # well after the spreading: a new layer, not growth
     assert (cs.layer_index[c] == 2).all()
-    np.testing.assert_allclose(cs.thickness()[c], 0.12, atol=1e-9)
+    np.testing.assert_allclose(cs.thickness()[c], 0.12, atol=1e-6)
     iu, iv = divmod(int(c[0]), GRID.nv)
     hist = cs.layer_history(iu, iv)
     assert [x["layer"] for x in hist] == [0, 1, 2]
-    assert np.isnan(hist[0]["loose_m"]) and hist[0]["settlement_m"] == pytest.approx(0.03)
-    assert hist[1]["loose_m"] == pytest.approx(0.20) and hist[1]["settlement_m"] == pytest.approx(0.06)
-    assert hist[2]["current"] and hist[2]["loose_m"] == pytest.approx(0.12)
+    assert np.isnan(hist[0]["loose_m"]) and hist[0]["settlement_m"] == pytest.approx(0.03, abs=1e-3)
+    assert hist[1]["loose_m"] == pytest.approx(0.20, abs=1e-3) and hist[1]["settlement_m"] == pytest.approx(0.06, abs=1e-3)
+    assert hist[2]["current"] and hist[2]["loose_m"] == pytest.approx(0.12, abs=1e-6)
     # cells outside the strip never changed layer
     other = np.setdiff1d(np.flatnonzero(GRID.inside_mask().reshape(-1)), c)
     assert (cs.layer_index[other] == 0).all()
@@ -90,8 +90,9 @@ def test_passes_per_layer_and_last_pass_time():
     h[c] = 1.1
     cs.on_surface(h, 3 * S)
     assert (cs.layer_passes[c] == 0).all() and (cs.total_passes[c[:3]] == 2).all()
-    hist = cs.history[-1]
-    assert set(hist.cells) == set(c) and hist.passes.max() == 2
+    hist = [cs.layer_history(*divmod(int(x), GRID.nv)) for x in c]
+    assert all(len(hh) == 2 and hh[0]["layer"] == 0 and not hh[0]["current"] for hh in hist)
+    assert [hh[0]["passes"] for hh in hist] == [2, 2, 2] + [1] * (c.size - 3)
 
 
 def test_advice_thick_layer_alert_and_not_packed_alert():
@@ -157,3 +158,69 @@ def test_mapper_snapshot_carries_the_compaction_layers():
     assert snap.compaction["packing_s"] > 5.0
     m.reset_passes()
     assert m.snapshot().layer_passes.max() == 0
+
+
+def test_one_push_is_one_layer_even_while_it_is_packed_in_between():
+    """A load pushed on in 1 s steps of 7.5 mm while the tractor packs it (it sinks 1 cm
+    every other second): the rises add up to several thresholds, but it is one layer."""
+    cs = CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.06, layer_growth_window_s=60.0))
+    c = cells_in(2.0, 8.0)
+    h = flat(1.0)
+    cs.on_surface(h, 0)
+    z = 1.0
+    for k in range(1, 41):
+        z += 0.0075 - (0.01 if k % 2 == 0 else 0.0)
+        h[c] = z
+        cs.on_surface(h, k * S)
+    assert (cs.layer_index[c] == 1).all()
+    assert cs.layers_started == c.size
+
+
+def test_a_mound_that_is_spread_away_is_not_a_layer():
+    cs = CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.06))
+    c = cells_in(2.0, 4.0)
+    h = flat(1.0)
+    cs.on_surface(h, 0)
+    cs.on_pose(S // 2, True, c)  # a pass on the old surface
+    h[c] = 1.6  # a load tipped
+    cs.on_surface(h, 1 * S)
+    assert (cs.layer_index[c] == 1).all() and cs.loose_volume_m3() > 0
+    h[c] = 1.02  # pushed on: the surface is back near where it was
+    cs.on_surface(h, 100 * S)
+    assert (cs.layer_index[c] == 0).all() and cs.layers_removed == c.size
+    assert (cs.layer_passes[c] == 1).all()  # the pass on the old surface still counts
+    assert cs.loose_volume_m3() == 0.0 and (cs.advice()[c] != ADVICE_TOO_THICK).all()
+    assert [x["current"] for x in cs.layer_history(*divmod(int(c[0]), GRID.nv))] == [True]
+
+
+def test_layer_history_is_bounded():
+    cs = CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.05, layer_growth_window_s=1.0))
+    c = cells_in(2.0, 4.0)
+    h = flat(1.0)
+    for k in range(12):  # 12 layers of 10 cm, each well after the last
+        h[c] = 1.0 + 0.1 * k
+        cs.on_surface(h, k * 10 * S)
+    hist = cs.layer_history(*divmod(int(c[0]), GRID.nv))
+    assert [x["layer"] for x in hist] == list(range(11 - cs.history_layers, 12))
+    assert all(x["loose_m"] == pytest.approx(0.1, abs=1e-3) for x in hist[1:])
+    assert cs.summary(120 * S)["mean_passes_per_layer"] == 0.0
+    # fixed-size arrays: a long session does not grow the state
+    big = [a.nbytes for a in (cs._h_loose, cs._h_settle, cs._h_passes, cs._h_start_s, cs._h_cover_s)]
+    assert sum(big) == cs.history_layers * NC * (2 + 2 + 1 + 4 + 4)
+    assert cs.base.dtype == np.float32 and cs.height.dtype == np.float32
+
+
+def test_volume_gain_baseline_of_a_cell_first_seen_on_a_mound_that_goes():
+    cs = CompactionState(GRID, CompactionConfig(max_layer_m=0.15))
+    cs.reset_session(0)
+    c, d = cells_in(2.0, 3.0), cells_in(6.0, 7.0)
+    h = np.full(NC, np.nan)
+    h[c] = 1.5  # first seen with a 0.5 m mound on it
+    h[d] = 1.0  # first seen on the old surface, which then settles 5 cm under the tyres
+    cs.on_surface(h, 1 * S)
+    h[c] = 1.0  # the mound is pushed away
+    h[d] = 0.95
+    cs.on_surface(h, 30 * S)
+    area = GRID.cell_area_m2
+    # the mound cells count from the surface under the mound, the settled ones from first sight
+    assert cs.volume_gain_m3() == pytest.approx(-0.05 * d.size * area, abs=1e-6)

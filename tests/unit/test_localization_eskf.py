@@ -71,7 +71,8 @@ def kinds(out):
 
 def test_static_levels_from_gravity_and_holds_position():
     m = mounts()
-    est = EskfLocalizer(m, SITE)
+    # at standstill the heading is observable only through the IMU's own heading output
+    est = EskfLocalizer(m, SITE, loc=LocalizationConfig(fuse_imu_orientation=True))
     p0 = np.array([3.0, -2.0, 0.5])
     out = drive(est, m, 8.0, lambda t: p0, yaw=0.3, pitch=math.radians(2.0))
     assert "localization_ready" in kinds(out)
@@ -211,3 +212,24 @@ def test_recorder_round_trip(tmp_path):
     assert len(back) == len(msgs)
     np.testing.assert_allclose(back[3].acc_mps2, msgs[3].acc_mps2)
     assert back[-1].fix == FixType.RTK_FIXED and back[-1].lat_deg == msgs[-1].lat_deg
+
+
+def test_saturated_sample_is_clipped_not_dropped_and_raises_the_uncertainty():
+    m = mounts()
+    est = EskfLocalizer(m, SITE)
+    drive(est, m, 3.0, lambda t: np.zeros(3))
+    R = np.eye(3)
+    s = imu_at(3_000 * MS, R, m)
+    knock = dataclasses.replace(s, acc_mps2=np.array([0.0, 0.0, 80.0]), gyro_radps=np.array([7.0, 0.0, 0.0]))
+    sv0 = est.status()["pos_std_m"]
+    o = est.update(knock)
+    assert "imu_saturated" in kinds(o) and "imu_invalid" not in kinds(o)
+    assert est.counters["imu_saturated"] == 1 and est.counters["imu_rejected"] == 0
+    assert len(poses(o)) == 1  # carried on
+    est._flush_cov()
+    P = est.P
+    # the unknown excess beyond the range is in the covariance (velocity along z, attitude about x)
+    assert math.sqrt(P[5, 5]) >= 0.5 * 50.0 * 0.01 * 0.9
+    assert math.sqrt(P[6, 6]) >= 0.5 * math.radians(300.0) * 0.01 * 0.9
+    assert np.all(np.isfinite(est.p)) and sv0 is not None
+    assert float(np.linalg.norm(est.v)) < 1.0  # one clipped 10 ms sample, not a divergence

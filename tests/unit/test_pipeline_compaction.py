@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from symeterd import geo
 from symeterd.config import SiloConfig, TractorConfig
@@ -120,3 +121,47 @@ def test_reset_and_big_jump():
     assert pc.jumps == 1 and pc.passes[cell(10.05, 0.95)] == 0
     pc.reset()
     assert pc.passes.sum() == 0 and pc.odometer_m == 0.0
+
+
+LEVER = (1.0, 0.0, 3.2)  # GNSS antenna in the vehicle frame (mounts.gnss default)
+
+
+def biased_pose(u, v, heading, bias, vel_uv) -> Pose:
+    """What a localizer with an IMU heading off by ``bias`` reports: the heading + bias and
+    the rear axle at antenna - R(heading + bias)·l (the antenna itself is measured right)."""
+    true = pose_uv(u, v, heading, vel_uv)
+    ant = true.position_m + geo.quat_to_matrix(true.quat_wxyz) @ np.array(LEVER)
+    q = geo.euler_to_quat(0.0, 0.0, GRID.yaw_rad + heading + bias)
+    return Pose(0, ant - geo.quat_to_matrix(q) @ np.array(LEVER), q, true.velocity_mps, true.pos_std_m,
+                true.att_std_rad, FixType.RTK_FIXED)
+
+
+def test_heading_bias_is_rebased_on_the_course_so_the_tracks_land_right():
+    bias = math.radians(3.0)  # magnetic heading turned by a steel wall
+    us = np.arange(2.0, 25.0, 0.014)
+    ref = PassCounter(GRID, TRACTOR)
+    drive(ref, us, v=-1.0)
+    raw = PassCounter(GRID, TRACTOR)
+    fixed = PassCounter(GRID, TRACTOR, gnss_lever_m=LEVER)
+    for pc in (raw, fixed):
+        for u in us:
+            pc.update(biased_pose(u, -1.0, 0.0, bias, (1.4, 0.0)))
+    assert math.degrees(fixed.heading_bias_rad) == pytest.approx(-3.0, abs=0.1)
+    U, _ = GRID.cell_centres()
+    past = U > 8.0  # after the first chords
+    wrong_raw = np.count_nonzero((raw.passes != ref.passes) & past)
+    wrong_fixed = np.count_nonzero((fixed.passes != ref.passes) & past)
+    assert wrong_raw > 100 and wrong_fixed <= 0.1 * wrong_raw
+
+
+def test_a_reversal_needs_the_signed_speed_to_change_sign():
+    pc = PassCounter(GRID, TRACTOR)
+    drive(pc, np.arange(2.0, 10.0, 0.014))
+    t0 = pc.traversal
+    # standing at 10 m: position noise of 2 cm with a speed reading near zero is not a reversal
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        pc.update(pose_uv(10.0 + rng.normal(0, 0.02), rng.normal(0, 0.02), 0.0, (rng.normal(0, 0.05), 0.0)))
+    assert pc.traversal == t0
+    drive(pc, np.arange(10.0, 5.0, -0.014))  # really reversing
+    assert pc.traversal == t0 + 1

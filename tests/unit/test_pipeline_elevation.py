@@ -234,3 +234,27 @@ def test_pose_variance_is_not_averaged_down_within_a_scan():
     var = e.snapshot_arrays()["variance_m2"][cells(1.0, 1.5, 0.0, 0.5)]
     expect = (0.01**2 + 0.02**2) / 16 + 0.02**2
     np.testing.assert_allclose(var, expect, rtol=1e-9)
+
+
+def test_batched_fusion_matches_scan_by_scan():
+    """grid_batch_scans > 1: one sort per batch; a static surface, a new layer, a settlement
+    and an outlier scan give the same map as fusing scan by scan (within noise)."""
+    area = (0.5, 4.5, -1.0, 1.0)
+    sel = cells(*area)
+    seq = [1.0] * 12 + [1.10] * 8 + [1.05] * 6 + [1.35] + [1.05] * 5
+    maps = {}
+    for batch in (1, 8):
+        rng = np.random.default_rng(11)
+        e = ElevationGrid(GRID, batch_scans=batch, process_noise_m2_per_s=1e-5)
+        states = []
+        for k, z in enumerate(seq):
+            e.update(patch_points(*area, z, 0.01, per_cell=4, rng=rng, t_ns=1 + k * 25_000_000))
+            if k in (11, 19, 25, 26, len(seq) - 1):
+                states.append(e.snapshot_arrays())  # read-outs flush the batch
+        maps[batch] = states
+    for a, b in zip(maps[1], maps[8]):
+        np.testing.assert_allclose(a["height_m"][sel], b["height_m"][sel], atol=0.005)
+        np.testing.assert_allclose(a["variance_m2"][sel], b["variance_m2"][sel], rtol=0.1)  # random walk inside a batch: approximated
+    last = maps[8][-1]
+    assert np.max(np.abs(last["height_m"][sel] - 1.05)) < 0.01  # the outlier scan left no trace
+    assert e.scans == len(seq) and e.nbytes < 80 * GRID.nu * GRID.nv

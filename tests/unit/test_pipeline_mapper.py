@@ -146,3 +146,19 @@ def test_snapshot_carries_floor_session_volume_and_common_std():
     assert snap.min_m is not None and snap.max_m is not None
     assert snap.volume_session is not None and snap.volume_session.volume_m3 > 0
     assert snap.volume.std_common_m3 > snap.volume.std_independent_m3 > 0
+
+
+def test_rtk_float_scans_within_the_thresholds_are_fused_down_weighted():
+    var = {}
+    for fix in (FixType.RTK_FIXED, FixType.RTK_FLOAT):
+        m = Mapper(CFG)
+        for k in range(5):
+            m.update(pose(k * 10 * MS, fix=fix))
+        out = m.update(scan_of_plane(5 * MS, pose(0)))
+        assert out == [] and m.counters["scans_fused"] == 1 and m.counters["scans_refused_pose"] == 0
+        assert m.counters["scans_fused_float"] == (1 if fix == FixType.RTK_FLOAT else 0)
+        snap = m.snapshot()
+        seen = np.isfinite(snap.height_m)
+        np.testing.assert_allclose(snap.height_m[seen], SURFACE_Z, atol=1e-4)
+        var[fix] = float(np.median(snap.variance_m2[seen]))
+    assert var[FixType.RTK_FLOAT] > 2 * var[FixType.RTK_FIXED]  # down-weighted, not refused

@@ -84,3 +84,34 @@ def test_common_mode_std_and_survey_floor():
     lower = np.where(INSIDE, FLOOR + 0.7, np.nan)
     lay = volume_between(h, P, lower, GRID)
     assert math.isclose(lay.volume_m3, 0.3 * 160.0, rel_tol=1e-9)
+
+
+def test_noise_over_a_bare_floor_does_not_read_as_volume():
+    """max(h − f, 0) of noise has a positive mean; within 3σ of the floor the signed sum is used."""
+    rng = np.random.default_rng(3)
+    sigma = 0.015
+    h = np.where(INSIDE, FLOOR + rng.normal(0.0, sigma, FLOOR.shape), np.nan)
+    P = np.where(INSIDE, sigma**2, np.nan)
+    v = compute_volume(h, P, GRID)
+    n = int(INSIDE.sum())
+    clamped_bias = A * n * sigma / math.sqrt(2 * math.pi)  # what the plain clamp would read (≈ 1 m³ here)
+    assert abs(v.volume_m3) < 0.1 * clamped_bias
+    assert abs(v.volume_m3) < 4 * A * math.sqrt(n) * sigma  # within the noise of the sum
+    # a cell well below the floor (a dip, a floor model error) is still clamped
+    h2 = h.copy()
+    h2[INSIDE] = FLOOR[INSIDE] - 0.5
+    assert compute_volume(h2, P, GRID).volume_m3 == 0.0
+
+
+def test_gap_filling_uses_only_cells_inside_the_walls():
+    """An unhit floor cell next to the wall must not take the wall top (outside the footprint)."""
+    h = np.where(INSIDE, FLOOR, 3.0)  # wall tops and the margin observed at 3 m
+    P = np.full(h.shape, 1e-4)
+    edge = INSIDE & ~np.roll(INSIDE, 1, axis=1)  # the first inside column at one side wall
+    holes = edge & (np.arange(GRID.nu)[:, None] % 2 == 0)  # every other cell of it unhit,
+    holes &= np.roll(INSIDE, 1, axis=0) & np.roll(INSIDE, -1, axis=0)  # between two seen cells
+    h[holes] = np.nan
+    v = compute_volume(h, P, GRID, gap_fill_cells=3)
+    assert v.interpolated_area_m2 == pytest.approx(int(holes.sum()) * A)
+    assert abs(v.interpolated_volume_m3) < 1e-9 and abs(v.volume_m3) < 1e-9
+

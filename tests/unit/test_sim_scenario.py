@@ -125,6 +125,8 @@ def test_filling_day_dumps_and_spreads_loads_with_mass_conserved_and_empty_surve
     assert sim.scenario == "filling-day" and sim.spec.layers
     job = sim.spec.layers[0]
     assert job.load_kg > 0
+    u_mid = 0.5 * (job.u0_m + job.u1_m)
+    m_mid0 = float(sim.world._bilinear(sim.world.mass, u_mid, 0.0))
     sim.step_until(sim.t0_ns + int((job.t_start_s - job.dump_lead_s - 1) * S))
     m1 = sim.truth.mass_kg()
     sim.step_until(sim.t0_ns + int((job.t_start_s - 1) * S))
@@ -134,8 +136,11 @@ def test_filling_day_dumps_and_spreads_loads_with_mass_conserved_and_empty_surve
     # spread: the mound is gone, the strip got a layer, the mass is the same (compaction keeps it)
     assert sim.truth.mass_kg() - m1 == pytest.approx(job.load_kg, rel=1e-9)
     assert sim.world.heap_thickness(job.dump_u_m, job.dump_v_m) < mound - 0.3  # the 0.6 m mound, partly packed
-    u_mid = 0.5 * (job.u0_m + job.u1_m)
-    assert sim.world.heap_thickness(u_mid, 0.0) == pytest.approx(cfg.sim.heap_height_m + job.thickness_m, abs=0.05)
+    # the strip holds a layer of the chosen thickness at the loose density (its mass per area,
+    # which tyre passes do not change; the thickness they do)
+    m_mid = float(sim.world._bilinear(sim.world.mass, u_mid, 0.0))
+    assert m_mid - m_mid0 == pytest.approx(sim.world.rho_0 * job.thickness_m, rel=0.01)
+    assert cfg.sim.heap_height_m + 0.5 * job.thickness_m < sim.world.heap_thickness(u_mid, 0.0) <= cfg.sim.heap_height_m + job.thickness_m + 1e-9
     kinds = [e["kind"] for e in sim.truth.layer_history()]
     assert kinds[:2] == ["dump", "spread"]
     assert sim.truth.layers.max() >= 1
@@ -145,3 +150,67 @@ def test_filling_day_dumps_and_spreads_loads_with_mass_conserved_and_empty_surve
     assert empty.truth.volume_m3() == 0.0
     with pytest.raises(ValueError):
         Simulation(cfg, 1, scenario="no-such")
+
+
+def test_feed_out_cut_removes_the_analytic_volume_and_conserves_mass():
+    """The first face (u = 8 m, 2 s in, the tractor on the apron) takes away the ramp and 1 m
+    of the flat top: W (int_0^8 h du - hu h(8) / 2) of the bilinear heap (the node at the face
+    is kept, so a one-cell wedge remains), with h the 1:4 ramp from u = 1 to the 1.5 m top."""
+    from symeterd.sim.scenario import FEED_OUT_CUTS, SCENARIO_DESCRIPTIONS, SCENARIOS
+    from symeterd.sim.world import HEAP_TOE_U_M, RAMP_SLOPE
+
+    assert set(SCENARIO_DESCRIPTIONS) == set(SCENARIOS)
+    cfg = Config()
+    sim = Simulation(cfg, 1, scenario="feed-out")
+    w = sim.world
+    H, W = cfg.sim.heap_height_m, cfg.silo.width_m
+    v0, m0 = w.true_volume_m3(), w.true_mass_kg()
+    t_cut, u_face = FEED_OUT_CUTS[0]
+    sim.step_until(sim.t0_ns + int((t_cut + 0.5) * S))
+    ramp = H / RAMP_SLOPE
+    area = 0.5 * H * ramp + H * (u_face - HEAP_TOE_U_M - ramp)  # int_0^u_face h du
+    expected = W * (area - 0.5 * w.hu * H)
+    assert v0 - w.true_volume_m3() == pytest.approx(expected, rel=1e-9)
+    assert w.heap_thickness(u_face - 0.1, 0.0) == 0.0 and w.heap_thickness(u_face + 0.1, 0.0) == pytest.approx(H)
+    # mass conservation: what is left plus what was cut away is what there was
+    assert w.true_mass_kg() + w.mass_out_kg == pytest.approx(m0, rel=1e-12)
+    cut = [e for e in sim.truth.layer_history() if e["kind"] == "cut"]
+    assert len(cut) == 1 and cut[0]["mass_kg"] == pytest.approx(w.mass_out_kg, rel=1e-12)
+    # later faces on the world alone: one metre of the 1.5 m top each, minus and plus the wedges
+    for u_next in (9.0, 10.0):
+        v1 = w.true_volume_m3()
+        w.cut_face(u_next)
+        assert v1 - w.true_volume_m3() == pytest.approx(W * H * 1.0, rel=1e-9)
+    assert w.true_mass_kg() + w.mass_out_kg == pytest.approx(m0, rel=1e-12)
+
+
+def test_drive_over_pile_has_no_walls_tapers_on_all_sides_and_keeps_its_mass():
+    cfg = Config()
+    sim = Simulation(cfg, 1, scenario="drive-over-pile")
+    w = sim.world
+    assert not w.walls and w._boxes[2] == 0
+    H, W = cfg.sim.heap_height_m, cfg.silo.width_m
+    u_mid = 0.5 * cfg.silo.length_m
+    # 1:4 tapers across: zero at the sides, H * (W/2) / (H/slope) on the ridge when that is < H
+    assert w.heap_thickness(u_mid, W / 2) == 0.0 and w.heap_thickness(u_mid, -W / 2) == 0.0
+    assert w.heap_thickness(u_mid, 0.0) == pytest.approx(min(H, (W / 2) * w.ramp_slope), abs=1e-9)
+    # and along: zero at both ends (no back wall to lean on)
+    assert w.heap_thickness(cfg.silo.length_m, 0.0) == 0.0
+    m0, v0 = w.true_mass_kg(), w.true_volume_m3()
+    sim.step_until(sim.t0_ns + 14 * S)  # standstill, then up the pile's end
+    assert w.true_mass_kg() == pytest.approx(m0, rel=1e-12)  # compaction moves no mass
+    assert w.true_volume_m3() <= v0
+    # a beam along the pile at the height of the walls' tops sees nothing (no walls)
+    r = w.cast_rays(np.array([[u_mid, 0.0, cfg.silo.wall_height_m]]), np.array([[0.0, 1.0, 0.0]]))
+    assert np.isnan(r[0])
+
+
+def test_list_scenarios_prints_every_name_with_its_description(capsys):
+    from symeterd.cli import main
+    from symeterd.sim.scenario import SCENARIO_DESCRIPTIONS, SCENARIOS
+
+    assert main(["demo", "--list-scenarios"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [ln.split()[0] for ln in lines] == list(SCENARIOS)
+    for ln, name in zip(lines, SCENARIOS):
+        assert ln.split(None, 1)[1] == SCENARIO_DESCRIPTIONS[name]

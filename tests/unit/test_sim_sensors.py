@@ -104,7 +104,9 @@ def test_imu_specific_force_and_rate_on_the_moving_tractor():
         p = k["pos_enu"] + np.einsum("nij,j->ni", k["rot"], imu.r_m)
         a = (p[2] - 2 * p[1] + p[0]) / h**2
         f_expect = R_es[1].T @ (a + [0, 0, GRAVITY_MPS2])
-        np.testing.assert_allclose(s.acc_mps2, f_expect, atol=0.03)
+        # 0.06: the stored acceleration is one 5 ms step off the centred second difference,
+        # which shows where the jerk is large: at 9 s the rear patches have just left the toe
+        np.testing.assert_allclose(s.acc_mps2, f_expect, atol=0.06, err_msg=f"t={t}")
         W = R_es[1].T @ ((R_es[2] - R_es[0]) / (2 * h))
         np.testing.assert_allclose(s.gyro_radps, [W[2, 1], W[0, 2], W[1, 0]], atol=2e-3)
 
@@ -250,3 +252,35 @@ def test_lidar_beams_use_their_own_time():
     np.testing.assert_allclose(pos, k["pos_enu"], atol=1e-6)
     np.testing.assert_allclose(rot, k["rot"], atol=1e-6)
     assert np.linalg.norm(pos[-1] - pos[0]) == pytest.approx(abs(k["speed"][0]) * 1080 * lidar.step_s, rel=0.02)
+
+
+def test_imu_stays_within_the_mti28a_ranges_over_a_filling_day_lap():
+    """Over one whole packing lap of the filling day (every lane up and down, loads tipped and
+    spread, compaction under the tyres) the simulated gyro and accelerometer stay inside the
+    MTi-28A's ranges, +-300 deg/s and +-50 m/s^2 (Xsens MTi-28A data sheet). The world and
+    the tractor are stepped tick by tick as in Simulation._process_tick, without the lidar."""
+    from symeterd.sim.scenario import TICK_NS, Simulation
+
+    sim = Simulation(Config(), 1, scenario="filling-day")
+    lanes = sim.tractor.plan.lanes
+    gyro_max = acc_max = 0.0
+    seen_last = back_to_first = False
+    k = 0
+    while not back_to_first:
+        T0 = sim.t0_ns + k * TICK_NS
+        tau = sim.sim_s(T0)
+        assert tau < 900.0, "the lap did not close"
+        sim.tractor.advance_to(tau)
+        sim._update_world(tau, T0)
+        sim.tractor.advance_to(tau + TICK_NS * 1e-9)
+        t = T0 + np.arange(0, TICK_NS, 10_000_000, dtype=np.int64)
+        for m in sim.imu.measure(t, sim.sim_s(t), sim.tractor):
+            gyro_max = max(gyro_max, float(np.abs(m.gyro_radps).max()))
+            acc_max = max(acc_max, float(np.abs(m.acc_mps2).max()))
+        v = sim.tractor.v
+        seen_last |= abs(v - lanes[-1]) < 0.05
+        back_to_first = seen_last and abs(v - lanes[0]) < 0.05 and sim.tractor.u > 10.0
+        k += 1
+    assert any(e["kind"] == "dump" for e in sim.truth.layer_history())
+    assert gyro_max < math.radians(300.0)
+    assert acc_max < 50.0

@@ -58,7 +58,12 @@ def test_terrain_following_on_floor_and_ramp():
     cfg, w, tr = make(heap=1.5, slope_pct=0.0, speed_kmh=3.0)
     k = tr.kinematics([0.0, 4.0])  # standing still on the flat apron
     np.testing.assert_allclose(k["pos_enu"][:, 2], 0.0, atol=1e-4)
-    np.testing.assert_allclose(k["pitch"], 0.0, atol=1e-4)
+    # the front patches' leading 0.1 m rest on the ramp's toe (u = 1): the ground height under
+    # a tyre is the mean over its patch samples
+    from symeterd.sim.tractor import FRONT_PATCH_LENGTH_M, PATCH_SAMPLES
+    x_front = -2.0 + cfg.tractor.wheelbase_m + np.linspace(-0.5, 0.5, PATCH_SAMPLES) * FRONT_PATCH_LENGTH_M
+    z_front = np.mean(RAMP_SLOPE * np.clip(x_front - 1.0, 0.0, None))
+    np.testing.assert_allclose(k["pitch"], -math.atan(z_front / cfg.tractor.wheelbase_m), atol=1e-4)  # + vibration
     # on the ramp (all four wheels on the 1:4 slope) the nose is up: pitch = -atan(1/4)
     tr.advance_to(80.0)
     ts = np.arange(5.0, 80.0, 0.05)

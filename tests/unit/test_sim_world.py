@@ -151,3 +151,25 @@ def test_world_uses_silo_grid_frame():
     v = g.v_axis
     r = w.cast_rays_site(np.array([[en0[0], en0[1], 1.0]]), np.array([[v[0], v[1], 0.0]]))
     assert r[0] == pytest.approx(cfg.silo.width_m / 2)
+
+
+def test_wall_slabs_equal_the_general_half_space_clipping():
+    """The slab form of the wall boxes gives the same distances and incidence as the general
+    Cyrus-Beck half-space form, also for rays parallel to faces and with no back wall."""
+    from symeterd.config import Config
+
+    rng = np.random.default_rng(7)
+    n = 20000
+    for back in (True, False):
+        w = SiloWorld.from_config(Config().replace(silo={"back_wall": back}))
+        O = np.column_stack([rng.uniform(-5, 35, n), rng.uniform(-7, 7, n), rng.uniform(0.2, 5, n)])
+        D = rng.normal(size=(n, 3))
+        D[:500, 0] = 0.0
+        D[500:1000, 1] = 0.0
+        D /= np.linalg.norm(D, axis=1, keepdims=True)
+        t1, n1 = w._cast_walls(O, D)
+        t0, n0 = w._cast_walls_planes(O, D)
+        hit = np.isfinite(t0)
+        assert np.array_equal(np.isfinite(t1), hit) and hit.sum() > 1000
+        np.testing.assert_allclose(t1[hit], t0[hit], atol=1e-9)
+        np.testing.assert_allclose(np.abs((D * n1).sum(1))[hit], np.abs((D * n0).sum(1))[hit], atol=1e-12)
