@@ -80,7 +80,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         cfg = cfg.replace(**changes)
     _setup_logging("warning" if args.headless else cfg.daemon.log_level)
     summary = asyncio.run(run_demo(cfg, headless=args.headless, duration_s=args.duration,
-                                   data_dir=args.data_dir))
+                                   data_dir=args.data_dir, start_session=args.session))
     if args.headless:
         print(json.dumps(summary, sort_keys=True))
     return 0
@@ -128,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, help="random seed")
     d.add_argument("--data-dir", help="where the SQLite file goes (default: a new temporary directory)")
     d.add_argument("--port", type=int, help="dashboard port (default: web.port)")
+    d.add_argument("--session", action="store_true",
+                   help="start a packing session at once (headless runs always record one)")
     d.add_argument("--list-scenarios", action="store_true", help="print the named scenarios, one a line, and exit")
     d.set_defaults(func=cmd_demo)
 

@@ -387,7 +387,8 @@ class Daemon:
         return {"loose_density_kg_m3": loads / lv if loads > 0 and lv and lv > 1.0 else None}
 
     def _conditions(self, snap: MapSnapshot | None) -> list[dict]:
-        out = list((snap.compaction or {}).get("alerts", [])) if snap is not None else []
+        # compaction alerts concern the session being packed: none before the driver starts one
+        out = list((snap.compaction or {}).get("alerts", [])) if snap is not None and self.session_id is not None else []
         bad = []
         for name, d in [*self.lidars.items(), ("imu", self.imu), ("gnss", self.gnss)]:
             st = d.status()

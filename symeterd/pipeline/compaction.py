@@ -275,6 +275,7 @@ class PassCounter:
 ADVICE_NONE = 0  # never observed
 ADVICE_DONE = 1  # current layer has the target passes
 ADVICE_NEEDS_PASSES = 2  # fewer passes than the target on the current layer
+ALERT_WALL_BAND_M = 0.3  # no alerts from cells this close to an inner wall face
 ADVICE_TOO_THICK = 3  # current loose layer thicker than the maximum and not yet packed to target
 ADVICE_LABELS = {ADVICE_NONE: "no data", ADVICE_DONE: "done", ADVICE_NEEDS_PASSES: "needs passes",
                  ADVICE_TOO_THICK: "layer too thick"}
@@ -327,6 +328,10 @@ class CompactionState:
         self.growth_window_ns = int(self.cfg.layer_growth_window_s * 1e9)
         self.history_layers = max(1, int(history_layers))
         self._inside = grid.inside_mask().reshape(-1)
+        # Alerts ignore the band along the inner wall faces: wall faces and tops leak into its
+        # points (docs/mapping.md), and a false "too thick" there teaches the driver to ignore alarms.
+        _, v = grid.cell_centres()
+        self._alert_zone = self._inside & (np.abs(v).reshape(-1) < grid.width_m / 2 - ALERT_WALL_BAND_M)
         self.reset_layers()
 
     def reset_layers(self) -> None:
@@ -557,15 +562,16 @@ class CompactionState:
         g = self.grid
         out = []
         area = g.cell_area_m2
-        inside = self._inside
+        inside = self._alert_zone
 
         def centre(mask):  # mean (u, v) of the cells in ``mask`` (no full-grid coordinate arrays)
             iu, iv = np.divmod(np.flatnonzero(mask), g.nv)
             return float(g.u0_m + (iu.mean() + 0.5) * g.cell_m), float(g.v0_m + (iv.mean() + 0.5) * g.cell_m)
 
         with np.errstate(invalid="ignore"):
+            # only layers spread during this session are "freshly spread"
             thick = inside & (self.layer_index >= 1) & (self.thickness() > cfg.max_layer_m) & \
-                (self.layer_passes < cfg.target_passes)
+                (self.layer_passes < cfg.target_passes) & (self.layer_start_ns >= self.session_t0_ns)
         n = int(thick.sum())
         if n * area >= cfg.alert_min_area_m2:
             uc, vc = centre(thick)

@@ -200,7 +200,8 @@ async def _wait_streaming(daemon, clock: Clock, timeout_s: float = 20.0) -> None
 
 
 async def run_demo(cfg: Config, *, headless: bool, duration_s: float | None = None,
-                   data_dir: str | None = None) -> dict:
+                   data_dir: str | None = None, start_session: bool = False) -> dict:
+    """Run the demo; headless runs always record a session, live runs when ``start_session``."""
     from ..daemon import Daemon
 
     if headless and duration_s is None:
@@ -237,6 +238,7 @@ async def run_demo(cfg: Config, *, headless: bool, duration_s: float | None = No
     try:
         if headless:
             await _wait_streaming(daemon, clock)
+        if headless or start_session:
             await daemon.start_session()
         sim = Simulation(dcfg, seed=dcfg.sim.seed, t0_ns=clock.now_ns())
         runner = SimRunner(sim, devices, clock, backlog=daemon.pipeline_backlog if headless else None)

@@ -25,7 +25,9 @@ def thick_demo(tmp_path):
     cfg.write_text(f'[web]\nhost = "127.0.0.1"\nport = {web}\nview3d_port = {view3d}\nview3d = false\n'
                    '[sim]\nscenario = "thick-layer"\n')
     data = tmp_path / "data"
-    proc = subprocess.Popen([sys.executable, "-m", "symeterd", "demo", "--config", str(cfg), "--data-dir", str(data)],
+    # the session starts with the demo: compaction alerts concern a running session only
+    proc = subprocess.Popen([sys.executable, "-m", "symeterd", "demo", "--session", "--config", str(cfg),
+                             "--data-dir", str(data)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     base = f"http://127.0.0.1:{web}"
     deadline = time.monotonic() + 60
@@ -69,9 +71,8 @@ def test_thick_layer_alert_ack_and_load_entry(thick_demo):
         for layer, text in (("thickness", "cm"), ("settlement", "cm"), ("density", "kg/m³"), ("passes", "PASSES")):
             page.get_by_test_id(f"layer-{layer}").click()
             expect(page.get_by_test_id("legend")).to_contain_text(text)
-        # a session, then a load and the crop's DM on the tablet
+        # the session is running: a load and the crop's DM on the tablet
         button = page.get_by_test_id("session-button")
-        button.click()
         expect(button).to_have_attribute("data-running", "true", timeout=10_000)
         session_id = _get_json(base + "/api/status")["session"]["id"]
         page.get_by_test_id("inputs-open").click()

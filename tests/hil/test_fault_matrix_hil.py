@@ -208,7 +208,11 @@ async def test_gnss_stream_damage_is_reported_and_skipped(kind):
             assert ev.severity.value == ("warning" if ev.data.get("malformed") else "info")
             assert rig.driver.status()["counters"]["other_bytes"] >= 3 * 100
         elif kind == "garbage":
-            assert ev.data.get("malformed", 0) + ev.data.get("bad_checksum", 0) >= 1
+            # the first report may cover only the foreign bytes read so far (reports are rate
+            # limited); the broken sentence is then in the counters the next report carries
+            counters = rig.driver.status()["counters"]
+            assert ev.data.get("other_bytes", 0) + ev.data.get("malformed", 0) + ev.data.get("bad_checksum", 0) >= 1
+            assert counters["malformed"] + counters["bad_checksum"] >= 1
         else:  # the damaged GGA: a wrong checksum, or no end of line before the next "$"
             assert ev.data.get("bad_checksum", 0) + ev.data.get("malformed", 0) >= 1
             assert ev.severity.value == "warning"

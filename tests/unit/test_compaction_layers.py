@@ -7,7 +7,7 @@ import pytest
 
 from symeterd import geo
 from symeterd.config import CompactionConfig, Config, SiloConfig
-from symeterd.pipeline.compaction import (ADVICE_DONE, ADVICE_NEEDS_PASSES, ADVICE_NONE, ADVICE_TOO_THICK,
+from symeterd.pipeline.compaction import (ADVICE_DONE, ADVICE_NEEDS_PASSES, ADVICE_NONE, ADVICE_TOO_THICK, ALERT_WALL_BAND_M,
                                           CompactionState)
 from symeterd.pipeline.mapper import Mapper
 
@@ -112,7 +112,11 @@ def test_advice_thick_layer_alert_and_not_packed_alert():
     assert (a.reshape(GRID.nu, GRID.nv)[~GRID.inside_mask()] != ADVICE_TOO_THICK).all()
     kinds = {x["kind"]: x for x in cs.alerts(2 * S)}
     assert set(kinds) == {"thick_layer"}
-    assert kinds["thick_layer"]["area_m2"] == pytest.approx(thick.size * GRID.cell_area_m2)
+    # cells along the inner wall faces (wall tops leak into their points) never raise the alert
+    _, v = GRID.cell_centres()
+    away = np.abs(v.reshape(-1)[thick]) < GRID.width_m / 2 - ALERT_WALL_BAND_M
+    assert 0 < away.sum() < thick.size
+    assert kinds["thick_layer"]["area_m2"] == pytest.approx(away.sum() * GRID.cell_area_m2)
     assert 1.0 <= kinds["thick_layer"]["u_m"] <= 3.0 and "25 cm" in kinds["thick_layer"]["message"]
     # four passes over the thick strip: it is packed to target, the alert clears
     for k in range(4):
