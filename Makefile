@@ -34,8 +34,12 @@ test: setup
 
 bench: setup
 	$(PY) -m pip install --quiet -e '.[test,bench]'
+	$(PY) bench/demo.py
+	$(PY) bench/drivers.py
 	$(PY) bench/sim.py
+	$(PY) bench/localization.py --scenario filling-day
 	$(PY) bench/mapping.py
+	$(PY) bench/compaction.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info
