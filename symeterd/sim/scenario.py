@@ -43,7 +43,6 @@ A load is tipped, and a face cut, only when the tractor's tyres are clear of it
 
 from __future__ import annotations
 
-import dataclasses
 import heapq
 import math
 from dataclasses import dataclass, field
@@ -317,12 +316,11 @@ class Simulation:
                 idx, m = self._loads[i]
                 # the mound keeps (1 - laid) of its mass: take the next share of what remains
                 share = (frac - self._laid[i]) / (1.0 - self._laid[i])
-                moved = w.spread((idx, m * (1.0 - self._laid[i])), share, job.u0_m, job.u1_m)
+                w.spread((idx, m * (1.0 - self._laid[i])), share, job.u0_m, job.u1_m)
                 if frac >= 1.0:
                     before = truth.heap_thickness_grid()
                     truth.layer_laid(t_ns, "spread", before - job.thickness_m, load=i, u0_m=job.u0_m, u1_m=job.u1_m,
                                      thickness_m=job.thickness_m, mass_kg=job.load_kg)
-                del moved
             else:
                 if self._laid[i] == 0.0:
                     self._layer_before = truth.heap_thickness_grid()

@@ -3,17 +3,14 @@ advised maximum) and the driver must see the alert, acknowledge it, and enter a 
 
 from __future__ import annotations
 
-import signal
 import sqlite3
-import subprocess
-import sys
-import time
 
 import pytest
 from playwright.sync_api import expect, sync_playwright
 
 from tests.e2e.test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, free_port
-from tests.e2e.test_demo_dashboard import _get_json
+from tests.e2e.live_demo import get_json as _get_json
+from tests.e2e.live_demo import live_demo
 
 pytestmark = pytest.mark.e2e
 
@@ -21,33 +18,11 @@ pytestmark = pytest.mark.e2e
 @pytest.fixture
 def thick_demo(tmp_path):
     web, view3d = free_port(), free_port()
-    cfg = tmp_path / "config.toml"
-    cfg.write_text(f'[web]\nhost = "127.0.0.1"\nport = {web}\nview3d_port = {view3d}\nview3d = false\n'
-                   '[sim]\nscenario = "thick-layer"\n')
-    data = tmp_path / "data"
+    config = (f'[web]\nhost = "127.0.0.1"\nport = {web}\nview3d_port = {view3d}\nview3d = false\n'
+              '[sim]\nscenario = "thick-layer"\n')
     # the session starts with the demo: compaction alerts concern a running session only
-    proc = subprocess.Popen([sys.executable, "-m", "symeterd", "demo", "--session", "--config", str(cfg),
-                             "--data-dir", str(data)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    base = f"http://127.0.0.1:{web}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            _get_json(base + "/api/health")
-            break
-        except OSError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                out = proc.stdout.read() if proc.poll() is not None else ""
-                proc.kill()
-                raise RuntimeError(f"symeterd demo did not serve the dashboard: {out[-2000:]}")
-            time.sleep(0.2)
-    yield base, data / "symeter.sqlite", proc
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise
+    with live_demo(tmp_path, config, web, "--session") as running:
+        yield running
 
 
 def test_thick_layer_alert_ack_and_load_entry(thick_demo):

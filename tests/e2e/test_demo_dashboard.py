@@ -3,57 +3,23 @@ live pacing) serving the dashboard on a real uvicorn, driven in headless Debian 
 
 from __future__ import annotations
 
-import json
-import os
-import signal
 import sqlite3
-import subprocess
-import sys
-import time
-import urllib.request
 
 import pytest
 from playwright.sync_api import expect, sync_playwright
 
+from tests.e2e.live_demo import get_json as _get_json
+from tests.e2e.live_demo import live_demo
 from tests.e2e.test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, free_port
 
 pytestmark = pytest.mark.e2e
 
 
-def _get_json(url: str) -> dict:
-    with urllib.request.urlopen(url, timeout=5) as r:
-        return json.loads(r.read())
-
-
 @pytest.fixture
 def demo(tmp_path):
     web, view3d = free_port(), free_port()
-    cfg = tmp_path / "config.toml"
-    cfg.write_text(f'[web]\nhost = "127.0.0.1"\nport = {web}\nview3d_port = {view3d}\n')
-    data = tmp_path / "data"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "symeterd", "demo", "--config", str(cfg), "--data-dir", str(data)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
-    base = f"http://127.0.0.1:{web}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            _get_json(base + "/api/health")
-            break
-        except OSError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                out = proc.stdout.read() if proc.poll() is not None else ""
-                proc.kill()
-                raise RuntimeError(f"symeterd demo did not serve the dashboard: {out[-2000:]}")
-            time.sleep(0.2)
-    yield base, data / "symeter.sqlite", proc
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        raise
+    with live_demo(tmp_path, f'[web]\nhost = "127.0.0.1"\nport = {web}\nview3d_port = {view3d}\n', web) as running:
+        yield running
 
 
 def test_dashboard_of_the_live_demo(demo):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import collections
 import datetime as dt
 import json
-from pathlib import Path
 
 import pytest
 

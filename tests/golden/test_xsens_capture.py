@@ -11,7 +11,6 @@ expected value.
 from __future__ import annotations
 
 import random
-from pathlib import Path
 
 import pytest
 

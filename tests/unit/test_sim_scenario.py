@@ -8,7 +8,7 @@ import pytest
 from symeterd.config import Config
 from symeterd.geo import quat_to_matrix
 from symeterd.sim.measurements import SimGnssEpoch, SimImuSample, SimLidarScan
-from symeterd.sim.scenario import TICK_NS, Simulation
+from symeterd.sim.scenario import Simulation
 from symeterd.sim.truth import TyreTraversal
 
 S = 1_000_000_000

@@ -1,0 +1,52 @@
+"""Run `symeterd demo` (live pacing, real uvicorn) as a subprocess for the browser tests."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+from typing import Iterator
+
+
+def get_json(url: str) -> dict:
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return json.loads(r.read())
+
+
+@contextlib.contextmanager
+def live_demo(tmp_path: Path, config_text: str, web_port: int, *extra_args: str) -> Iterator[tuple[str, Path, subprocess.Popen]]:
+    """Start the demo with ``config_text`` as its config; yield (base URL, SQLite path, process)
+    once the dashboard answers; stop it with SIGTERM as systemd would."""
+    cfg = tmp_path / "config.toml"
+    cfg.write_text(config_text)
+    data = tmp_path / "data"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "symeterd", "demo", *extra_args, "--config", str(cfg), "--data-dir", str(data)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    base = f"http://127.0.0.1:{web_port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            get_json(base + "/api/health")
+            break
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                out = proc.stdout.read() if proc.poll() is not None else ""
+                proc.kill()
+                raise RuntimeError(f"symeterd demo did not serve the dashboard: {out[-2000:]}")
+            time.sleep(0.2)
+    try:
+        yield base, data / "symeter.sqlite", proc
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
