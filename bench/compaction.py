@@ -1,23 +1,40 @@
 """Compaction accuracy and latency against the simulator's truth (docs/compaction.md).
 
 The whole appliance runs headless: fake devices -> real drivers -> localization -> mapping ->
-compaction, on the virtual clock, with loads entered every 10 simulated seconds (the truth's
-mass brought in since the last entry). Scored at the end:
+compaction, on the virtual clock. First a *survey* (``--survey-s``, default ``SURVEY_S``, then
+on to the tractor's next reversal): the appliance maps the silo with no loads and no session,
+as in the field, where the map is kept between sessions (``--survey-s 0``: a cold start, the
+back of the silo is first seen while forage is laid on it). Then the session starts and the
+scenario's loads are timed from it; loads are entered every 10 simulated seconds (the truth's
+mass brought in since the last entry). Scored at the end, for the session:
 
 * ``pass_count_exact_pct``: cells away from tyre edges (truth count equal in the 3x3
   neighbourhood) that anyone drove over (truth or measured > 0), whose count is exact;
   "Away from tyre edges" therefore means at least about one cell (5 cm) from any edge of
-  the truth's pass pattern: RTK-fixed poses (1-2 cm) must then count exactly;
+  the truth's pass pattern: RTK-fixed poses (1-2 cm) must then count exactly. Truth = the
+  simulator's passes since the session start (which is at a reversal, so no traversal
+  straddles it);
 * ``pass_count_within1_pct``: all cells driven over, count within +-1;
 * ``pass_count_exact_pct_truth_poses``: the same as the first, with PassCounter fed the
   simulator's true poses instead of the localizer's (the counting rule alone; the gap to
   ``pass_count_exact_pct`` is localization error);
-* ``layer_thickness_rmse_m`` / ``settlement_rmse_m``: cells under the interior of the last
-  layer spread (1 m from its tapered ends, 0.3 m from the walls) that the lidar saw after the
-  spreading ended: measured loose thickness (peak - base) and settlement (peak - now) of
-  the current layer against the same quantities of the true surface (sampled every second);
+* ``layer_thickness_rmse_m`` / ``settlement_rmse_m``: the last load spread before the end.
+  Cells: the strip's interior (1 m from its tapered ends, ``ALERT_WALL_BAND_M`` from the walls)
+  where the map was fresh: the lidar observed the cell (``last_seen_ns`` advanced) before the
+  spreading began (its base was seen), and after it ended while the true surface was within
+  1 cm of its peak (its loose top was seen before the tyres packed it). Truth per cell: loose
+  thickness = true peak since the start - true surface before it; settlement = true peak - true
+  surface now. Measured: the current layer's thickness and settlement; a scored cell without a
+  layer (layer 0, unknown) counts its whole true value as error;
+* ``layer_thickness_rmse_m_truth_surface`` / ``settlement_rmse_m_truth_surface``: the same cells,
+  with a CompactionState fed the *true* surface of each cell at the map's observation times
+  (the layer rule alone, like the true poses for passes; the gap is the map's height error);
+  ``map_base_error_mean_rms_m`` / ``map_loose_top_error_mean_rms_m``: that height error (map -
+  truth) at the last observation before the spreading and at the loose-top observation;
+  ``layer_thickness_rmse_m_all_seen``: the previous definition (every interior cell with a
+  layer, seen after the spreading ended), for comparison;
 * ``density_error_pct``: measured bulk density (loads / mapped volume gain) against loads /
-  true volume gain;
+  true volume gain of the session;
 * ``update_latency_ms``: p95 of wall time from a pose entering the mapping queue to the
   first published snapshot that includes it.
 
@@ -28,7 +45,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import json
+import math
+import os
 import platform
 import tempfile
 import time
@@ -38,7 +58,7 @@ import numpy as np
 
 from symeterd.config import Config
 from symeterd.messages import FixType, Pose
-from symeterd.pipeline.compaction import PassCounter
+from symeterd.pipeline.compaction import ALERT_WALL_BAND_M, CompactionState, PassCounter
 from symeterd.sim.demo import FakeDevices, SimRunner, _wait_streaming
 from symeterd.sim.scenario import Simulation
 from symeterd.timebase import VirtualClock
@@ -49,6 +69,10 @@ TARGETS = {"pass_count_exact_pct": (">=", 98.0), "pass_count_within1_pct": (">="
 
 
 _Z3 = np.zeros(3)
+#: the appliance maps the silo this long before the session starts and the first load is
+#: tipped (the scenario's loads are shifted by it): the field case, where the map is kept
+#: between sessions, so the volume gain and the layers have their base
+SURVEY_S = 30.0
 
 
 def _edge_free(truth: np.ndarray) -> np.ndarray:
@@ -61,8 +85,15 @@ def _edge_free(truth: np.ndarray) -> np.ndarray:
     return same
 
 
+def _scored_job(spec, seconds: float, survey_s: float):
+    """Index of the last layer job whose spreading ends (nominally) a second before the end."""
+    idx = [i for i, j in enumerate(spec.layers) if j.t_start_s + j.duration_s <= seconds + survey_s - 1.0]
+    return idx[-1] if idx else None
+
+
 async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int = 1, load_every_s: float = 10.0,
-              data_dir: str | None = None, dump: str | None = None, overrides: dict | None = None) -> dict:
+              data_dir: str | None = None, dump: str | None = None, overrides: dict | None = None,
+              survey_s: float = SURVEY_S) -> dict:
     from symeterd.daemon import Daemon
 
     cfg = Config().replace(sim={"scenario": scenario, "seed": seed}, **(overrides or {}))
@@ -92,36 +123,70 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
 
     daemon.map_queue.put = put
     pub0 = daemon._publish
+    obs: dict = {}  # observation record per cell, filled at every publish (see score())
 
     def publish():
         pub0()
         snap = daemon.map_snapshot()
         if snap is not None and snap.pose is not None:
             pubs.append((time.perf_counter(), int(snap.pose.t_ns)))
+        if snap is not None and obs:
+            _observe(obs, snap)
         if dump and snap is not None:
             heights.append((int(snap.t_ns), np.asarray(snap.height_m, dtype=np.float32)))
 
     daemon._publish = publish
 
-    wall0 = time.monotonic()
+    wall0, cpu0 = time.monotonic(), time.process_time()
     await daemon.start()
     try:
         await _wait_streaming(daemon, clock)
-        await daemon.start_session()
         sim = Simulation(dcfg, seed=seed, t0_ns=clock.now_ns())
+        jobs0 = sim.spec.layers
+        if survey_s > 0:  # no loads while surveying (they are re-timed at the session start)
+            sim.spec = dataclasses.replace(sim.spec, layers=tuple(
+                dataclasses.replace(j, t_start_s=j.t_start_s + 1e6) for j in jobs0))
         runner = SimRunner(sim, devices, clock, backlog=daemon.pipeline_backlog)
         truth = sim.truth
         surf_t, surf = [], []
+        nc = sim.grid.nu * sim.grid.nv
+        obs.update(sim=sim, job=None, surf_t=surf_t, surf=surf, last_seen=np.zeros(nc, dtype=np.int64),
+                   first_s=np.full(nc, np.inf), top_true=np.full(nc, -np.inf), cur=np.full(nc, np.nan, np.float32),
+                   ideal=CompactionState(sim.grid, dcfg.compaction), session_t0_ns=None,
+                   base_err=np.full(nc, np.nan, np.float32), top_err=np.full(nc, np.nan, np.float32))
+        t = 0.0
+        if survey_s > 0:
+            while t < survey_s:
+                t = min(survey_s, t + 1.0)
+                await runner.run(t)
+                surf_t.append(t)
+                surf.append(truth.surface_z_grid())
+            # start the session at a reversal of the tractor: a traversal does not straddle it,
+            # so the truth's passes since then are the session's passes
+            sign0 = np.sign(truth.pose_history()["speed_mps"][-1])
+            while t < survey_s + 60.0 and np.sign(truth.pose_history()["speed_mps"][-1]) in (sign0, 0.0):
+                t = round(t + 0.1, 1)
+                await runner.run(t)
+            survey_s = t
+            sim.spec = dataclasses.replace(sim.spec, layers=tuple(
+                dataclasses.replace(j, t_start_s=j.t_start_s + survey_s) for j in jobs0))
+            await daemon.drain()
+        obs["job"] = _scored_job(sim.spec, seconds, survey_s)
+        await daemon.start_session()
+        obs["session_t0_ns"] = int(daemon._session_t0_ns)
+        obs["ideal"].reset_session(int(daemon._session_t0_ns))
+        obs["passes0"] = truth.passes_grid().astype(np.int32)  # the survey's passes are not the session's
         mass_entered = truth.mass_kg()
         v_truth0 = truth.volume_m3()
+        s0 = truth.surface_z_grid()
         loads_kg = 0.0
-        t = 0.0
-        while t < seconds:
-            t = min(seconds, t + 1.0)
+        t_end = survey_s + seconds
+        while t < t_end:
+            t = min(t_end, float(math.floor(t + 1.0)))
             await runner.run(t)
             surf_t.append(t)
             surf.append(truth.surface_z_grid())
-            if t % load_every_s < 1e-9 or t >= seconds:
+            if t % load_every_s < 1e-9 or t >= t_end:
                 m = truth.mass_kg()
                 if m - mass_entered > 1.0:
                     await daemon.drain()
@@ -133,10 +198,11 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
         snap = daemon.map_snapshot()
         fig = daemon._session_figures(snap) or {}
         out = score(sim, snap, np.array(surf_t), np.array(surf), loads_kg, truth.volume_m3() - v_truth0, fig,
-                    puts, pubs)
+                    puts, pubs, obs, s0)
         out.update({"bench": "compaction", "scenario": scenario, "seed": seed, "sim_seconds": seconds,
-                    "wall_seconds": round(time.monotonic() - wall0, 1), "machine": f"{platform.machine()} "
-                    f"{platform.processor() or ''} {__import__('os').cpu_count()} cpu".strip(),
+                    "survey_s": survey_s, "wall_seconds": round(time.monotonic() - wall0, 1),
+                    "cpu_seconds": round(time.process_time() - cpu0, 1), "machine": f"{platform.machine()} "
+                    f"{platform.processor() or ''} {os.cpu_count()} cpu".strip(),
                     "alerts": [a["kind"] for a in daemon.alert_status(snap)]})
         if dump:  # raw material for replaying PassCounter / CompactionState offline
             ok = [p for p in poses if np.all(np.isfinite(p.position_m))]
@@ -157,9 +223,53 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
         await devices.stop()
 
 
-def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs) -> dict:
+def _job_window_s(sim, i: int) -> tuple[float, float]:
+    """(start, end) of job ``i``'s spreading in simulation seconds, with the simulator's delay
+    (a load waits while the tractor is in the way)."""
+    j = sim.spec.layers[i]
+    t0 = j.t_start_s + sim._job_delay_s.get(i, 0.0)
+    return t0, t0 + j.duration_s
+
+
+def _observe(obs: dict, snap) -> None:
+    """At a publish: cells the lidar observed since the last one (``last_seen_ns`` advanced);
+    their first observation time, the highest true surface at an observation after the scored
+    job's spreading ended (was its loose top seen?), and a CompactionState fed the *true*
+    surface of each cell at its observation times (the layer rule alone, like true poses for
+    the passes)."""
+    sim = obs["sim"]
+    ls = np.asarray(snap.last_seen_ns, dtype=np.int64).reshape(-1)
+    new = ls > obs["last_seen"]
+    obs["last_seen"] = np.maximum(ls, obs["last_seen"])
+    if not new.any() or not obs["surf"]:
+        return
+    tau = (int(snap.t_ns) - sim.t0_ns) * 1e-9
+    k = max(0, int(np.searchsorted(obs["surf_t"], tau + 1e-9)) - 1)  # the truth sample at or before
+    z = obs["surf"][k].reshape(-1)
+    first = new & np.isinf(obs["first_s"])
+    obs["first_s"][first] = tau
+    ji = obs["job"]
+    if ji is not None:
+        hm = np.asarray(snap.height_m, dtype=np.float32).reshape(-1)
+        t_start, t_end = _job_window_s(sim, ji)  # the start without a delay not yet known: the earliest
+        if tau < t_start:  # the map's error at the base (the last observation before spreading)
+            obs["base_err"][new] = hm[new] - z[new]
+        known = ji in sim._job_delay_s or sim.spec.layers[ji].load_kg == 0
+        if known and tau >= t_end:
+            up = new & (z > obs["top_true"])  # ... and at the highest observed true surface after it
+            obs["top_true"][up] = z[up]
+            obs["top_err"][up] = hm[up] - z[up]
+    obs["cur"][new] = z[new]
+    obs["ideal"].on_surface(obs["cur"], int(snap.t_ns))
+
+
+def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs, obs=None, s0=None) -> dict:
     g = sim.grid
     truth_p = sim.truth.passes_grid().astype(np.int32)
+    t_sess = None
+    if obs and obs.get("passes0") is not None:
+        truth_p = truth_p - obs["passes0"]
+        t_sess = obs["session_t0_ns"]
     meas_p = np.asarray(snap.passes, dtype=np.int32)
     driven = (truth_p > 0) | (meas_p > 0)
     core = driven & _edge_free(truth_p)
@@ -170,37 +280,15 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs) -> 
     pc = PassCounter(g, sim.cfg.tractor)
     h = sim.truth.pose_history()
     for t_ns, p, q, v in zip(h["t_ns"], h["pos_enu"], h["quat_wxyz"], h["vel_enu"]):
+        if t_sess is not None and t_ns < t_sess:
+            continue
         pc.update(Pose(int(t_ns), p, q.astype(float), v.astype(float), _Z3, _Z3, FixType.RTK_FIXED))  # exact
     tpp = pc.passes.astype(np.int32)
     drv_t = (truth_p > 0) | (tpp > 0)
     core_t = drv_t & _edge_free(truth_p)
     exact_tp = float(100.0 * np.mean(tpp[core_t] == truth_p[core_t])) if core_t.any() else None
 
-    # layers: the last job that has finished spreading
-    th_rmse = st_rmse = None
-    n_layer_cells = 0
-    jobs = [j for j in sim.spec.layers if j.t_start_s + j.duration_s <= surf_t[-1] - 1.0]
-    if jobs:
-        job = jobs[-1]
-        U, V = g.cell_centres()
-        sel = (U >= job.u0_m + 1.0) & (U <= job.u1_m - 1.0) & (np.abs(V) <= g.width_m / 2 - 0.3)
-        before = surf_t < job.t_start_s
-        base_t = surf[before][-1] if before.any() else surf[0]
-        after = surf_t >= job.t_start_s
-        peak_t = surf[after].max(axis=0)
-        now_t = surf[-1]
-        t_end_ns = sim.t0_ns + int((job.t_start_s + job.duration_s) * 1e9)
-        ok = (sel & (np.asarray(snap.layer_index) >= 1) & (np.asarray(snap.last_seen_ns) >= t_end_ns)
-              & np.isfinite(snap.layer_thickness_m))
-        # the measured current layer must be this job's: as many layers as jobs over the cell
-        n_jobs = sum(((U >= j.u0_m) & (U <= j.u1_m)).astype(int) for j in jobs)
-        ok &= np.asarray(snap.layer_index) == n_jobs
-        n_layer_cells = int(ok.sum())
-        if n_layer_cells:
-            th_true = (peak_t - base_t)[ok]
-            st_true = (peak_t - now_t)[ok]
-            th_rmse = float(np.sqrt(np.mean((np.asarray(snap.layer_thickness_m)[ok] - th_true) ** 2)))
-            st_rmse = float(np.sqrt(np.mean((np.asarray(snap.settlement_m)[ok] - st_true) ** 2)))
+    lay = _score_layers(sim, snap, surf_t, surf, obs)
 
     dens_err = None
     meas_rho = fig.get("bulk_density_kg_m3")
@@ -223,16 +311,77 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs) -> 
             lat = float(np.percentile(lats, 95) * 1e3)
 
     r = lambda x, d: None if x is None else round(x, d)  # noqa: E731
+    gain = (snap.compaction or {}).get("volume_gain_m3")
     return {
         "pass_count_exact_pct": r(exact, 2), "pass_count_within1_pct": r(within1, 2),
         "pass_count_exact_pct_truth_poses": r(exact_tp, 2),
-        "layer_thickness_rmse_m": r(th_rmse, 4), "settlement_rmse_m": r(st_rmse, 4),
+        "layer_thickness_rmse_m": r(lay["th"], 4), "settlement_rmse_m": r(lay["st"], 4),
         "density_error_pct": r(dens_err, 2), "update_latency_ms": r(lat, 1),
-        "cells_driven": int(driven.sum()), "cells_edge_free": int(core.sum()), "layer_cells_scored": n_layer_cells,
+        "layer_thickness_rmse_m_truth_surface": r(lay["th_ideal"], 4),
+        "settlement_rmse_m_truth_surface": r(lay["st_ideal"], 4),
+        "layer_thickness_bias_m": r(lay["bias"], 4),
+        "layer_thickness_rmse_m_all_seen": r(lay["th_all"], 4),
+        "map_base_error_mean_rms_m": [r(x, 4) for x in lay["base_err"]],
+        "map_loose_top_error_mean_rms_m": [r(x, 4) for x in lay["top_err"]],
+        "cells_driven": int(driven.sum()), "cells_edge_free": int(core.sum()),
+        "layer_cells_strip": lay["n_strip"], "layer_cells_scored": lay["n"], "layer_cells_all_seen": lay["n_all"],
         "loads_t": round(loads_kg / 1000.0, 3), "measured_density_kg_m3": r(meas_rho, 1),
-        "truth_density_kg_m3": r(true_rho, 1), "coverage_target": r((snap.compaction or {}).get("coverage_target"), 4),
+        "truth_density_kg_m3": r(true_rho, 1), "volume_gain_m3": r(gain, 3), "truth_gain_m3": r(truth_gain_m3, 3),
+        "coverage_target": r((snap.compaction or {}).get("coverage_target"), 4),
         "max_passes_truth": int(truth_p.max()), "max_passes_measured": int(meas_p.max()),
     }
+
+
+def _score_layers(sim, snap, surf_t, surf, obs) -> dict:
+    """Layer thickness and settlement of the last job that has finished spreading.
+
+    Scored cells ("the map was fresh"): the strip's interior (1 m from its tapered ends along
+    u, ``ALERT_WALL_BAND_M`` from the walls), whose surface the lidar observed before the
+    spreading began (the layer's base was seen) and at least once after it ended while the true
+    surface was still within 1 cm of its peak (the loose top was seen before the tyres packed
+    it). Truth: loose thickness = true peak after the start - true surface before the start;
+    settlement = true peak - true surface now. Measured: the current layer's thickness and
+    settlement; a cell whose current layer is missing (layer 0) or unknown counts with the
+    true value as its error.
+    """
+    out = {"base_err": (None, None), "top_err": (None, None), "th": None, "st": None, "th_ideal": None, "st_ideal": None, "bias": None, "th_all": None,
+           "n": 0, "n_all": 0, "n_strip": 0}
+    ji = None if obs is None else obs.get("job")
+    if ji is None:
+        return out
+    t0, t1 = _job_window_s(sim, ji)
+    if t1 > surf_t[-1] - 1.0 or (sim.spec.layers[ji].load_kg > 0 and ji not in sim._job_delay_s):
+        return out  # not finished (a late load)
+    job = sim.spec.layers[ji]
+    g = sim.grid
+    U, V = (a.reshape(-1) for a in g.cell_centres())
+    sel = (U >= job.u0_m + 1.0) & (U <= job.u1_m - 1.0) & (np.abs(V) <= g.width_m / 2 - ALERT_WALL_BAND_M) & \
+        g.inside_mask().reshape(-1)
+    S = surf.reshape(len(surf), -1)
+    before = surf_t < t0
+    base_t = S[before][-1] if before.any() else S[0]
+    peak_t = S[surf_t >= t0].max(axis=0)
+    th_true, st_true = peak_t - base_t, peak_t - S[-1]
+    fresh = sel & (obs["first_s"] < t0) & (obs["top_true"] >= peak_t - 0.01)
+    th = np.asarray(snap.layer_thickness_m, dtype=float).reshape(-1)
+    st = np.asarray(snap.settlement_m, dtype=float).reshape(-1)
+    li = np.asarray(snap.layer_index).reshape(-1)
+    has = (li >= 1) & np.isfinite(th)
+    e_th = np.where(has, th - th_true, -th_true)
+    e_st = np.where(has & np.isfinite(st), st - st_true, -st_true)
+    ideal = obs["ideal"]
+    ih = (ideal.layer_index >= 1) & np.isfinite(ideal.thickness())
+    ie_th = np.where(ih, ideal.thickness() - th_true, -th_true)
+    ie_st = np.where(ih, np.nan_to_num(ideal.settlement()) - st_true, -st_true)
+    rms = lambda e, m: float(np.sqrt(np.mean(e[m] ** 2))) if m.any() else None  # noqa: E731
+    all_seen = sel & has & (obs["last_seen"] >= sim.t0_ns + int(t1 * 1e9))
+    for k in ("base_err", "top_err"):  # the map's height error at those observations (scored cells)
+        e = obs[k][fresh]
+        out[k] = (float(np.nanmean(e)), float(np.sqrt(np.nanmean(e ** 2)))) if np.isfinite(e).any() else (None, None)
+    out.update(th=rms(e_th, fresh), st=rms(e_st, fresh), th_ideal=rms(ie_th, fresh), st_ideal=rms(ie_st, fresh),
+               bias=float(np.mean(e_th[fresh])) if fresh.any() else None, th_all=rms(e_th, all_seen),
+               n=int(fresh.sum()), n_all=int(all_seen.sum()), n_strip=int(sel.sum()))
+    return out
 
 
 def targets_met(out: dict) -> dict:
@@ -248,9 +397,14 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=150.0)
     ap.add_argument("--scenario", default="filling-day")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--survey-s", type=float, default=SURVEY_S, help="mapping before the session (0: cold start)")
+    ap.add_argument("--estimator", choices=("simple", "eskf"), help="[localization] estimator (default: config's)")
     ap.add_argument("--dump", help="write poses, published heights and truth to this .npz (debugging)")
     args = ap.parse_args()
-    out = asyncio.run(run(args.seconds, args.scenario, args.seed, dump=args.dump))
+    ov = {"localization": {"estimator": args.estimator}} if args.estimator else None
+    out = asyncio.run(run(args.seconds, args.scenario, args.seed, dump=args.dump, overrides=ov,
+                          survey_s=args.survey_s))
+    out["estimator"] = args.estimator or Config().localization.estimator
     out["targets_met"] = targets_met(out)
     print(json.dumps(out))
 

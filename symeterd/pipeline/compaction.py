@@ -332,6 +332,17 @@ class CompactionState:
         # points (docs/mapping.md), and a false "too thick" there teaches the driver to ignore alarms.
         _, v = grid.cell_centres()
         self._alert_zone = self._inside & (np.abs(v).reshape(-1) < grid.width_m / 2 - ALERT_WALL_BAND_M)
+        # The same band in the volume gain: wall tops read as forage there (docs/compaction.md,
+        # "volume gain"), so a band cell's gain is the mean gain of the next band inwards in its
+        # row (columns per side: band and reference)
+        d_wall = grid.width_m / 2 - np.abs(v[0])  # distance of each column from its wall face
+        inside_col = self._inside.reshape(grid.nu, grid.nv).any(axis=0)
+        self._gain_cols = []
+        for side in (v[0] < 0, v[0] > 0):
+            band = np.flatnonzero(side & inside_col & (d_wall < ALERT_WALL_BAND_M))
+            ref = np.flatnonzero(side & inside_col & (d_wall >= ALERT_WALL_BAND_M) & (d_wall < 2 * ALERT_WALL_BAND_M))
+            if band.size and ref.size:
+                self._gain_cols.append((band, ref))
         self.reset_layers()
 
     def reset_layers(self) -> None:
@@ -545,9 +556,20 @@ class CompactionState:
 
     def volume_gain_m3(self) -> float:
         """Mapped volume gained this session: sum over cells seen since the session began of
-        (surface now - surface when first seen in the session), inside the walls."""
+        (surface now - surface when first seen in the session), inside the walls. A cell in the
+        wall band (``ALERT_WALL_BAND_M`` from a wall face) counts the mean gain of the band next
+        to it inwards in its row (the wall's top and face leak into its own surface); without a
+        seen reference cell in that row it counts its own."""
         ok = self._inside & np.isfinite(self.session_base) & np.isfinite(self.height)
-        return float((self.height[ok].astype(np.float64) - self.session_base[ok]).sum() * self.grid.cell_area_m2)
+        gain = np.where(ok, self.height.astype(np.float64) - self.session_base, np.nan).reshape(self.grid.nu, self.grid.nv)
+        for band, ref in self._gain_cols:
+            r = gain[:, ref]
+            n = np.isfinite(r).sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                mean = np.where(n > 0, np.nansum(r, axis=1) / np.maximum(n, 1), np.nan)
+            b = gain[:, band]
+            gain[:, band] = np.where(np.isfinite(b) & np.isfinite(mean)[:, None], mean[:, None], b)
+        return float(np.nansum(gain) * self.grid.cell_area_m2)
 
     def loose_volume_m3(self) -> float:
         """Loose (peak) volume of the layers started this session, inside the walls."""
@@ -633,7 +655,7 @@ class CompactionState:
         cur = self.layer_passes[seen & (self.layer_index >= 1)]
         n_layers = self._closed_n + int(cur.size)
         mean_passes = (self._closed_passes + int(cur.sum())) / n_layers if n_layers else None
-        th = self.thickness()[seen & (self.layer_index >= 1)]
+        th = self.thickness()[seen & self._alert_zone & (self.layer_index >= 1)]  # not the wall band
         return {
             "target_passes": cfg.target_passes, "max_layer_m": cfg.max_layer_m,
             "coverage_target": done / n_seen if n_seen else None,

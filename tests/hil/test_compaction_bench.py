@@ -1,14 +1,16 @@
 """Compaction scored against the simulator's truth on a short filling-day run (the whole
-appliance headless, bench/compaction.py). Issue-7 targets: pass_count_exact_pct >= 98,
+appliance headless, bench/compaction.py: a survey of the silo, then a 75 s session with the
+first load tipped and spread). Issue-7 targets: pass_count_exact_pct >= 98,
 pass_count_within1_pct >= 99, layer_thickness_rmse_m <= 0.02, settlement_rmse_m <= 0.015,
 density_error_pct <= 5, update_latency_ms <= 500 (docs/benchmarks.md, "Compaction").
 
-The floors below are the round-2 figures of this 75 s run with margin for the run-to-run
-spread: exact 93.1-93.8 %, within one 99.3-99.4 %, the counting rule on true poses 99.9 %,
-settlement 0.036-0.037 m. Layer thickness (0.044 m before, 0.086 m with the elevation-map and
-simulator changes of the same round) and density (33-37 %, now 88 %) follow the elevation
-map's accuracy in the freshly spread strip (docs/benchmarks.md, "Compaction"); their floors
-only catch a collapse. The counting rule itself is held to the target (on true poses). The
+The floors below are this round's figures of this run with margin for the run-to-run spread
+(simple localizer): exact 98.1-98.5 %, within one 99.1-99.2 %, the counting rule on true poses
+99.9 %; the layer rule fed the true surface at the map's observation times 0.007-0.015 m
+(thickness) and 0.016-0.033 m (settlement, which includes packing after the last
+observation); with the map's heights 0.083-0.084 m and 0.033-0.041 m, density 17-18 %. Those
+three follow the elevation map's height error at the observations (docs/benchmarks.md), so
+their floors only catch a collapse; the rules themselves are held near the targets. The
 latency is reported by the bench, not asserted here: it is wall time on a shared machine."""
 
 from __future__ import annotations
@@ -40,17 +42,20 @@ def test_update_latency_is_measured(scores):
 def test_pass_counts_against_truth(scores):
     assert scores["cells_driven"] > 10_000 and scores["cells_edge_free"] > 10_000
     assert scores["pass_count_exact_pct_truth_poses"] >= 99.5  # the counting rule: the issue's target
-    assert scores["pass_count_exact_pct"] >= 90.0
-    assert scores["pass_count_within1_pct"] >= 98.0
+    assert scores["pass_count_exact_pct"] >= 96.0
+    assert scores["pass_count_within1_pct"] >= 98.5
 
 
 def test_layer_thickness_and_settlement_against_truth(scores):
-    assert scores["layer_cells_scored"] > 1000
-    assert scores["layer_thickness_rmse_m"] <= 0.12
-    assert scores["settlement_rmse_m"] <= 0.05
+    # the map was fresh (base and loose top observed) on most of the strip's interior
+    assert scores["layer_cells_scored"] > 0.8 * scores["layer_cells_strip"] > 10_000
+    assert scores["layer_thickness_rmse_m_truth_surface"] <= 0.025  # the layer rule
+    assert scores["settlement_rmse_m_truth_surface"] <= 0.045
+    assert scores["layer_thickness_rmse_m"] <= 0.11
+    assert scores["settlement_rmse_m"] <= 0.055
 
 
 def test_density_from_loads_and_the_thick_layer_alert(scores):
     assert scores["loads_t"] > 1.0
-    assert scores["density_error_pct"] is not None and scores["density_error_pct"] <= 100.0
+    assert scores["density_error_pct"] is not None and scores["density_error_pct"] <= 30.0
     assert "thick_layer" in scores["alerts"]  # the simulator spreads 0.3 m, twice the maximum

@@ -228,3 +228,36 @@ def test_volume_gain_baseline_of_a_cell_first_seen_on_a_mound_that_goes():
     area = GRID.cell_area_m2
     # the mound cells count from the surface under the mound, the settled ones from first sight
     assert cs.volume_gain_m3() == pytest.approx(-0.05 * d.size * area, abs=1e-6)
+
+
+FINE = geo.SiloGrid.from_config(SiloConfig(length_m=2.0, width_m=2.0, cell_m=0.1, margin_m=0.5,
+                                           axis_azimuth_deg=90.0, floor_slope_pct=0.0))
+
+
+def test_volume_gain_in_the_wall_band_is_the_gain_next_to_it():
+    cs = CompactionState(FINE, CompactionConfig())
+    U, V = (a.reshape(-1) for a in FINE.cell_centres())
+    inside = FINE.inside_mask().reshape(-1)
+    band = inside & (np.abs(V) > FINE.width_m / 2 - ALERT_WALL_BAND_M)
+    h = np.where(inside, 1.0, np.nan)
+    h[band & (V > 0)] = 2.2  # the right band reads the wall's top at the session start ...
+    cs.on_surface(h, 0)
+    cs.reset_session(0)
+    h = np.where(inside, 1.2, np.nan)  # a 0.2 m layer everywhere
+    h[band & (V > 0)] = 1.2  # ... and the forage later; the left band reads the wall face
+    h[band & (V < 0)] = 1.9
+    cs.on_surface(h, 100 * S)
+    area = FINE.cell_area_m2
+    assert cs.volume_gain_m3() == pytest.approx(0.2 * inside.sum() * area, rel=1e-5)
+    assert cs.summary(100 * S)["mean_layer_thickness_m"] == pytest.approx(0.2, abs=1e-6)  # band cells left out
+    # a row whose inner neighbours were never seen: its band cells count their own gain
+    row = inside & (np.abs(U - 0.55) < 0.01)
+    h2 = h.copy()
+    h2[row & ~band] = np.nan
+    cs2 = CompactionState(FINE, CompactionConfig())
+    cs2.on_surface(np.where(np.isfinite(h2), 1.0, np.nan), 0)
+    cs2.reset_session(0)
+    cs2.on_surface(h2, 100 * S)
+    others = inside & ~row
+    own = (1.9 - 1.0) * (row & band & (V < 0)).sum() + 0.2 * (row & band & (V > 0)).sum()
+    assert cs2.volume_gain_m3() == pytest.approx((0.2 * others.sum() + own) * area, rel=1e-5)
