@@ -214,7 +214,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                      sim_t0_ns=sim.t0_ns, loads_kg=loads_kg, truth_gain=truth.volume_m3() - v_truth0,
                      session_t0_ns=int(daemon._session_t0_ns or 0), last_seen_ns=np.asarray(snap.last_seen_ns),
                      layer_index=np.asarray(snap.layer_index), layer_thickness_m=np.asarray(snap.layer_thickness_m),
-                     settlement_m=np.asarray(snap.settlement_m))
+                     settlement_m=np.asarray(snap.settlement_m), truth_passes0=obs.get("passes0", 0))
             sim.save_truth(str(dump) + ".truth.npz")
         await daemon.stop_session()
         return out

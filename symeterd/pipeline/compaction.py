@@ -343,6 +343,9 @@ class CompactionState:
             ref = np.flatnonzero(side & inside_col & (d_wall >= ALERT_WALL_BAND_M) & (d_wall < 2 * ALERT_WALL_BAND_M))
             if band.size and ref.size:
                 self._gain_cols.append((band, ref))
+        # loose volume: the band's layers are those of the rest of its row (same share per row)
+        zone_cols = inside_col & (d_wall >= ALERT_WALL_BAND_M)
+        self._band_scale = float(inside_col.sum() / zone_cols.sum()) if zone_cols.any() else 1.0
         self.reset_layers()
 
     def reset_layers(self) -> None:
@@ -379,7 +382,7 @@ class CompactionState:
         self.session_base = self.height.copy()  # volume-gain baseline (NaN: first seen later)
         self._late_base = np.zeros(nc, dtype=np.uint8)  # 1: baseline = a sighting after the start; 2: its lowest
         self.session_t0_ns = int(t_ns)
-        self._loose_closed_session = 0.0  # Σ loose thickness of this session's closed layers (m, inside)
+        self._loose_closed_session = 0.0  # Σ loose thickness of this session's closed layers (m, off the band)
         self.packing_s = 0.0
         self._last_pose_ns: int | None = None
         self.new_thick_ns = 0  # last time a new layer started thicker than the maximum
@@ -474,7 +477,7 @@ class CompactionState:
         real = k >= 1
         self._closed_n += int(real.sum())
         self._closed_passes += int(self.layer_passes[c][real].sum())
-        sess = real & (self.layer_start_ns[c] >= self.session_t0_ns) & self._inside[c]
+        sess = real & (self.layer_start_ns[c] >= self.session_t0_ns) & self._alert_zone[c]
         self._loose_closed_session += float(np.nansum(loose[sess]))
         self.base[c] = self.low[c]
         self.peak[c] = self.low[c] = h[c]
@@ -498,7 +501,7 @@ class CompactionState:
         loose = self._h_loose[slot, c].astype(np.float32)
         peak = self.base[c] + settle  # the closed layer's low was our base
         real = j >= 1
-        sess = real & (self._h_start_s[slot, c] >= self._rel_s(self.session_t0_ns)) & self._inside[c]
+        sess = real & (self._h_start_s[slot, c] >= self._rel_s(self.session_t0_ns)) & self._alert_zone[c]
         self._loose_closed_session -= float(np.nansum(loose[sess]))
         self._closed_n -= int(real.sum())
         self._closed_passes -= int(self._h_passes[slot, c][real].astype(np.int64).sum())
@@ -572,11 +575,13 @@ class CompactionState:
         return float(np.nansum(gain) * self.grid.cell_area_m2)
 
     def loose_volume_m3(self) -> float:
-        """Loose (peak) volume of the layers started this session, inside the walls."""
+        """Loose (peak) volume of the layers started this session, inside the walls: summed
+        away from the wall band and scaled to the full width (the band's "layers" are partly
+        wall tops; the layers there are those of the rest of the row)."""
         a = self.grid.cell_area_m2
-        cur = self._inside & (self.layer_index >= 1) & (self.layer_start_ns >= self.session_t0_ns)
+        cur = self._alert_zone & (self.layer_index >= 1) & (self.layer_start_ns >= self.session_t0_ns)
         v = float(np.nansum(self.thickness()[cur].astype(np.float64))) + self._loose_closed_session
-        return v * a
+        return v * a * self._band_scale
 
     def alerts(self, t_ns: int) -> list[dict]:
         """Active compaction conditions: ``thick_layer`` and ``not_packed`` (area, centre)."""

@@ -261,3 +261,20 @@ def test_volume_gain_in_the_wall_band_is_the_gain_next_to_it():
     others = inside & ~row
     own = (1.9 - 1.0) * (row & band & (V < 0)).sum() + 0.2 * (row & band & (V > 0)).sum()
     assert cs2.volume_gain_m3() == pytest.approx((0.2 * others.sum() + own) * area, rel=1e-5)
+
+
+def test_loose_volume_leaves_the_wall_band_out_and_scales_to_the_width():
+    cs = CompactionState(FINE, CompactionConfig())
+    _, V = (a.reshape(-1) for a in FINE.cell_centres())
+    inside = FINE.inside_mask().reshape(-1)
+    band = inside & (np.abs(V) > FINE.width_m / 2 - ALERT_WALL_BAND_M)
+    cs.on_surface(np.where(inside, 1.0, np.nan), 0)
+    cs.reset_session(0)
+    h = np.where(inside, 1.1, np.nan)
+    h[band] = 1.8  # wall tops: a "0.8 m layer" in the band
+    cs.on_surface(h, 100 * S)
+    assert cs.loose_volume_m3() == pytest.approx(0.1 * inside.sum() * FINE.cell_area_m2, rel=1e-5)
+    h[~band & inside] = 1.3  # a second layer, after the growth window: the first is closed
+    cs.on_surface(h, 300 * S)
+    assert (cs.layer_index[inside & ~band] == 2).all()
+    assert cs.loose_volume_m3() == pytest.approx(0.3 * inside.sum() * FINE.cell_area_m2, rel=1e-5)
