@@ -29,6 +29,8 @@ mass brought in since the last entry). Scored at the end, for the session:
 * ``layer_thickness_rmse_m_truth_surface`` / ``settlement_rmse_m_truth_surface``: the same cells,
   with a CompactionState fed the *true* surface of each cell at the map's observation times
   (the layer rule alone, like the true poses for passes; the gap is the map's height error);
+  ``layer_cells_scored_without_layer``: scored cells showing no layer at the end (the map kept
+  the old height although it observed the cell), ``map_error_now_on_those_m`` their map - truth;
   ``map_base_error_mean_rms_m`` / ``map_loose_top_error_mean_rms_m``: that height error (map -
   truth) at the last observation before the spreading and at the loose-top observation;
   ``layer_thickness_rmse_m_all_seen``: the previous definition (every interior cell with a
@@ -324,6 +326,8 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs, obs
         "map_base_error_mean_rms_m": [r(x, 4) for x in lay["base_err"]],
         "map_loose_top_error_mean_rms_m": [r(x, 4) for x in lay["top_err"]],
         "cells_driven": int(driven.sum()), "cells_edge_free": int(core.sum()),
+        "layer_cells_scored_without_layer": lay["n_no_layer"],
+        "map_error_now_on_those_m": r(lay["no_layer_err"], 4),
         "layer_cells_strip": lay["n_strip"], "layer_cells_scored": lay["n"], "layer_cells_all_seen": lay["n_all"],
         "loads_t": round(loads_kg / 1000.0, 3), "measured_density_kg_m3": r(meas_rho, 1),
         "truth_density_kg_m3": r(true_rho, 1), "volume_gain_m3": r(gain, 3), "truth_gain_m3": r(truth_gain_m3, 3),
@@ -344,7 +348,7 @@ def _score_layers(sim, snap, surf_t, surf, obs) -> dict:
     settlement; a cell whose current layer is missing (layer 0) or unknown counts with the
     true value as its error.
     """
-    out = {"base_err": (None, None), "top_err": (None, None), "th": None, "st": None, "th_ideal": None, "st_ideal": None, "bias": None, "th_all": None,
+    out = {"n_no_layer": 0, "no_layer_err": None, "base_err": (None, None), "top_err": (None, None), "th": None, "st": None, "th_ideal": None, "st_ideal": None, "bias": None, "th_all": None,
            "n": 0, "n_all": 0, "n_strip": 0}
     ji = None if obs is None else obs.get("job")
     if ji is None:
@@ -378,6 +382,11 @@ def _score_layers(sim, snap, surf_t, surf, obs) -> dict:
     for k in ("base_err", "top_err"):  # the map's height error at those observations (scored cells)
         e = obs[k][fresh]
         out[k] = (float(np.nanmean(e)), float(np.sqrt(np.nanmean(e ** 2)))) if np.isfinite(e).any() else (None, None)
+    # scored cells the lidar saw after the spreading that show no layer: the map kept the old height
+    out["n_no_layer"] = int((fresh & ~has).sum())
+    hm = np.asarray(snap.height_m, dtype=float).reshape(-1)
+    nl = fresh & ~has & np.isfinite(hm)
+    out["no_layer_err"] = float(np.mean(hm[nl] - S[-1][nl])) if nl.any() else None
     out.update(th=rms(e_th, fresh), st=rms(e_st, fresh), th_ideal=rms(ie_th, fresh), st_ideal=rms(ie_st, fresh),
                bias=float(np.mean(e_th[fresh])) if fresh.any() else None, th_all=rms(e_th, all_seen),
                n=int(fresh.sum()), n_all=int(all_seen.sum()), n_strip=int(sel.sum()))

@@ -5,10 +5,10 @@ pass_count_within1_pct >= 99, layer_thickness_rmse_m <= 0.02, settlement_rmse_m 
 density_error_pct <= 5, update_latency_ms <= 500 (docs/benchmarks.md, "Compaction").
 
 The floors below are this round's figures of this run with margin for the run-to-run spread
-(simple localizer): exact 98.1-98.5 %, within one 99.1-99.2 %, the counting rule on true poses
+(simple localizer): exact 97.8-98.5 %, within one 99.1-99.2 %, the counting rule on true poses
 99.9 %; the layer rule fed the true surface at the map's observation times 0.007-0.015 m
 (thickness) and 0.016-0.033 m (settlement, which includes packing after the last
-observation); with the map's heights 0.083-0.084 m and 0.033-0.041 m, density 17-18 %. Those
+observation); with the map's heights 0.083-0.092 m and 0.033-0.041 m, density 16.7-17.9 %. Those
 three follow the elevation map's height error at the observations (docs/benchmarks.md), so
 their floors only catch a collapse; the rules themselves are held near the targets. The
 latency is reported by the bench, not asserted here: it is wall time on a shared machine."""
