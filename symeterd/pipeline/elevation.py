@@ -55,6 +55,8 @@ from .scan_points import Points
 
 _NO_SCAN = -(1 << 30)
 SPAN_WEIGHT = 0.5
+#: side of the square tiles (cells) whose changes are tracked for incremental read-outs
+TILE_CELLS = 32
 
 
 class ElevationGrid:
@@ -82,8 +84,11 @@ class ElevationGrid:
         self.wall_tol_m = float(wall_tol_m)
         self.envelope_tol_m = float(envelope_tol_m)
         self._nc = grid.nu * grid.nv
-        self._band_ref = self._make_band_ref().astype(np.int32)
-        self._is_band = self._band_ref >= 0
+        ref = self._make_band_ref()
+        self._is_band = ref >= 0
+        self._band_cells = np.flatnonzero(self._is_band)  # sorted: looked up by searchsorted
+        self._band_ref_c = ref[self._band_cells].astype(np.int32)
+        self.dirty_halo_cells = 0  # see _mark_dirty (the mapper sets its gap-fill reach)
         self._ua, self._va = grid.u_axis, grid.v_axis
         self._inv_c = 1.0 / grid.cell_m
         self.reset()
@@ -92,8 +97,10 @@ class ElevationGrid:
         self._queue = []
         nc = self._nc
         f32 = np.float32
-        self._h = np.full(nc, np.nan, dtype=np.float64)
-        self._var = np.full(nc, np.nan, dtype=np.float64)
+        # float32 layers: heights in the silo are metres above the floor (< 10 m), where float32
+        # resolves 1 µm; variances need only relative precision. The arithmetic is float64.
+        self._h = np.full(nc, np.nan, dtype=f32)
+        self._var = np.full(nc, np.nan, dtype=f32)
         self._count = np.zeros(nc, dtype=np.int32)
         self._zmin = np.full(nc, np.nan, dtype=f32)
         self._zmax = np.full(nc, np.nan, dtype=f32)
@@ -105,10 +112,14 @@ class ElevationGrid:
         self._p_count = np.zeros(nc, dtype=np.int32)
         self._p_min = np.full(nc, np.inf, dtype=f32)
         self._p_max = np.full(nc, -np.inf, dtype=f32)
-        # latest departure seen in each cell (pending or re-learnt): scan number, step, variance
-        self._dep_scan = np.full(nc, _NO_SCAN, dtype=np.int32)
+        # latest departure of each cell (pending or re-learnt): its last scan number, how many
+        # scans before that it began (capped at 255), step and variance
+        self._dep_hi = np.full(nc, _NO_SCAN, dtype=np.int32)
+        self._dep_span = np.zeros(nc, dtype=np.uint8)
         self._dep_d = np.zeros(nc, dtype=f32)
         self._dep_var = np.zeros(nc, dtype=f32)
+        g = self.grid
+        self.dirty_tiles = np.ones((-(-g.nu // TILE_CELLS), -(-g.nv // TILE_CELLS)), dtype=bool)
         self.scans = 0
         self.points_fused = 0
         self.points_outside = 0
@@ -121,7 +132,8 @@ class ElevationGrid:
         """Bytes held by the per-cell state (the grid's memory)."""
         return sum(a.nbytes for a in (self._h, self._var, self._count, self._zmin, self._zmax, self._last,
                                       self._p_sw, self._p_swz, self._p_n, self._p_count, self._p_min, self._p_max,
-                                      self._dep_scan, self._dep_d, self._dep_var, self._band_ref, self._is_band))
+                                      self._dep_hi, self._dep_span, self._dep_d, self._dep_var, self._band_cells,
+                                      self._band_ref_c, self._is_band, self.dirty_tiles))
 
     def _make_band_ref(self) -> np.ndarray:
         """Flat index of each wall-band cell's reference interior cell, −1 off the band."""
@@ -151,14 +163,17 @@ class ElevationGrid:
 
     @property
     def wall_band_mask(self) -> np.ndarray:
-        return (self._band_ref >= 0).reshape(self.grid.nu, self.grid.nv)
+        return self._is_band.reshape(self.grid.nu, self.grid.nv)
 
     # ------------------------------------------------------------------ fusion
     #
-    # One scan = one pass over its points: the cell of every point (flat index), one stable
-    # sort by cell, per-cell sums with one ``reduceat`` over a stacked (3, N) array, then the
-    # cell update vectorised over the touched cells only. The departure / pending / support
-    # logic runs only when some cell of the scan departs.
+    # One batch of scans = one pass over its points: the cell of every point (flat index), one
+    # stable sort by (cell, scan), per-(cell, scan) sums with one ``reduceat`` over a stacked
+    # array, then the per-cell decision vectorised over the touched cells (no per-scan replay):
+    # each (cell, scan) mean is tested against the cell's estimate at the start of the batch;
+    # consistent scans are fused with their summed weights; the *trailing* departing scans (after
+    # the cell's last consistent scan of the batch) are the change evidence; departing scans
+    # followed by a consistent one are dropped (what the scan-by-scan rule did with them).
 
     def update(self, points: Points) -> int:
         """Fuse one scan's points; returns how many points were fused into estimates (with
@@ -177,22 +192,25 @@ class ElevationGrid:
 
     def _fuse_batch(self, batch: list[Points]) -> int:
         sc0 = self.scans + 1
-        self.scans += len(batch)
-        batch = [p for p in batch if p.xyz_site.shape[0]]
-        if not batch:
+        nb = len(batch)
+        self.scans += nb
+        used = [(i, p) for i, p in enumerate(batch) if p.xyz_site.shape[0]]
+        if not used:
             return 0
-        if len(batch) == 1:
-            p = batch[0]
-            xyz, var, t = p.xyz_site, np.asarray(p.var_z, dtype=np.float64), np.asarray(p.t_ns, dtype=np.int64)
-            vp = np.zeros(var.shape) if p.var_pose is None else np.asarray(p.var_pose, dtype=np.float64)
+        if len(used) == 1:
+            i, p = used[0]
+            xyz, var, t = p.xyz_site, p.var_z, p.t_ns
+            vp = p.var_pose
             sc = None
+            sc0 += i
+            nb = 1
         else:
-            xyz = np.concatenate([p.xyz_site for p in batch])
-            var = np.concatenate([p.var_z for p in batch]).astype(np.float64, copy=False)
-            t = np.concatenate([p.t_ns for p in batch]).astype(np.int64, copy=False)
-            vp = np.concatenate([np.zeros(len(p)) if p.var_pose is None else p.var_pose for p in batch])
-            sizes = [len(p) for p in batch]
-            sc = np.repeat(np.arange(len(batch), dtype=np.int64), sizes)
+            xyz = np.concatenate([p.xyz_site for _, p in used])
+            var = np.concatenate([p.var_z for _, p in used])
+            t = np.concatenate([p.t_ns for _, p in used])
+            vp = (None if all(p.var_pose is None for _, p in used) else
+                  np.concatenate([np.zeros(len(p)) if p.var_pose is None else p.var_pose for _, p in used]))
+            sc = np.repeat(np.array([i for i, _ in used], dtype=np.int64), [len(p) for _, p in used])
         npt = xyz.shape[0]
         x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
         fu = (x * self._ua[0] + y * self._ua[1] - self.grid.u0_m) * self._inv_c
@@ -204,6 +222,8 @@ class ElevationGrid:
         self.points_outside += npt - n_ok
         if n_ok == 0:
             return 0
+        if vp is None:
+            vp = np.zeros(npt)
         if n_ok < npt:
             idx = np.flatnonzero(ok)
             fu, fv, z, var, vp, t = fu[idx], fv[idx], z[idx], var[idx], vp[idx], t[idx]
@@ -212,23 +232,26 @@ class ElevationGrid:
         flat = fu.astype(np.int64) * self.grid.nv + fv.astype(np.int64)  # fu, fv >= 0: trunc = floor
         band = self._is_band[flat]
         if not band.any():
-            return self._reduce_and_fuse(flat, z, var, vp, t, sc, sc0, len(batch), False)
+            return self._reduce_and_fuse(flat, z, var, vp, t, sc, sc0, nb, False)
         # interior cells first, so the wall band below compares with this batch's interior
         fused = 0
-        if not band.all():
-            inn = ~band
+        inn = ~band
+        if inn.any():
             fused += self._reduce_and_fuse(flat[inn], z[inn], var[inn], vp[inn], t[inn],
-                                           None if sc is None else sc[inn], sc0, len(batch), False)
+                                           None if sc is None else sc[inn], sc0, nb, False)
         return fused + self._reduce_and_fuse(flat[band], z[band], var[band], vp[band], t[band],
-                                             None if sc is None else sc[band], sc0, len(batch), True)
+                                             None if sc is None else sc[band], sc0, nb, True)
 
     @staticmethod
-    def _starts(flat: np.ndarray) -> np.ndarray:
-        brk = np.flatnonzero(flat[1:] != flat[:-1])
+    def _starts(key: np.ndarray) -> np.ndarray:
+        brk = np.flatnonzero(key[1:] != key[:-1])
         starts = np.empty(brk.size + 1, dtype=np.intp)
         starts[0] = 0
         np.add(brk, 1, out=starts[1:])
         return starts
+
+    def _band_ref(self, flat: np.ndarray) -> np.ndarray:
+        return self._band_ref_c[np.searchsorted(self._band_cells, flat)]
 
     def _band_keep(self, flat: np.ndarray, z: np.ndarray, var: np.ndarray, starts: np.ndarray) -> np.ndarray:
         """Lower-envelope rule for wall-band points (module docstring)."""
@@ -236,8 +259,8 @@ class ElevationGrid:
         zmin_pt = np.repeat(np.minimum.reduceat(z, starts), sizes)
         sig3 = 3.0 * np.sqrt(var)
         lim = zmin_pt + self.envelope_tol_m + sig3
-        r = self._band_ref[flat]
-        href, vref = self._h[r], self._var[r]
+        r = self._band_ref(flat)
+        href, vref = self._h[r].astype(np.float64), self._var[r].astype(np.float64)
         known = np.isfinite(href)
         lim_ref = href + self.wall_tol_m + 3.0 * np.sqrt(var + np.where(known, vref, 0.0))
         with np.errstate(invalid="ignore"):
@@ -246,8 +269,7 @@ class ElevationGrid:
         return keep
 
     def _reduce_and_fuse(self, flat, z, var, vp, t, sc, sc0: int, nb: int, band: bool) -> int:
-        """Per-(cell, scan) sums over the points (one sort), then the cell update in rounds:
-        round r takes every cell's r-th scan of the batch, so each cell sees its scans in order."""
+        """Per-(cell, scan) sums over the points (one sort), then the per-cell update."""
         key = flat if sc is None else flat * nb + sc
         if key.size > 1:
             order = np.argsort(key, kind="stable")
@@ -261,226 +283,300 @@ class ElevationGrid:
                     return 0
                 starts = self._starts(key)
         npt = flat.size
-        A = np.empty((3, npt))
+        t0 = int(t.min())  # times relative to the batch: exact in float64, one stacked reduction
+        A = np.empty((4, npt))
         np.divide(1.0, var, out=A[0])
         np.multiply(A[0], z, out=A[1])
         np.multiply(A[0], vp, out=A[2])
-        sw, swz, swp = np.add.reduceat(A, starts, axis=1)
-        zlo = np.minimum.reduceat(z, starts)
-        zhi = np.maximum.reduceat(z, starts)
-        tmax = np.maximum.reduceat(t, starts)
-        n = np.diff(np.append(starts, npt)).astype(np.int32)
+        A[3] = 1.0
+        sw, swz, swp, n = np.add.reduceat(A, starts, axis=1)
+        B = np.empty((3, npt))
+        B[0] = z
+        np.negative(z, out=B[1])
+        np.subtract(t, t0, out=B[2])
+        zhi, nzlo, tr = np.maximum.reduceat(B, starts, axis=1)
         cells = flat[starts]
-        if sc is None:
-            return self._fuse_cells(cells, sw, swz, swp, n, zlo, zhi, tmax, sc0)
-        scan_no = (key[starts] - cells * nb) + sc0
-        return self._fuse_batch_groups(cells, scan_no, sw, swz, swp, n, zlo, zhi, tmax)
+        scan_no = np.full(cells.size, sc0, dtype=np.int64) if sc is None else (key[starts] - cells * nb) + sc0
+        return self._fuse_groups(cells, scan_no, sw, swz, swp, n, -nzlo, zhi, tr, t0)
 
-    def _fuse_batch_groups(self, cells, scan_no, sw, swz, swp, n, zlo, zhi, tmax) -> int:
-        """Several scans per cell (groups sorted by cell, then scan). A cell whose every scan of
-        the batch is consistent with its estimate at the start of the batch (for a new cell:
-        with its first scan) is updated once with the summed weights, which equals the
-        sequential inverse-variance updates (up to the random walk between the scans of the
-        batch, q·Δt over < 1 s). Cells with a departing scan are replayed scan by scan (rounds)."""
+    def _fuse_groups(self, cells, scan_no, sw, swz, swp, n, zlo, zhi, tr, t0: int) -> int:
+        """Groups = (cell, scan) sums, sorted by cell then scan (module docstring, "Batches");
+        ``tr`` = the group's last point time − t0 (float64 ns). The common case (every scan of
+        the cell consistent) is reduced over all groups at once; the few cells with a departing
+        scan are redone from their own groups."""
         k2 = self.k_sigma * self.k_sigma
         ng = cells.size
         first = np.empty(ng, dtype=bool)
         first[0] = True
         np.not_equal(cells[1:], cells[:-1], out=first[1:])
         fidx = np.flatnonzero(first)
-        cid = np.cumsum(first) - 1
         uc = cells[fidx]
-        m = swz / sw
-        vs = (1.0 + swp) / sw
-        wm = sw / (1.0 + swp)
-        h0c = self._h[uc]
-        P0c = self._var[uc]
-        last0c = self._last[uc]
-        newc = np.isnan(h0c)
-        new = newc[cid]
-        href = np.where(new, m[fidx][cid], h0c[cid])
-        last0 = last0c[cid]
-        if self.q > 0:
-            Pref = P0c[cid] + (self.q * 1e-9) * (np.maximum(tmax - last0, 0) * (last0 > 0))
-        else:
-            Pref = P0c[cid]
-        Pref = np.where(new, vs[fidx][cid], Pref)
-        dm = m - href
-        with np.errstate(invalid="ignore"):
-            bad = ~(dm * dm <= k2 * (Pref + vs))
-        badc = np.logical_or.reduceat(bad, fidx)
-        fused = 0
-        simple = ~badc
-        if simple.any():
-            # per-cell sums; a new cell's first scan is its starting estimate, not an update
-            wx = np.where(first & new, 0.0, wm)
-            W = np.add.reduceat(wx, fidx)
-            S = np.add.reduceat(wx * dm, fidx)  # Σ w_j (m_j − h_ref)
-            N = np.add.reduceat(n, fidx)
-            ZL = np.minimum.reduceat(zlo, fidx)
-            ZH = np.maximum.reduceat(zhi, fidx)
-            TM = np.maximum.reduceat(tmax, fidx)
-            i = np.flatnonzero(simple)
-            c = uc[i]
-            W, S, N, ZL, ZH, TM = W[i], S[i], N[i], ZL[i], ZH[i], TM[i]
-            nw = newc[i]
-            fi = fidx[i]
-            P0 = P0c[i]
-            span = 0.0
-            if self.q > 0:
-                # random walk up to the cell's first scan of the batch before the update; the
-                # walk between its scans of the batch (span) after it, at half weight (the
-                # sequential filter shrinks the early part of it, not the late part)
-                l0 = last0c[i]
-                TF = np.minimum.reduceat(tmax, fidx)[i]
-                P0 = P0 + (self.q * 1e-9) * (np.maximum(TF - l0, 0) * (l0 > 0))
-                span = (self.q * 1e-9 * SPAN_WEIGHT) * np.maximum(TM - TF, 0)
-            Pstart = np.where(nw, vs[fi], P0)
-            hstart = np.where(nw, m[fi], h0c[i])
-            with np.errstate(invalid="ignore", divide="ignore"):
-                Pn = np.where(W > 0, 1.0 / (1.0 / Pstart + W), Pstart)
-                self._h[c] = hstart + Pn * S
-            Pn = Pn + span
-            self._var[c] = Pn
-            self._count[c] = np.where(nw, N, self._count[c] + N)
-            self._zmin[c] = np.fmin(self._zmin[c], ZL)
-            self._zmax[c] = np.fmax(self._zmax[c], ZH)
-            self._last[c] = np.maximum(last0c[i], TM)
-            self._p_n[c] = 0
-            self._dep_scan[c] = _NO_SCAN
-            fused = int(N.sum())
-            self.points_fused += fused
-        if badc.any():
-            g = np.flatnonzero(badc[cid])
-            gf = first[g]
-            ar = np.arange(g.size)
-            rank = ar - np.maximum.accumulate(np.where(gf, ar, 0))
-            order = np.argsort(rank, kind="stable")
-            lo = 0
-            for hi in np.cumsum(np.bincount(rank)):
-                i = g[order[lo:hi]]
-                fused += self._fuse_cells(cells[i], sw[i], swz[i], swp[i], n[i], zlo[i], zhi[i], tmax[i], scan_no[i])
-                lo = hi
-        return fused
-
-    def _fuse_cells(self, cells, sw, swz, swp, n, zlo, zhi, tmax, scan_no) -> int:
-        k2 = self.k_sigma * self.k_sigma
+        self._mark_dirty(uc)
+        single = fidx.size == ng  # one scan per cell (a batch of one scan, or no overlap)
+        cid = None if single else np.cumsum(first) - 1
         m = swz / sw
         vs = (1.0 + swp) / sw  # 1/S + the (shared) pose variance
         wm = sw / (1.0 + swp)  # weight of this scan's mean
-        h = self._h[cells]
-        P = self._var[cells]
-        last = self._last[cells]
-        if self.q > 0:
-            P = P + (self.q * 1e-9) * (np.maximum(tmax - last, 0) * (last > 0))
-        self._last[cells] = np.maximum(last, tmax)
-        dm = m - h
-        new = np.isnan(h)
-        with np.errstate(invalid="ignore"):
-            fus = new | (dm * dm <= k2 * (P + vs))  # first observation or consistent (|d| <= k)
-        all_fus = bool(fus.all())
-        if all_fus:
-            c, nf, mf, vsf, wmf, hf, Pf, newf, zlof, zhif = cells, n, m, vs, wm, h, P, new, zlo, zhi
+        h0c = self._h[uc].astype(np.float64)
+        P0c = self._var[uc].astype(np.float64)
+        l0c = self._last[uc]
+        seen = l0c > 0
+        lr = np.where(seen, l0c - t0, 0).astype(np.float64)  # last seen, relative to t0
+        newc = np.isnan(h0c)
+        # reference: the estimate at the start of the batch (a new cell: its first scan), with
+        # the random walk up to each scan's time
+        hrc = np.where(newc, m[fidx], h0c)
+        Prc = np.where(newc, vs[fidx], P0c)
+        if single:
+            href, Pref, new = hrc, Prc, newc
         else:
-            i = np.flatnonzero(fus)
-            c, nf, mf, vsf, wmf, hf, Pf, newf, zlof, zhif = (a[i] for a in (cells, n, m, vs, wm, h, P, new, zlo, zhi))
+            href, Pref, new = hrc[cid], Prc[cid], newc[cid]
+        qn = self.q * 1e-9
+        if self.q > 0:
+            Pref = Pref + qn * (np.maximum(tr - (lr if single else lr[cid]), 0.0) * (seen if single else seen[cid]))
+        dm = m - href
+        start = first & new  # a new cell's first scan is its starting estimate, not an update
+        with np.errstate(invalid="ignore"):
+            dep = ~(dm * dm <= k2 * (Pref + vs)) & ~start
+        wx = np.where(start, 0.0, wm)
+        if single:
+            W = np.where(dep, 0.0, wx)
+            S, N = W * dm, np.where(dep, 0.0, n)
+            ZL, ZH, TF, TL = zlo, zhi, tr, tr
+            self._last[uc] = np.maximum(l0c, tr.astype(np.int64) + t0)
+            depc = dep
+            sub = None
+        else:
+            Q = np.empty((3, ng))
+            Q[0] = wx
+            np.multiply(wx, dm, out=Q[1])  # Σ w_j (m_j − h_ref)
+            Q[2] = n
+            W, S, N = np.add.reduceat(Q, fidx, axis=1)
+            M = np.empty((4, ng))
+            np.negative(zlo, out=M[0])
+            M[1] = zhi
+            np.negative(tr, out=M[2])
+            M[3] = tr
+            nZL, ZH, nTF, TL = np.maximum.reduceat(M, fidx, axis=1)
+            ZL, TF = -nZL, -nTF
+            self._last[uc] = np.maximum(l0c, TL.astype(np.int64) + t0)
+            depc = np.logical_or.reduceat(dep, fidx)
+            sub = None
+            if depc.any():
+                # cells with a departing scan: redo their sums over their consistent scans only,
+                # and find their trailing departures (after the last consistent scan)
+                ci = np.flatnonzero(depc)
+                gi = np.flatnonzero(depc[cid])
+                sfirst = first[gi]
+                sf = np.flatnonzero(sfirst)
+                scid = np.cumsum(sfirst) - 1
+                sdep = dep[gi]
+                scons = ~sdep
+                rank = (gi - fidx[cid[gi]]).astype(np.float64)
+                big = 1e300
+                M = np.empty((6, gi.size))
+                np.copyto(M[0], np.where(sdep, -1.0, rank))
+                np.copyto(M[1], np.where(scons, -zlo[gi], -big))
+                np.copyto(M[2], np.where(scons, zhi[gi], -big))
+                np.copyto(M[3], np.where(scons, -tr[gi], -big))
+                np.copyto(M[4], np.where(scons, tr[gi], -big))
+                M[5] = 0.0
+                last_cons, nZL2, ZH2, nTF2, TL2, _ = np.maximum.reduceat(M, sf, axis=1)
+                wxs = np.where(scons, wx[gi], 0.0)
+                Q = np.empty((3, gi.size))
+                Q[0] = wxs
+                np.multiply(wxs, dm[gi], out=Q[1])
+                np.copyto(Q[2], np.where(scons, n[gi], 0.0))
+                W2, S2, N2 = np.add.reduceat(Q, sf, axis=1)
+                W[ci], S[ci], N[ci], ZL[ci], ZH[ci], TF[ci], TL[ci] = W2, S2, N2, -nZL2, ZH2, -nTF2, TL2
+                strail = sdep & (rank > last_cons[scid])
+                sub = (ci, gi, sf, scid, strail, sdep)
         fused = 0
-        if c.size:
-            # first observation: the scan is the estimate; consistent: inverse-variance update
+        # ---- consistent scans: one inverse-variance update with the summed weights
+        i = np.flatnonzero(N > 0)
+        if i.size:
+            c = uc[i]
+            W, S, Ni, ZL, ZH = W[i], S[i], N[i], ZL[i], ZH[i]
+            nw = newc[i]
+            P0 = Prc[i]
+            span = 0.0
+            if self.q > 0:
+                # random walk up to the cell's first consistent scan before the update; the walk
+                # between its scans of the batch (span) after it, at half weight (the sequential
+                # filter shrinks the early part of it, not the late part)
+                TFi = TF[i]
+                P0 = P0 + np.where(nw | ~seen[i], 0.0, qn * np.maximum(TFi - lr[i], 0.0))
+                span = (qn * SPAN_WEIGHT) * np.maximum(TL[i] - TFi, 0.0)
             with np.errstate(invalid="ignore", divide="ignore"):
-                Pn = np.where(newf, vsf, 1.0 / (1.0 / Pf + wmf))
-                self._h[c] = np.where(newf, mf, Pn * (hf / Pf + mf * wmf))
-            self._var[c] = Pn
-            self._count[c] = np.where(newf, nf, self._count[c] + nf)
-            self._zmin[c] = np.fmin(self._zmin[c], zlof)
-            self._zmax[c] = np.fmax(self._zmax[c], zhif)
-            self._p_n[c] = 0
-            self._dep_scan[c] = _NO_SCAN
-            fused = int(nf.sum())
-        if not all_fus:
-            i = np.flatnonzero(~fus)
-            sn = scan_no if np.isscalar(scan_no) else scan_no[i]
-            fused += self._depart(cells[i], m[i], vs[i], wm[i], h[i], P[i], n[i], zlo[i], zhi[i], sn)
+                Pn = np.where(W > 0, 1.0 / (1.0 / P0 + W), P0)
+            self._h[c] = hrc[i] + Pn * S
+            self._var[c] = Pn + span
+            Nc = Ni.astype(np.int32)
+            self._count[c] = np.where(nw, Nc, self._count[c] + Nc)
+            self._zmin[c] = np.fmin(self._zmin[c], ZL)
+            self._zmax[c] = np.fmax(self._zmax[c], ZH)
+            self._p_n[c] = 0  # a consistent scan clears the pending evidence ...
+            self._dep_hi[c] = _NO_SCAN  # ... and the departure record
+            fused = int(Ni.sum())
+        if single:
+            if dep.any():
+                i = np.flatnonzero(dep)
+                fused += self._trailing(uc[i], wm[i], wm[i] * m[i], n[i], zlo[i], zhi[i], scan_no[i], scan_no[i],
+                                        np.ones(i.size), Pref[i], 0.0, np.zeros(i.size, dtype=bool))
+        elif sub is not None:
+            ci, gi, sf, scid, strail, sdep = sub
+            early = sdep & ~strail  # departing scans followed by a consistent one: held, dropped
+            if early.any():
+                self.points_pending += int(n[gi][early].sum())
+            if strail.any():
+                fused += self._trail_groups(uc[ci], sf, scid, strail, cells[gi], scan_no[gi], m[gi], vs[gi],
+                                            wm[gi], (Pref if np.ndim(Pref) else np.full(ng, Pref))[gi], n[gi],
+                                            zlo[gi], zhi[gi], tr[gi], N[ci] > 0)
         self.points_fused += fused
         return fused
 
-    def _depart(self, c, md, vsd, wmd, hd, Pd, nd, zlod, zhid, scan_no) -> int:
-        """Departing scans: pending accumulator, re-learn after ``confirm_scans`` agreeing pieces."""
+    def _trail_groups(self, uc, fidx, cid, trail, cells, scan_no, m, vs, wm, Pref, n, zlo, zhi, tr, had_cons) -> int:
+        """Per cell, its trailing departing scans of the batch (groups of the departing cells only):
+        an outlier among them (disagreeing with the others' mean) is dropped; where none agree,
+        only the cell's last scan counts (a restart). Then :meth:`_trailing`."""
         k2 = self.k_sigma * self.k_sigma
-        d_step = md - hd
-        v_step = vsd + Pd
-        # record this scan's departures first: the support test counts earlier scans only
-        self._dep_scan[c] = scan_no
+
+        def sums(mask):
+            Q = np.empty((2, mask.size))
+            np.copyto(Q[0], np.where(mask, wm, 0.0))
+            np.multiply(Q[0], m, out=Q[1])
+            return np.add.reduceat(Q, fidx, axis=1)
+
+        WT, SZ = sums(trail)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            D = SZ / WT
+            dd = m - D[cid]
+            agree = ~trail | (dd * dd <= k2 * (vs + 1.0 / WT[cid]))
+        if not agree.all():
+            t2 = trail & agree
+            any2 = np.logical_or.reduceat(t2, fidx)
+            is_last = np.empty(trail.size, dtype=bool)
+            is_last[-1] = True
+            is_last[:-1] = cells[1:] != cells[:-1]
+            trail = np.where(any2[cid], t2, trail & is_last)
+            WT, SZ = sums(trail)
+        i = np.flatnonzero(WT > 0)
+        big = 1e300
+        sn = scan_no.astype(np.float64)
+        M = np.empty((7, trail.size))
+        for k, (a, neg) in enumerate(((zlo, True), (zhi, False), (sn, True), (sn, False), (Pref, True),
+                                      (tr, True), (tr, False))):
+            np.copyto(M[k], np.where(trail, -a if neg else a, -big))
+        nZL, ZH, nlo, hi, nPr, nTF, TL = np.maximum.reduceat(M, fidx, axis=1)[:, i]
+        Q = np.empty((2, trail.size))
+        np.copyto(Q[0], np.where(trail, n, 0.0))
+        Q[1] = trail
+        NT, ntr = np.add.reduceat(Q, fidx, axis=1)[:, i]
+        return self._trailing(uc[i], WT[i], SZ[i], NT, -nZL, ZH, (-nlo).astype(np.int64), hi.astype(np.int64),
+                              ntr, -nPr, np.maximum(TL + nTF, 0.0), had_cons[i])
+
+    def _trailing(self, c, WT, SZ, NT, ZL, ZH, lo, hi, ntr, Pr, tspan, had_cons) -> int:
+        """Change evidence of cells c (weight, weighted sum, points, min, max, first and last scan,
+        number of scans, reference variance, time span): merged with the cell's pending evidence
+        from earlier batches when that agrees and no consistent scan came between; re-learn once
+        ``confirm_scans`` agreeing pieces are in (own scans + neighbour support)."""
+        k2 = self.k_sigma * self.k_sigma
+        D = SZ / WT
+        h = self._h[c].astype(np.float64)  # after this batch's consistent scans
+        d_step = D - h
+        v_step = 1.0 / WT + Pr
+        # record the departures first: support is read from the neighbours' records
+        self._dep_hi[c] = hi
+        self._dep_span[c] = np.minimum(hi - lo, 255)
         self._dep_d[c] = d_step
         self._dep_var[c] = v_step
-        support = self._neighbour_support(c, d_step, v_step, scan_no)
-        pn = self._p_n[c]
+        support = self._neighbour_support(c, d_step, v_step, lo, hi)
+        pn = self._p_n[c].astype(np.int64)
         psw = self._p_sw[c].astype(np.float64)
         pswz = self._p_swz[c].astype(np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
-            dp = md - pswz / psw
-            agree = (pn > 0) & (dp * dp <= k2 * (1.0 / psw + vsd))
-        psw = np.where(agree, psw, 0.0) + wmd
-        pswz = np.where(agree, pswz, 0.0) + md * wmd
-        pcnt = np.where(agree, self._p_count[c], 0) + nd
-        pmin = np.minimum(np.where(agree, self._p_min[c], np.inf), zlod)
-        pmax = np.maximum(np.where(agree, self._p_max[c], -np.inf), zhid)
-        pn = np.where(agree, np.minimum(pn.astype(np.int32) + 1, 255), 1)
+            dp = D - pswz / psw
+            merge = (pn > 0) & ~had_cons & (dp * dp <= k2 * (1.0 / psw + 1.0 / WT))
+        psw = np.where(merge, psw, 0.0) + WT
+        pswz = np.where(merge, pswz, 0.0) + SZ
+        NTi = NT.astype(np.int32)
+        pcnt = np.where(merge, self._p_count[c], 0) + NTi
+        pmin = np.minimum(np.where(merge, self._p_min[c], np.inf), ZL)
+        pmax = np.maximum(np.where(merge, self._p_max[c], -np.inf), ZH)
+        pn = np.where(merge, pn, 0) + ntr.astype(np.int64)
         done = (pn + support) >= self.confirm_scans
-        fused = 0
-        if done.all():
-            r = c
-            self._p_n[c] = 0
-        else:
-            w = ~done
+        w = ~done
+        if w.any():
             cw = c[w]
             self._p_sw[cw] = psw[w]
             self._p_swz[cw] = pswz[w]
             self._p_count[cw] = pcnt[w]
             self._p_min[cw] = pmin[w]
             self._p_max[cw] = pmax[w]
-            self._p_n[cw] = pn[w]
-            self.points_pending += int(nd[w].sum())
+            self._p_n[cw] = np.minimum(pn[w], 255)
+            self.points_pending += int(NT[w].sum())
+        fused = 0
+        if done.any():
             r = c[done]
             self._p_n[r] = 0
-        if r.size:
             self._h[r] = (pswz / psw)[done]
-            self._var[r] = (1.0 / psw)[done]
+            # the random walk between the re-learning scans, at half weight (as for fused scans)
+            walk = (self.q * 1e-9 * SPAN_WEIGHT) * (tspan[done] if np.ndim(tspan) else tspan)
+            self._var[r] = (1.0 / psw)[done] + walk
             self._count[r] = pcnt[done]
             self._zmin[r] = pmin[done]
             self._zmax[r] = pmax[done]
-            fused = int(nd[done].sum())
+            fused = int(NT[done].sum())
             self.cells_relearnt += int(r.size)
         return fused
 
     _NB_DU = np.array([-1, -1, -1, 0, 0, 1, 1, 1])[:, None]
     _NB_DV = np.array([-1, 0, 1, -1, 1, -1, 0, 1])[:, None]
 
-    def _neighbour_support(self, c: np.ndarray, d: np.ndarray, v: np.ndarray, scan_no) -> np.ndarray:
-        """1 where a neighbour of cell c departed by the same step (within k σ) in an earlier
-        scan of the support window (read before this scan's departures are recorded); the
-        8-neighbourhood as one (8, n) gather."""
+    def _neighbour_support(self, c, d, v, lo, hi) -> np.ndarray:
+        """1 where a neighbour of cell c (8-neighbourhood, one (8, n) gather) departed by the same
+        step (within k σ, same sign) no more than ``support_window_scans`` before the cell's
+        departing scans, in at least one scan other than the cell's own (a single outlier scan
+        moves all its cells together: it must not support itself)."""
         g = self.grid
         iu, iv = np.divmod(c, g.nv)
         ju = iu[None, :] + self._NB_DU
         jv = iv[None, :] + self._NB_DV
         inb = (ju >= 0) & (ju < g.nu) & (jv >= 0) & (jv < g.nv)
         j = np.where(inb, ju * g.nv + jv, 0)
-        s = self._dep_scan[j]
-        ok = inb & (s >= scan_no - self.support_window_scans) & (s < scan_no)
+        s = self._dep_hi[j]
+        ok = inb & (s >= lo[None, :] - self.support_window_scans)
+        # the same single scan as the cell's own single departing scan is no second piece
+        ok &= ~((self._dep_span[j] == 0) & (s == hi[None, :]) & (lo == hi)[None, :])
         if not ok.any():
-            return np.zeros(c.size, dtype=np.int16)
+            return np.zeros(c.size, dtype=np.int64)
         dj = self._dep_d[j]
         dd = d[None, :] - dj
         ok &= (dd * dd <= (self.k_sigma ** 2) * (v[None, :] + self._dep_var[j])) & (d[None, :] * dj > 0)
-        return ok.any(axis=0).astype(np.int16)
+        return ok.any(axis=0).astype(np.int64)
+
+    def _mark_dirty(self, uc: np.ndarray) -> None:
+        """Tiles whose cells (or cells within ``dirty_halo_cells`` of them) changed: the
+        incremental read-outs (volume per tile) recompute only these."""
+        g, T, r = self.grid, TILE_CELLS, self.dirty_halo_cells
+        iu, iv = np.divmod(uc, g.nv)
+        tu0 = np.maximum(iu - r, 0) // T
+        tu1 = np.minimum(iu + r, g.nu - 1) // T
+        tv0 = np.maximum(iv - r, 0) // T
+        tv1 = np.minimum(iv + r, g.nv - 1) // T
+        ntv = self.dirty_tiles.shape[1]
+        d = self.dirty_tiles.reshape(-1)
+        d[tu0 * ntv + tv0] = True
+        d[tu0 * ntv + tv1] = True
+        d[tu1 * ntv + tv0] = True
+        d[tu1 * ntv + tv1] = True
 
     # ------------------------------------------------------------------ read-out
 
     def snapshot_arrays(self) -> dict[str, np.ndarray]:
         """Copies of the layers, shaped (nu, nv): height_m, variance_m2, count, min_m, max_m,
         last_seen_ns (0 = never). Height/variance/min/max are NaN where never observed.
-        Height/variance float64, min/max float32 (their storage)."""
+        All float layers float32 (their storage)."""
         self.flush()
         sh = (self.grid.nu, self.grid.nv)
         return {
@@ -502,4 +598,4 @@ class ElevationGrid:
         return float(self._var[iu * self.grid.nv + iv])
 
 
-__all__ = ["ElevationGrid"]
+__all__ = ["ElevationGrid", "TILE_CELLS"]
