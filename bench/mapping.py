@@ -4,7 +4,13 @@ Open3D on the same points. Last line of output: one JSON object (docs/benchmarks
 Accuracy (default silo 30 m x 10 m, 5 cm cells, the filling-day heap, truth poses with the
 localizer's RTK-fixed uncertainty declared): phase A packs the static heap (tyre compaction
 off) for ``--static-s``: ``height_rmse_m``/``height_bias_m`` over observed cells inside the
-walls, ``volume_error_pct`` vs the true volume, ``coverage_pct`` of the heap top. Phase B lays
+walls, ``coverage_pct`` of the heap top, and the volume. The map's volume sums the observed
+(and gap-filled) cells and reports the rest of the footprint as unobserved area, never filled;
+so ``volume_error_pct`` compares it with the true volume *on the same cells* (truth surface −
+floor at the cell centres, the map's own midpoint rule), and the whole-silo figure is reported
+beside it: ``volume_error_whole_silo_pct`` vs the true volume of the silo, with
+``truth_volume_unobserved_m3``, the true volume standing on the unobserved area (what the
+whole-silo figure misses, and what ``unobserved_area_m2`` flags to the user). Phase B lays
 10 cm on the whole heap top: per cell, the time from its first scan after the change to the map
 being within 3 cm of the truth (median over cells: ``layer_response_s``; p90 also reported).
 Phase C settles the top 5 cm: ``drop_response_s`` likewise.
@@ -35,6 +41,7 @@ from symeterd.pipeline.elevation import ElevationGrid
 from symeterd.pipeline.localization import PoseHistory
 from symeterd.pipeline.mapper import Mapper
 from symeterd.pipeline.scan_points import BodyMask, scan_to_points
+from symeterd.pipeline.volume import fill_gaps
 from symeterd.sim.scenario import Simulation
 from symeterd.sim.sensors import LidarModel
 from symeterd.sim.measurements import SimLidarScan
@@ -106,7 +113,7 @@ class Run:
 
 
 def truth_and_map(run: Run):
-    a = run.mapper.elevation.snapshot_arrays()
+    a = run.mapper.elevation.snapshot_arrays(("height_m", "last_seen_ns"))
     return run.sim.truth.surface_z_grid(), a["height_m"], a["last_seen_ns"]
 
 
@@ -148,6 +155,11 @@ def accuracy(static_s: float, change_s: float, seed: int = 1, record: bool = Fal
     thick = run.sim.truth.heap_thickness_grid()
     H = cfg.sim.heap_height_m
     top = inside & (thick >= H - 0.01)
+    gap = int(round(cfg.mapping.gap_fill_m / g.cell_m))
+    _, _, filled = fill_gaps(np.asarray(snap.height_m), np.asarray(snap.variance_m2), inside, gap)
+    counted = inside & (np.isfinite(np.asarray(snap.height_m)) | filled)  # the cells the map's volume sums
+    floor = np.asarray(snap.floor_m, dtype=np.float64)
+    v_true_obs = g.cell_area_m2 * float(np.sum(np.maximum(truth - floor, 0.0)[counted]))
     top &= ~run.mapper.elevation.wall_band_mask  # the wall band is clipped by design
     out = {
         "height_rmse_m": float(np.sqrt(np.mean(err**2))),
@@ -157,7 +169,13 @@ def accuracy(static_s: float, change_s: float, seed: int = 1, record: bool = Fal
         "volume_std_m3": snap.volume.std_m3,
         "volume_std_independent_m3": snap.volume.std_independent_m3,
         "truth_volume_m3": v_true,
-        "volume_error_pct": 100.0 * (snap.volume.volume_m3 - v_true) / v_true,
+        # scored on the footprint the map observed (observed + gap-filled cells) against the truth
+        # on the same cells; the whole-silo figure and the truth volume on the unobserved area
+        # (reported by the map as area only, never filled) below
+        "volume_error_pct": 100.0 * (snap.volume.volume_m3 - v_true_obs) / v_true_obs,
+        "truth_volume_observed_m3": v_true_obs,
+        "volume_error_whole_silo_pct": 100.0 * (snap.volume.volume_m3 - v_true) / v_true,
+        "truth_volume_unobserved_m3": v_true - v_true_obs,
         "coverage_pct": 100.0 * float(np.count_nonzero(top & np.isfinite(h))) / max(1, int(top.sum())),
         "footprint_coverage_pct": 100.0 * snap.volume.coverage,
         "interpolated_area_m2": snap.volume.interpolated_area_m2,
@@ -279,13 +297,22 @@ def speed(run: Run) -> dict:
         out["chain_vs_octomap"] = out["chain_points_per_s"] / out["octomap_points_per_s"]
 
     import multiprocessing as mp
+    import os
+    import pickle
+    import tempfile
 
-    with mp.get_context("spawn").Pool(1) as pool:  # a fresh process: its peak RSS is the mapper's
-        cpu_fraction, rss_mb, base_mb, mem = pool.apply(live_mapper, (run.messages,))
-    out["mapping_cpu_fraction"] = cpu_fraction
-    out["peak_rss_mb"] = rss_mb
-    out["rss_before_mapper_mb"] = base_mb
-    out.update(mem)
+    # the worker reads the recorded messages from a file in chunks, as the daemon receives them
+    # from its queues: its peak RSS is the interpreter, numpy and the mapper, not the recording
+    with tempfile.NamedTemporaryFile(suffix=".pkl", delete=False) as f:
+        for k in range(0, len(run.messages), MESSAGE_CHUNK):
+            pickle.dump(run.messages[k:k + MESSAGE_CHUNK], f, protocol=pickle.HIGHEST_PROTOCOL)
+        path = f.name
+    try:
+        with mp.get_context("spawn").Pool(1) as pool:  # a fresh process: its peak RSS is the mapper's
+            live = pool.apply(live_mapper, (path,))
+    finally:
+        os.unlink(path)
+    out.update(live)
     out["grid_cells"] = grid.nu * grid.nv
     return out
 
@@ -307,30 +334,76 @@ def _state_mb(obj) -> float:
     return sum(a.nbytes for a in vars(obj).values() if isinstance(a, np.ndarray)) / 2**20
 
 
-def live_mapper(messages: list) -> tuple[float, float, float, dict]:
+MESSAGE_CHUNK = 2000
+
+
+def _messages(path: str):
+    import pickle
+
+    with open(path, "rb") as f:
+        while True:
+            try:
+                chunk = pickle.load(f)
+            except EOFError:
+                return
+            yield from chunk
+
+
+class _CpuMeter:
+    """Process CPU time spent inside the wrapped methods of one object (the compaction state
+    lives inside the mapper: its share is reported apart, it belongs to another stage)."""
+
+    def __init__(self, obj, names):
+        self.cpu_s = 0.0
+        for name in names:
+            f = getattr(obj, name)
+            setattr(obj, name, self._wrap(f))
+
+    def _wrap(self, f):
+        def g(*a, **k):
+            c0 = time.process_time()
+            try:
+                return f(*a, **k)
+            finally:
+                self.cpu_s += time.process_time() - c0
+        return g
+
+
+def live_mapper(path: str) -> dict:
     """The mapper at the live rate on the 60 m x 20 m grid: CPU time per simulated second
     (snapshots at publish_hz), the peak RSS of this process, its RSS before the mapper was
-    built (interpreter, numpy, the recorded messages) and the mapper's state by part."""
+    built (interpreter, numpy, symeterd) and the mapper's state by part. The CPU of the
+    compaction state (``CompactionState``: passes → layers, advice, summary) is also given
+    on its own (``compaction_cpu_fraction``)."""
     base_mb = _peak_rss_mb()
     cfg = big_cfg()
     mapper = Mapper(cfg)
+    comp = _CpuMeter(mapper.compaction, ("on_pose", "on_surface", "arrays", "summary", "reset_session"))
     period = int(1e9 / cfg.daemon.publish_hz)
     next_snap = None
-    c0 = time.process_time()
-    for m in messages:
+    t_first = t_last = None
+    cpu = snap_cpu = 0.0
+    for m in _messages(path):
+        c0 = time.process_time()
         mapper.update(m)
         if next_snap is None:
-            next_snap = m.t_ns
+            next_snap = t_first = m.t_ns
+        t_last = m.t_ns
         if m.t_ns >= next_snap:
+            c1 = time.process_time()
             mapper.snapshot()
+            snap_cpu += time.process_time() - c1
             next_snap += period
-    cpu = time.process_time() - c0
-    sim_s = (messages[-1].t_ns - messages[0].t_ns) * 1e-9
+        cpu += time.process_time() - c0
+    sim_s = (t_last - t_first) * 1e-9
     mem = {"mem_elevation_mb": mapper.elevation.nbytes / 2**20, "mem_compaction_mb": _state_mb(mapper.compaction),
            "mem_passes_mb": _state_mb(mapper.passes),
            "mem_compaction_arrays": {k: round(v.nbytes / 2**20, 2) for k, v in vars(mapper.compaction).items()
                                      if isinstance(v, np.ndarray)}}
-    return cpu / sim_s, _peak_rss_mb(), base_mb, mem
+    return {"mapping_cpu_fraction": cpu / sim_s, "compaction_cpu_fraction": comp.cpu_s / sim_s,
+            "mapping_cpu_fraction_without_compaction": (cpu - comp.cpu_s) / sim_s,
+            "snapshot_cpu_fraction": snap_cpu / sim_s, "peak_rss_mb": _peak_rss_mb(), "rss_before_mapper_mb": base_mb,
+            **mem}
 
 
 def main() -> None:

@@ -573,21 +573,20 @@ class ElevationGrid:
 
     # ------------------------------------------------------------------ read-out
 
-    def snapshot_arrays(self) -> dict[str, np.ndarray]:
+    LAYERS = ("height_m", "variance_m2", "count", "min_m", "max_m", "pending", "last_seen_ns")
+
+    def snapshot_arrays(self, layers: tuple[str, ...] = LAYERS) -> dict[str, np.ndarray]:
         """Copies of the layers, shaped (nu, nv): height_m, variance_m2, count, min_m, max_m,
-        last_seen_ns (0 = never). Height/variance/min/max are NaN where never observed.
-        All float layers float32 (their storage)."""
+        pending (a change is being confirmed), last_seen_ns (0 = never). Height/variance/min/max
+        are NaN where never observed. All float layers float32 (their storage)."""
         self.flush()
         sh = (self.grid.nu, self.grid.nv)
-        return {
-            "height_m": self._h.reshape(sh).copy(),
-            "variance_m2": self._var.reshape(sh).copy(),
-            "count": self._count.reshape(sh).copy(),
-            "min_m": self._zmin.reshape(sh).copy(),  # float32 (as stored)
-            "max_m": self._zmax.reshape(sh).copy(),
-            "pending": (self._p_n > 0).reshape(sh).copy(),
-            "last_seen_ns": self._last.reshape(sh).copy(),
-        }
+        src = {"height_m": self._h, "variance_m2": self._var, "count": self._count, "min_m": self._zmin,
+               "max_m": self._zmax, "last_seen_ns": self._last}
+        out = {}
+        for k in layers:
+            out[k] = (self._p_n > 0).reshape(sh) if k == "pending" else src[k].reshape(sh).copy()
+        return out
 
     def height_at(self, iu: int, iv: int) -> float:
         self.flush()

@@ -19,10 +19,10 @@ from ..config import Config, MountConfig
 from ..messages import Event, FixType, LidarScan, MapSnapshot, Pose, Severity
 from ._events import EventLimiter
 from .compaction import CompactionState, PassCounter
-from .elevation import ElevationGrid
+from .elevation import TILE_CELLS, ElevationGrid
 from .localization import PoseHistory
 from .scan_points import BodyMask, scan_to_points
-from .volume import FloorModel, compute_volume, volume_between
+from .volume import FloorModel, TiledVolume, gap_halo, volume_between
 
 
 class Mapper:
@@ -54,10 +54,14 @@ class Mapper:
             self.grid, k_sigma=mc.k_sigma, confirm_scans=mc.confirm_scans, wall_margin_m=mc.wall_margin_m,
             wall_tol_m=mc.wall_tol_m, process_noise_m2_per_s=mc.process_noise_m2_per_s,
             batch_scans=mc.grid_batch_scans)
+        self._gap_cells = int(round(mc.gap_fill_m / self.grid.cell_m))
+        self.elevation.dirty_halo_cells = gap_halo(self._gap_cells)  # a change moves the gap filling that far
+        self._volume = TiledVolume(self.grid, self._gap_cells, TILE_CELLS)  # recomputed on dirty tiles
         self._grid_seen = (0, 0, 0, 0)  # grid counters already added to self.counters
         self._float_t: collections.deque[int] = collections.deque(maxlen=1024)  # times of RTK-float poses
         self.body = BodyMask.from_config(mc)
         self.floor = FloorModel.plane(self.grid)
+        self._floor32 = self._readonly(self.floor.z.astype(np.float32))
         self._session_base: np.ndarray | None = None  # surface at the start of the session
         self._pose_var_sum = 0.0  # Σ over fused scans of their mean vertical pose variance
         gl = cfg.mounts.gnss  # the pass counter re-bases the IMU heading on the course over ground
@@ -75,6 +79,8 @@ class Mapper:
     def set_floor(self, floor: FloorModel) -> None:
         """The floor the volume is measured from (a stored empty-silo survey, or the plane)."""
         self.floor = floor
+        self._floor32 = self._readonly(floor.z.astype(np.float32))
+        self.elevation.dirty_tiles[:] = True  # every tile's volume changes with the floor
 
     def reset_map(self) -> None:
         """Forget the surface (an empty-silo survey starts from nothing)."""
@@ -90,7 +96,7 @@ class Mapper:
         """A new packing session: passes start from zero (the surface map and layers are kept)."""
         self.passes.reset()
         self.compaction.reset_session(self._newest_ns)
-        self._session_base = self.elevation.snapshot_arrays()["height_m"]
+        self._session_base = self.elevation.snapshot_arrays(("height_m",))["height_m"]
 
     def update(self, msg: object) -> list[Event]:
         out: list[Event] = []
@@ -209,14 +215,16 @@ class Mapper:
 
     # ------------------------------------------------------------------ output
 
+    _LAYERS = ("height_m", "variance_m2", "count", "min_m", "max_m", "last_seen_ns")
+
     def snapshot(self) -> MapSnapshot:
         """Immutable copies of all layers plus the volume, the latest pose and the counters."""
-        a = self.elevation.snapshot_arrays()  # flushes the queued scans
+        a = self.elevation.snapshot_arrays(self._LAYERS)  # flushes the queued scans
         self._sync_grid_counters()
         n_fused = max(self.counters["scans_fused"], 1)
         common = float(np.sqrt(self._pose_var_sum / n_fused))
-        vol = compute_volume(a["height_m"], a["variance_m2"], self.grid, floor=self.floor, common_std_m=common,
-                             gap_fill_cells=int(round(self.cfg.mapping.gap_fill_m / self.grid.cell_m)))
+        vol = self._volume.update(a["height_m"], a["variance_m2"], self.floor.z, self.elevation.dirty_tiles, common)
+        self.elevation.dirty_tiles[:] = False
         vol_session = None
         if self._session_base is not None:
             vol_session = volume_between(a["height_m"], a["variance_m2"], self._session_base, self.grid,
@@ -226,14 +234,14 @@ class Mapper:
         summary = self.compaction.summary(self._newest_ns)
         self._seq += 1
         arrays = {
-            "height_m": a["height_m"].astype(np.float32),
-            "variance_m2": a["variance_m2"].astype(np.float32),
+            "height_m": a["height_m"],  # float32 copies (the grid's storage)
+            "variance_m2": a["variance_m2"],
             "count": a["count"].astype(np.int32, copy=False),
             "passes": self.passes.passes.copy(),
             "last_seen_ns": a["last_seen_ns"],
             "min_m": a["min_m"].astype(np.float32, copy=False),
             "max_m": a["max_m"].astype(np.float32, copy=False),
-            "floor_m": self.floor.z.astype(np.float32),
+            "floor_m": self._floor32,  # read-only, shared until the floor changes
         }
         arrays.update(comp)
         for arr in arrays.values():
@@ -244,6 +252,11 @@ class Mapper:
             floor_source=self.floor.source, volume_session=vol_session,
             scans_refused=self.counters["scans_refused_pose"], **arrays,
         )
+
+    @staticmethod
+    def _readonly(a: np.ndarray) -> np.ndarray:
+        a.flags.writeable = False
+        return a
 
     def status(self) -> dict:
         return {"pending_scans": len(self._pending), "counters": dict(self.counters),

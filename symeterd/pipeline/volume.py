@@ -98,68 +98,174 @@ class FloorModel:
 
 GAP_EXTRA_STD_M = 0.02  # extra 1-sigma of an interpolated cell (surface roughness at 5-15 cm)
 
+def gap_halo(reach_cells: int) -> int:
+    """How far (cells) the gap filling of ``reach_cells`` looks from a cell: 2·reach − 1."""
+    return max(0, 2 * int(reach_cells) - 1)
 
-def fill_gaps(height: np.ndarray, variance: np.ndarray, inside: np.ndarray, iterations: int
+
+_FAR = 1 << 20
+
+
+def _fill_stack(h: np.ndarray, p: np.ndarray, known: np.ndarray, fillable: np.ndarray, reach: int):
+    """Bridge gaps on a stack of padded blocks, shape (B, n + 2r, m + 2r) -> inner (B, n, m),
+    r = ``gap_halo(reach)``.
+
+    An unobserved cell is filled when, along its row or its column, the nearest observed
+    cells on *both* sides are at most 2·``reach`` steps apart (a gap of up to 2·reach − 1
+    cells): linear interpolation between the two, averaged over the two lines when both
+    bridge it (weight 1/span). A stripe of unhit cells in any direction is crossed by one of
+    the two lines. Cells beyond a straight or convex edge of the observed area have observed
+    cells on one side only and stay unobserved: the seen area does not grow at its edges.
+    The nearest observed cell on each side comes from a running max/min of indices
+    (``ufunc.accumulate``), not a loop over distances."""
+    r = gap_halo(reach)
+    B, L1, L2 = h.shape
+    n, m = L1 - 2 * r, L2 - 2 * r
+    hf = np.full((B, n, m), np.nan)
+    pf = np.full((B, n, m), np.nan)
+    take = np.zeros((B, n, m), dtype=bool)
+    bi, ii, jj = np.nonzero(fillable)
+    if bi.size == 0 or r == 0:
+        return hf, pf, take
+    ii = ii + r
+    jj = jj + r
+    sw = np.zeros(bi.size)
+    sh = np.zeros(bi.size)
+    sp = np.zeros(bi.size)
+    for axis in (1, 2):
+        L = L1 if axis == 1 else L2
+        shape = [1, 1, 1]
+        shape[axis] = L
+        pos = np.arange(L).reshape(shape)
+        prev = np.maximum.accumulate(np.where(known, pos, -_FAR), axis=axis)
+        nxt = np.flip(np.minimum.accumulate(np.flip(np.where(known, pos, _FAR), axis=axis), axis=axis), axis=axis)
+        i_self = ii if axis == 1 else jj
+        pa = prev[bi, ii, jj]
+        pb = nxt[bi, ii, jj]
+        da = i_self - pa
+        db = pb - i_self
+        both = (pa > -_FAR) & (pb < _FAR) & (da + db <= 2 * reach)
+        pa = np.where(both, pa, i_self)
+        pb = np.where(both, pb, i_self)
+        if axis == 1:
+            ia, ib, ja, jb = pa, pb, jj, jj
+        else:
+            ia, ib, ja, jb = ii, ii, pa, pb
+        span = np.where(both, da + db, 1)
+        w = np.where(both, 1.0 / span, 0.0)
+        sw += w
+        sh += np.where(both, w * (h[bi, ia, ja] * db + h[bi, ib, jb] * da) / span, 0.0)
+        sp += np.where(both, w * (p[bi, ia, ja] * db + p[bi, ib, jb] * da) / span, 0.0)
+    ok = sw > 0
+    bo, io, jo = bi[ok], ii[ok] - r, jj[ok] - r
+    take[bo, io, jo] = True
+    hf[bo, io, jo] = sh[ok] / sw[ok]
+    pf[bo, io, jo] = sp[ok] / sw[ok] + GAP_EXTRA_STD_M**2
+    return hf, pf, take
+
+
+def fill_gaps(height: np.ndarray, variance: np.ndarray, inside: np.ndarray, reach_cells: int
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(height, variance, interpolated mask) with small gaps inside the footprint filled from
-    their observed 3x3 neighbours inside the walls, ``iterations`` times. Vectorised; the sums
-    are taken only at the candidate cells (a gap with >= 2 observed neighbours), found with a
-    uint8 neighbour count, so a snapshot of a large, mostly unseen grid stays cheap."""
+    """(height, variance, interpolated mask): unobserved cells inside the footprint bridged
+    between observed cells inside the footprint (a wall top is never a neighbour) on opposite
+    sides (:func:`_fill_stack`), so gaps up to 2·reach − 1 cells wide close. Works on the
+    bounding box of the observed cells."""
     height = np.asarray(height, dtype=np.float64)
     variance = np.asarray(variance, dtype=np.float64)
-    it = max(0, int(iterations))
+    reach = max(0, int(reach_cells))
+    r = gap_halo(reach)
     known0 = np.isfinite(height) & inside
     rows, cols = np.flatnonzero(known0.any(axis=1)), np.flatnonzero(known0.any(axis=0))
-    if rows.size == 0 or it == 0:
+    if rows.size == 0 or r == 0:
         return height.copy(), variance.copy(), np.zeros(height.shape, dtype=bool)
-    # a gap more than ``iterations`` cells from every observed cell cannot be reached: work on
-    # the bounding box of the observed cells grown by that much
-    r0, r1 = max(rows[0] - it, 0), min(rows[-1] + it + 1, height.shape[0])
-    c0, c1 = max(cols[0] - it, 0), min(cols[-1] + it + 1, height.shape[1])
-    box = (slice(r0, r1), slice(c0, c1))
-    hb, pb, fb = _fill_box(height[box], variance[box], inside[box], it)
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    pad = ((r, r), (r, r))
+    kb = np.pad(known0[r0:r1, c0:c1], pad)
+    hb = np.pad(height[r0:r1, c0:c1], pad)
+    pb = np.pad(variance[r0:r1, c0:c1], pad)
+    fillable = inside[r0:r1, c0:c1] & ~known0[r0:r1, c0:c1]
+    hf, pf, take = _fill_stack(hb[None], pb[None], kb[None], fillable[None], reach)
     h_out, p_out = height.copy(), variance.copy()
     filled = np.zeros(height.shape, dtype=bool)
-    h_out[box], filled[box] = hb, fb
-    p_out[box][fb] = pb[fb]
+    box = (slice(r0, r1), slice(c0, c1))
+    filled[box] = take[0]
+    h_out[box] = np.where(take[0], hf[0], h_out[box])
+    p_out[box] = np.where(take[0], pf[0], p_out[box])
     return h_out, p_out, filled
 
 
-def _fill_box(height: np.ndarray, variance: np.ndarray, inside: np.ndarray, iterations: int):
-    nu, nv = height.shape
-    W = nv + 2
-    # padded flat copies: the border ring is never known, so neighbour offsets need no bounds test
-    hp = np.full((nu + 2, W), np.nan)
-    hp[1:-1, 1:-1] = height
-    pp = np.zeros((nu + 2, W))
-    pp[1:-1, 1:-1] = np.where(np.isfinite(variance), variance, 0.0)
-    ins = np.zeros((nu + 2, W), dtype=bool)
-    ins[1:-1, 1:-1] = inside
-    known = np.isfinite(hp) & ins
-    hf, pf, kf = hp.reshape(-1), pp.reshape(-1), known.reshape(-1)
-    filled = np.zeros(hp.shape, dtype=bool)
-    offs = np.array([-W - 1, -W, -W + 1, -1, 1, W - 1, W, W + 1])
-    for _ in range(max(0, int(iterations))):
-        k8 = known.view(np.uint8)
-        n = (k8[:-2, :-2] + k8[:-2, 1:-1] + k8[:-2, 2:] + k8[1:-1, :-2] + k8[1:-1, 2:]
-             + k8[2:, :-2] + k8[2:, 1:-1] + k8[2:, 2:])
-        # >= 2 observed neighbours (note: beyond a straight edge a cell has three, so the edge of
-        # the observed area grows by up to ``iterations`` cells: reported as interpolated area)
-        take = ins[1:-1, 1:-1] & ~known[1:-1, 1:-1] & (n >= 2)
-        iu, iv = np.nonzero(take)
-        if iu.size == 0:
-            break
-        c = (iu + 1) * W + (iv + 1)
-        j = c[None, :] + offs[:, None]
-        kj = kf[j]
-        cnt = kj.sum(axis=0)
-        sh = np.where(kj, hf[j], 0.0).sum(axis=0)
-        sp = np.where(kj, pf[j], 0.0).sum(axis=0)
-        hf[c] = sh / cnt
-        pf[c] = sp / cnt + GAP_EXTRA_STD_M**2
-        kf[c] = True
-        filled.reshape(-1)[c] = True
-    return hp[1:-1, 1:-1], pp[1:-1, 1:-1], filled[1:-1, 1:-1]
+class TiledVolume:
+    """:func:`compute_volume` kept up to date per tile: the sums of each square tile
+    (``tile`` cells) are recomputed only where the grid marked it dirty (cells changed within
+    the gap-fill reach of it); the totals are the sums over tiles. Equal to
+    :func:`compute_volume` on the same layers (tested); a snapshot of a 60 m × 20 m silo at 5 cm
+    touches a few dozen of its 494 tiles instead of all 518 650 cells."""
+
+    def __init__(self, grid: geo.SiloGrid, gap_fill_cells: int, tile: int):
+        self.grid = grid
+        self.reach = max(0, int(gap_fill_cells))
+        self.r = gap_halo(self.reach)
+        self.T = int(tile)
+        self.ntu, self.ntv = -(-grid.nu // self.T), -(-grid.nv // self.T)
+        self.inside, _ = _footprint(grid)
+        self.n_inside = int(np.count_nonzero(self.inside))
+        # per tile: Σ clamped dh, Σ P (cells above), n above, n observed (incl. filled), n filled,
+        # Σ clamped dh of filled cells
+        self.stats = np.zeros((6, self.ntu * self.ntv))
+        L = self.T + 2 * self.r
+        o = np.arange(L) - self.r
+        self._off_u, self._off_v = o[:, None], o[None, :]
+
+    #: tiles recomputed together (a full recompute of a 60 m x 20 m grid: 31 chunks)
+    CHUNK_TILES = 16
+
+    def _update_tiles(self, tiles: np.ndarray, height, variance, floor) -> None:
+        g, T, r = self.grid, self.T, self.r
+        tu, tv = np.divmod(tiles, self.ntv)
+        iu = tu[:, None, None] * T + self._off_u[None]
+        iv = tv[:, None, None] * T + self._off_v[None]
+        valid = (iu >= 0) & (iu < g.nu) & (iv >= 0) & (iv < g.nv)
+        flat = np.where(valid, iu * g.nv + iv, 0)
+        h = np.asarray(height).reshape(-1)[flat].astype(np.float64)
+        P = np.asarray(variance).reshape(-1)[flat].astype(np.float64)
+        ins = valid & self.inside.reshape(-1)[flat]
+        known = ins & np.isfinite(h)
+        inner = (slice(None), slice(r, r + T), slice(r, r + T))
+        if r > 0:
+            hf, pf, take = _fill_stack(h, P, known, ins[inner] & ~known[inner], self.reach)
+            hi = np.where(take, hf, h[inner])
+            Pi = np.where(take, pf, P[inner])
+        else:
+            hi, Pi, take = h[inner], P[inner], np.zeros(h[inner].shape, dtype=bool)
+        obs = ins[inner] & np.isfinite(hi)
+        f = np.asarray(floor).reshape(-1)[flat[inner]]
+        dc = np.where(obs, _clamped(np.where(obs, hi - f, 0.0), np.where(obs, Pi, 0.0)), 0.0)
+        above = dc != 0
+        st = self.stats
+        st[0, tiles] = dc.sum(axis=(1, 2))
+        st[1, tiles] = np.where(above, Pi, 0.0).sum(axis=(1, 2))
+        st[2, tiles] = above.sum(axis=(1, 2))
+        st[3, tiles] = obs.sum(axis=(1, 2))
+        st[4, tiles] = take.sum(axis=(1, 2))
+        st[5, tiles] = np.where(take, dc, 0.0).sum(axis=(1, 2))
+
+    def update(self, height: np.ndarray, variance: np.ndarray, floor: np.ndarray, dirty: np.ndarray,
+               common_std_m: float = 0.0) -> VolumeEstimate:
+        g, T, r = self.grid, self.T, self.r
+        all_tiles = np.flatnonzero(dirty.reshape(-1))
+        for k in range(0, all_tiles.size, self.CHUNK_TILES):  # chunks: bounded temporaries
+            self._update_tiles(all_tiles[k:k + self.CHUNK_TILES], height, variance, floor)
+        s = self.stats.sum(axis=1)
+        a = g.cell_area_m2
+        s_ind = a * math.sqrt(max(float(s[1]), 0.0))
+        s_com = a * float(s[2]) * float(common_std_m)
+        n_interp = int(round(s[4]))
+        n_obs = int(round(s[3])) - n_interp
+        return VolumeEstimate(
+            volume_m3=a * float(s[0]), std_m3=math.hypot(s_ind, s_com), observed_area_m2=n_obs * a,
+            unobserved_area_m2=(self.n_inside - n_obs - n_interp) * a, footprint_area_m2=self.n_inside * a,
+            std_independent_m3=s_ind, std_common_m3=s_com, interpolated_area_m2=n_interp * a,
+            interpolated_volume_m3=a * float(s[5]))
 
 
 #: cells within this many sigma of the lower surface count un-clamped (see ``_clamped``)
@@ -236,4 +342,4 @@ def volume_between(top: np.ndarray, top_variance: np.ndarray, bottom: np.ndarray
                      int(np.count_nonzero(inside)), grid.cell_area_m2, common_std_m)
 
 
-__all__ = ["FloorModel", "compute_volume", "fill_gaps", "volume_between"]
+__all__ = ["FloorModel", "TiledVolume", "gap_halo", "compute_volume", "fill_gaps", "volume_between"]

@@ -115,3 +115,54 @@ def test_gap_filling_uses_only_cells_inside_the_walls():
     assert v.interpolated_area_m2 == pytest.approx(int(holes.sum()) * A)
     assert abs(v.interpolated_volume_m3) < 1e-9 and abs(v.volume_m3) < 1e-9
 
+
+
+def test_gap_filling_bridges_gaps_but_does_not_grow_the_edges():
+    """Reach 3 cells: a gap between observed cells on opposite sides (row or column)
+    up to 5 cells wide is bridged by linear interpolation; the cells beyond a straight edge of
+    the observed area are not (they have observed cells on one side only)."""
+    from symeterd.pipeline.volume import fill_gaps
+
+    seen = INSIDE & (U > 2.0) & (U < 12.0)  # the observed area, straight edges at u = 2 and 12
+    h = np.where(seen, FLOOR + 0.02 * U, np.nan)  # a wedge: linear interpolation is exact
+    P = np.where(seen, 1e-4, np.nan)
+    iu0 = int(np.argmax(U[:, 0] > 5.0))
+    h[iu0:iu0 + 5, :] = np.nan  # a 5-row stripe unhit (bridged along u)
+    iu1 = int(np.argmax(U[:, 0] > 9.0))
+    h[iu1:iu1 + 7, :] = np.nan  # a 7-row stripe: too wide
+    hf, pf, filled = fill_gaps(h, P, INSIDE, 3)
+    assert np.all(filled[iu0:iu0 + 5][INSIDE[iu0:iu0 + 5]])
+    np.testing.assert_allclose(hf[iu0:iu0 + 5][INSIDE[iu0:iu0 + 5]], (FLOOR + 0.02 * U)[iu0:iu0 + 5][INSIDE[iu0:iu0 + 5]],
+                               atol=1e-9)
+    assert not filled[iu1:iu1 + 7].any()
+    assert not filled[~seen & ((U < 2.0) | (U > 12.0))].any()  # no growth beyond the edges
+    assert np.all(pf[filled] >= 1e-4 + 0.02**2 - 1e-12)
+
+
+def test_tiled_volume_equals_the_full_computation():
+    """The mapper's per-tile volume, updated only on dirty tiles, equals compute_volume."""
+    from symeterd.pipeline.volume import TiledVolume
+
+    rng = np.random.default_rng(5)
+    tiles = TiledVolume(GRID, 3, 16)
+    h = np.full(FLOOR.shape, np.nan)
+    P = np.full(FLOOR.shape, np.nan)
+    dirty = np.ones((tiles.ntu, tiles.ntv), dtype=bool)
+    for k in range(6):
+        # a patch of the surface changes, with unhit cells in it; only its tiles (and those
+        # within the gap reach) are dirty
+        u0, v0 = rng.uniform(0, 15), rng.uniform(-4, 2)
+        patch = (U > u0) & (U < u0 + 4) & (V > v0) & (V < v0 + 2) & (rng.random(U.shape) > 0.2)
+        h = np.where(patch, FLOOR + rng.uniform(0.5, 2.0), h)
+        P = np.where(patch, rng.uniform(1e-5, 1e-3, U.shape), P)
+        iu, iv = np.nonzero(patch)
+        for du in (-5, 5):  # gap_halo(3)
+            for dv in (-5, 5):
+                dirty[np.clip(iu + du, 0, GRID.nu - 1) // 16, np.clip(iv + dv, 0, GRID.nv - 1) // 16] = True
+        got = tiles.update(h, P, FLOOR, dirty, common_std_m=0.005)
+        dirty[:] = False
+        want = compute_volume(h, P, GRID, common_std_m=0.005, gap_fill_cells=3)
+        for f in ("volume_m3", "std_m3", "observed_area_m2", "unobserved_area_m2", "interpolated_area_m2",
+                  "interpolated_volume_m3", "std_common_m3"):
+            assert getattr(got, f) == pytest.approx(getattr(want, f), rel=1e-9, abs=1e-9), f
+    assert want.interpolated_area_m2 > 0
