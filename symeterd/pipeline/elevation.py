@@ -55,6 +55,8 @@ from .scan_points import Points
 
 _NO_SCAN = -(1 << 30)
 SPAN_WEIGHT = 0.5
+#: neighbours that must have taken the same step for a soft departure (inside the gate) to count
+SOFT_SUPPORT = 2
 #: side of the square tiles (cells) whose changes are tracked for incremental read-outs
 TILE_CELLS = 32
 
@@ -70,6 +72,7 @@ class ElevationGrid:
         wall_tol_m: float = 0.15,
         envelope_tol_m: float = 0.02,
         process_noise_m2_per_s: float = 0.0,
+        soft_k_sigma: float = 2.5,
         support_window_scans: int = 40,
         batch_scans: int = 1,
     ):
@@ -77,6 +80,7 @@ class ElevationGrid:
         self._queue: list[Points] = []
         self.grid = grid
         self.q = float(process_noise_m2_per_s)
+        self.soft_k = min(float(soft_k_sigma), float(k_sigma))
         self.support_window_scans = int(support_window_scans)
         self.k_sigma = float(k_sigma)
         self.confirm_scans = max(1, int(confirm_scans))
@@ -109,15 +113,16 @@ class ElevationGrid:
         self._p_sw = np.zeros(nc, dtype=f32)
         self._p_swz = np.zeros(nc, dtype=f32)
         self._p_n = np.zeros(nc, dtype=np.uint8)
-        self._p_count = np.zeros(nc, dtype=np.int32)
-        self._p_min = np.full(nc, np.inf, dtype=f32)
-        self._p_max = np.full(nc, -np.inf, dtype=f32)
+        self._p_count = np.zeros(nc, dtype=np.uint16)  # points held (saturates at 65535)
+        # (no pending min/max: a re-learnt cell's min/max are those of the batch that re-learnt it)
         # latest departure of each cell (pending or re-learnt): its last scan number, how many
         # scans before that it began (capped at 255), step and variance
         self._dep_hi = np.full(nc, _NO_SCAN, dtype=np.int32)
         self._dep_span = np.zeros(nc, dtype=np.uint8)
-        self._dep_d = np.zeros(nc, dtype=f32)
-        self._dep_var = np.zeros(nc, dtype=f32)
+        # float16: a step is resolved to 1/1000 of itself and its sigma likewise, plenty for the
+        # "same step within k sigma" test
+        self._dep_d = np.zeros(nc, dtype=np.float16)
+        self._dep_std = np.zeros(nc, dtype=np.float16)
         g = self.grid
         self.dirty_tiles = np.ones((-(-g.nu // TILE_CELLS), -(-g.nv // TILE_CELLS)), dtype=bool)
         self.scans = 0
@@ -131,8 +136,8 @@ class ElevationGrid:
     def nbytes(self) -> int:
         """Bytes held by the per-cell state (the grid's memory)."""
         return sum(a.nbytes for a in (self._h, self._var, self._count, self._zmin, self._zmax, self._last,
-                                      self._p_sw, self._p_swz, self._p_n, self._p_count, self._p_min, self._p_max,
-                                      self._dep_hi, self._dep_span, self._dep_d, self._dep_var, self._band_cells,
+                                      self._p_sw, self._p_swz, self._p_n, self._p_count,
+                                      self._dep_hi, self._dep_span, self._dep_d, self._dep_std, self._band_cells,
                                       self._band_ref_c, self._is_band, self.dirty_tiles))
 
     def _make_band_ref(self) -> np.ndarray:
@@ -338,6 +343,20 @@ class ElevationGrid:
         start = first & new  # a new cell's first scan is its starting estimate, not an update
         with np.errstate(invalid="ignore"):
             dep = ~(dm * dm <= k2 * (Pref + vs)) & ~start
+            cand = (dm * dm > self.soft_k ** 2 * (Pref + vs)) & ~start  # departures and soft ones
+        soft = cand & ~dep
+        if single:
+            last_cand = cand
+        else:
+            last_g = np.empty(fidx.size, dtype=np.intp)
+            last_g[:-1] = fidx[1:] - 1
+            last_g[-1] = ng - 1
+            last_cand = cand[last_g]
+        if soft.any():
+            # a step inside the k-sigma gate that a neighbour saw alike in another scan is a change
+            # (learnt), not noise (fused, which would absorb only part of it)
+            dep = dep | self._soft_supported(cells, fidx, single, cand, soft, dm, Pref + vs, scan_no,
+                                             None if single else last_g)
         wx = np.where(start, 0.0, wm)
         if single:
             W = np.where(dep, 0.0, wx)
@@ -416,7 +435,8 @@ class ElevationGrid:
             self._zmin[c] = np.fmin(self._zmin[c], ZL)
             self._zmax[c] = np.fmax(self._zmax[c], ZH)
             self._p_n[c] = 0  # a consistent scan clears the pending evidence ...
-            self._dep_hi[c] = _NO_SCAN  # ... and the departure record
+            calm = c[~last_cand[i]]
+            self._dep_hi[calm] = _NO_SCAN  # ... and, ending calm, the step record
             fused = int(Ni.sum())
         if single:
             if dep.any():
@@ -489,8 +509,8 @@ class ElevationGrid:
         self._dep_hi[c] = hi
         self._dep_span[c] = np.minimum(hi - lo, 255)
         self._dep_d[c] = d_step
-        self._dep_var[c] = v_step
-        support = self._neighbour_support(c, d_step, v_step, lo, hi)
+        self._dep_std[c] = np.sqrt(v_step)
+        support = np.minimum(self._neighbour_support(c, d_step, v_step, lo, hi), 1)
         pn = self._p_n[c].astype(np.int64)
         psw = self._p_sw[c].astype(np.float64)
         pswz = self._p_swz[c].astype(np.float64)
@@ -501,8 +521,6 @@ class ElevationGrid:
         pswz = np.where(merge, pswz, 0.0) + SZ
         NTi = NT.astype(np.int32)
         pcnt = np.where(merge, self._p_count[c], 0) + NTi
-        pmin = np.minimum(np.where(merge, self._p_min[c], np.inf), ZL)
-        pmax = np.maximum(np.where(merge, self._p_max[c], -np.inf), ZH)
         pn = np.where(merge, pn, 0) + ntr.astype(np.int64)
         done = (pn + support) >= self.confirm_scans
         w = ~done
@@ -510,9 +528,7 @@ class ElevationGrid:
             cw = c[w]
             self._p_sw[cw] = psw[w]
             self._p_swz[cw] = pswz[w]
-            self._p_count[cw] = pcnt[w]
-            self._p_min[cw] = pmin[w]
-            self._p_max[cw] = pmax[w]
+            self._p_count[cw] = np.minimum(pcnt[w], 65535)
             self._p_n[cw] = np.minimum(pn[w], 255)
             self.points_pending += int(NT[w].sum())
         fused = 0
@@ -524,17 +540,44 @@ class ElevationGrid:
             walk = (self.q * 1e-9 * SPAN_WEIGHT) * (tspan[done] if np.ndim(tspan) else tspan)
             self._var[r] = (1.0 / psw)[done] + walk
             self._count[r] = pcnt[done]
-            self._zmin[r] = pmin[done]
-            self._zmax[r] = pmax[done]
+            self._zmin[r] = ZL[done]
+            self._zmax[r] = ZH[done]
             fused = int(NT[done].sum())
             self.cells_relearnt += int(r.size)
         return fused
+
+    def _soft_supported(self, cells, fidx, single, cand, soft, dm, var, scan_no, last_g) -> np.ndarray:
+        """Groups of ``soft`` (k_soft σ < |step| ≤ k σ) whose step a neighbour took alike (support
+        rule of :meth:`_neighbour_support`). First every cell with a candidate scan records its
+        latest one (its step record, read by its neighbours; departures re-record it later)."""
+        if single:
+            g = np.flatnonzero(cand)
+            lo = scan_no[g]
+        else:
+            ng = cells.size
+            rank_c = np.maximum.reduceat(np.where(cand, np.arange(ng), -1), fidx)
+            g = rank_c[rank_c >= 0]
+            first_c = np.minimum.reduceat(np.where(cand, scan_no, np.iinfo(np.int64).max), fidx)
+            lo = first_c[rank_c >= 0]
+        c = cells[g]
+        hi = scan_no[g]
+        self._dep_hi[c] = hi
+        self._dep_span[c] = np.minimum(hi - lo, 255)
+        self._dep_d[c] = dm[g]
+        self._dep_std[c] = np.sqrt(var[g])
+        s = np.flatnonzero(soft)
+        # two neighbours, not one: chance 2-3 sigma steps of the same sign next to each other are
+        # common on a static surface, two of them around one cell are not
+        sup = self._neighbour_support(cells[s], dm[s], var[s], scan_no[s], scan_no[s]) >= SOFT_SUPPORT
+        out = np.zeros(soft.size, dtype=bool)
+        out[s[sup]] = True
+        return out
 
     _NB_DU = np.array([-1, -1, -1, 0, 0, 1, 1, 1])[:, None]
     _NB_DV = np.array([-1, 0, 1, -1, 1, -1, 0, 1])[:, None]
 
     def _neighbour_support(self, c, d, v, lo, hi) -> np.ndarray:
-        """1 where a neighbour of cell c (8-neighbourhood, one (8, n) gather) departed by the same
+        """How many neighbours of cell c (8-neighbourhood, one (8, n) gather) departed by the same
         step (within k σ, same sign) no more than ``support_window_scans`` before the cell's
         departing scans, in at least one scan other than the cell's own (a single outlier scan
         moves all its cells together: it must not support itself)."""
@@ -550,10 +593,10 @@ class ElevationGrid:
         ok &= ~((self._dep_span[j] == 0) & (s == hi[None, :]) & (lo == hi)[None, :])
         if not ok.any():
             return np.zeros(c.size, dtype=np.int64)
-        dj = self._dep_d[j]
+        dj = self._dep_d[j].astype(np.float64)
         dd = d[None, :] - dj
-        ok &= (dd * dd <= (self.k_sigma ** 2) * (v[None, :] + self._dep_var[j])) & (d[None, :] * dj > 0)
-        return ok.any(axis=0).astype(np.int64)
+        ok &= (dd * dd <= (self.k_sigma ** 2) * (v[None, :] + np.square(self._dep_std[j].astype(np.float64)))) & (d[None, :] * dj > 0)
+        return ok.sum(axis=0)
 
     def _mark_dirty(self, uc: np.ndarray) -> None:
         """Tiles whose cells (or cells within ``dirty_halo_cells`` of them) changed: the

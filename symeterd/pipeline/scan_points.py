@@ -99,11 +99,11 @@ def isolated_returns(r: np.ndarray, jump_m: float) -> np.ndarray:
     """Beams nearer than both neighbours by more than ``jump_m`` (NaN neighbours count as far)."""
     if jump_m <= 0 or r.size < 3:
         return np.zeros(r.shape, dtype=bool)
-    f = np.where(np.isfinite(r), r, np.inf)
-    prev = np.r_[np.inf, f[:-1]]
-    nxt = np.r_[f[1:], np.inf]
+    f = np.full(r.size + 2, np.inf)  # padded: the ends have a far neighbour outside
+    np.copyto(f[1:-1], r, where=np.isfinite(r))
+    c = f[1:-1]
     with np.errstate(invalid="ignore"):
-        return np.isfinite(f) & (prev - f > jump_m) & (nxt - f > jump_m)
+        return (c < np.inf) & (f[:-2] - c > jump_m) & (f[2:] - c > jump_m)
 
 
 @functools.lru_cache(maxsize=16)
@@ -123,9 +123,9 @@ def _beam_dirs(r_vl: bytes, n: int, angle0: float, step: float) -> np.ndarray:
 
 
 #: poses are interpolated exactly at every KNOT_BEAMS-th beam and linearly between (the
-#: history itself is linear in time between poses 10 ms apart; over 16 beams = 0.28 ms the
-#: rotation turns by < 1e-3 rad even at 3 rad/s, so the chord error is < 1e-7 rad)
-KNOT_BEAMS = 16
+#: history itself is linear in time between poses 10 ms apart; over 64 beams = 1.2 ms the
+#: rotation turns by < 4e-3 rad even at 3 rad/s, so the chord error is < 2e-6 rad)
+KNOT_BEAMS = 64
 
 
 def _sample_knots(poses: PoseHistory, scan: LidarScan, idx: np.ndarray):

@@ -192,6 +192,8 @@ def test_badges_volume_and_live_map(dashboard, page):
         expect(badge).to_contain_text("OK")
     expect(page.get_by_test_id("badge-gnss")).to_contain_text("RTK fixed")
     expect(page.get_by_test_id("volume")).to_contain_text("m³")
+    expect(page.locator("#vol-std")).to_have_text("± 1.2 m³")  # the volume's uncertainty
+    expect(page.locator("#unobserved")).to_contain_text("m²")  # the area not seen, never filled
     expect(page.get_by_test_id("coverage")).to_contain_text("%")
 
     canvas = page.get_by_test_id("map-canvas")

@@ -261,3 +261,28 @@ def test_batched_fusion_matches_scan_by_scan():
     last = maps[8][-1]
     assert np.max(np.abs(last["height_m"][sel] - 1.05)) < 0.01  # the outlier scan left no trace
     assert e.scans == len(seq) and e.nbytes < 80 * GRID.nu * GRID.nv
+
+
+def test_soft_step_inside_the_gate_is_learnt_not_absorbed():
+    """A cell unseen for a minute carries a wide random-walk variance; a 9 cm rise seen by one
+    noisy scan then sits inside the 3σ gate (at 2.7σ). Fused, it would move the cell only by
+    the Kalman gain (≈ 0.6: 3–4 cm short); a step that two neighbours took alike in earlier
+    scans is a change and is learnt from the new scan."""
+    sigma, q, step = 0.02, 1e-5, 0.09
+    area = (1.0, 2.0, -1.0, 1.0)
+    c = GRID.cell_m
+    res = {}
+    for soft in (2.5, 3.0):  # 3.0 = k: no soft departures
+        e = ElevationGrid(GRID, process_noise_m2_per_s=q, soft_k_sigma=soft)
+        rng = np.random.default_rng(3)
+        bounded = lambda s: rng.uniform(-0.3 * sigma, 0.3 * sigma, s)  # noqa: E731 - no chance departures
+        for k in range(5):
+            e.update(patch_points(*area, 1.0, sigma, per_cell=1, noise=bounded, t_ns=1 + k * 25_000_000))
+        t = 60_000_000_000
+        for k in range(10):  # the lidar line moves over the new layer, one row per scan
+            u0 = area[0] + k * c
+            e.update(patch_points(u0, u0 + c, -1.0, 1.0, 1.0 + step, sigma, per_cell=1, noise=bounded,
+                                  t_ns=t + k * 25_000_000))
+        res[soft] = e.snapshot_arrays()["height_m"][cells(area[0] + 2 * c, area[1], -0.9, 0.9)]
+    assert np.max(np.abs(res[2.5] - (1.0 + step))) < 0.01  # learnt from the new scan
+    assert np.min(np.abs(res[3.0] - (1.0 + step))) > 0.02  # absorbed: stuck part-way
