@@ -22,12 +22,20 @@ is then compared with the estimate, d = (m − h)/sqrt(P + σ_m²):
   it; one that does not restarts it; a consistent scan clears it. The cell is re-learnt from
   the pending data alone once ``confirm_scans`` agreeing pieces of evidence are in: its own
   departing scans, plus **support** from a neighbouring cell (8-neighbourhood) that departed,
-  or was re-learnt, by the same step (within k σ) in an *earlier* scan no more than
-  ``support_window_scans`` ago. A moving lidar line sees each 5 cm cell in only one or two
-  scans per pass; with neighbour support a new layer is learnt as a front: the first row
-  after two scans, every following row at its first sight. A single outlier scan (all its
+  or was re-learnt, by the same step (within k σ, same sign) in *another* scan (an earlier
+  one no more than ``support_window_scans`` ago, or one of the same batch) — not the same
+  single scan as the cell's own. A moving lidar line sees each 5 cm cell in only one or two
+  scans per pass; with neighbour support a new layer is learnt as a front at each cell's first
+  sight (scan by scan the very first row needs two scans). A single outlier scan (all its
   cells depart together, in the same scan) and isolated outlier points never touch the
   estimate; a real change is consistent across points, scans and neighbouring cells.
+* soft departure: k_soft < |d| ≤ k (``soft_k_sigma``, 2.5) with at least ``SOFT_SUPPORT`` (2)
+  neighbours that took the same step in other scans is treated as a departure (learnt): fused,
+  a step just inside a gate widened by the random walk would move the cell only by the Kalman
+  gain and leave it centimetres short until it is seen again.
+
+Scans are fused per batch (``batch_scans``) without replaying them one by one: see
+``_fuse_groups`` and docs/mapping.md ("Batches") for how the rule above is applied to a batch.
 
 Wall faces: the lidar sees the inner faces of the concrete walls; points on them land, with
 their horizontal noise, in the interior cells next to the face and would smear wall heights

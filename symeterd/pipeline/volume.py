@@ -23,13 +23,15 @@ tracks it), treated as fully correlated over the silo — a conservative bound. 
 at the floor contribute no variance (the clamp's derivative is zero there).
 
 Gaps: at 5 cm cells the beams of one scan (0.25° apart, 2–4 cm at 5–10 m) and successive
-scans (3–6 cm apart at packing speed) leave isolated cells unhit, in moiré stripes. A gap
-cell inside the footprint whose neighbours were observed is interpolated as the mean of its
-observed 3×3 neighbours inside the footprint (a wall top is never a neighbour), repeated ``gap_fill_cells`` times (so gaps up to about twice that
-many cells wide close); its variance is its neighbours' mean plus ``GAP_EXTRA_STD_M``². The
-interpolated area and the volume standing on it are reported separately
-(``interpolated_area_m2``, ``interpolated_volume_m3``); larger unseen areas stay unobserved,
-are reported as area and are never filled.
+scans (3–6 cm apart at packing speed) leave isolated cells unhit, in moiré stripes. An
+unobserved cell inside the footprint is bridged along its row or column between the nearest
+observed cells inside the footprint on *both* sides, at most 2·``gap_fill_cells`` steps apart
+(:func:`_fill_stack`; a wall top is never a neighbour); its variance is interpolated likewise
+plus ``GAP_EXTRA_STD_M``². Cells beyond an edge of the observed area have observed cells on
+one side only and stay unobserved (the seen area does not grow). The interpolated area and the
+volume standing on it are reported separately (``interpolated_area_m2``,
+``interpolated_volume_m3``); larger unseen areas stay unobserved, are reported as area and are
+never filled. :class:`TiledVolume` keeps these sums per tile for the mapper's snapshots.
 
 Volume between two surfaces (a session's or a layer's share): :func:`volume_between` with the
 lower surface (e.g. the surface at the start of the session, or the compacted surface of the

@@ -1,5 +1,6 @@
 """Mapping accuracy against the simulator's truth on a short scenario (bench/mapping.py's
-harness): heights, bias, and the response to a new layer and to a settlement. Regressions fail."""
+harness): heights, bias, the volume on the observed footprint, and the response to a new layer
+and to a settlement. Regressions fail."""
 
 from __future__ import annotations
 
@@ -33,3 +34,12 @@ def test_a_new_layer_and_a_settlement_are_followed(figures):
 
 def test_volume_std_is_not_the_independent_sum_alone(figures):
     assert figures["volume_std_m3"] > 10 * figures["volume_std_independent_m3"]
+
+
+def test_volume_on_the_observed_footprint_and_the_unobserved_rest(figures):
+    """The map's volume on the cells it observed matches the truth on those cells; the whole
+    silo misses exactly the truth standing on the area reported as unobserved (never filled)."""
+    assert abs(figures["volume_error_pct"]) <= 0.5
+    assert figures["unobserved_area_m2"] > 0 and figures["truth_volume_unobserved_m3"] > 0
+    missing = figures["truth_volume_m3"] - figures["volume_m3"]
+    assert missing == pytest.approx(figures["truth_volume_unobserved_m3"], abs=0.005 * figures["truth_volume_m3"])
