@@ -275,11 +275,12 @@ def speed(run: Run) -> dict:
         import octomap
 
         tree = octomap.OcTree(grid.cell_m)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for p in pts:
             tree.updateNodes(np.ascontiguousarray(p.xyz_site), True, lazy_eval=True)
         tree.updateInnerOccupancy()
         out["octomap_points_per_s"] = n_pts / (time.perf_counter() - t0)
+        out["octomap_points_per_cpu_s"] = n_pts / (time.process_time() - c0)
     except ImportError:
         out["octomap_points_per_s"] = None
     try:
@@ -295,6 +296,8 @@ def speed(run: Run) -> dict:
     if out["octomap_points_per_s"]:
         out["grid_vs_octomap"] = out["grid_points_per_s"] / out["octomap_points_per_s"]
         out["chain_vs_octomap"] = out["chain_points_per_s"] / out["octomap_points_per_s"]
+        # the same ratio on CPU time (both single-threaded): steadier on a shared machine
+        out["grid_vs_octomap_cpu"] = out["grid_points_per_cpu_s"] / out["octomap_points_per_cpu_s"]
 
     import multiprocessing as mp
     import os
