@@ -9,6 +9,7 @@ import sqlite3
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.hil
@@ -42,10 +43,31 @@ def test_sensor_rates_are_40_100_and_the_gnss_rate(demo_run):
 
 
 def test_map_and_volume_against_truth(demo_run):
+    """The volume is scored where the map observed (plus its bridged gaps), against the truth on
+    the same cells (docs/mapping.md, "Scoring"); the rest of the footprint is reported as
+    unobserved area, never filled, so the whole-silo figure may only fall short, not exceed."""
+    from symeterd import geo
+    from symeterd.config import Config
+    from symeterd.pipeline.volume import fill_gaps
+    from symeterd.store.db import decode_layers
+
     s = demo_run
     assert s["cells_observed"] > 10_000
     assert s["scans_fused"] >= 0.95 * s["scans"]
-    assert abs(s["volume_m3"] - s["truth_volume_m3"]) <= 0.10 * s["truth_volume_m3"]
+    conn = sqlite3.connect(s["db"])
+    blob = conn.execute("select layers from snapshots where session_id = ? order by t_ns desc limit 1",
+                        (s["session_id"],)).fetchone()[0]
+    layers = decode_layers(blob)
+    g = geo.SiloGrid.from_config(Config().silo)
+    inside = g.inside_mask()
+    h = layers["height_m"].astype(float)
+    _, _, filled = fill_gaps(h, layers["variance_m2"], inside, round(Config().mapping.gap_fill_m / g.cell_m))
+    counted = inside & (np.isfinite(h) | filled)
+    truth = np.load(s["truth"])["final_surface_z"]
+    floor = g.floor_z(g.cell_centres()[0])
+    v_truth_counted = g.cell_area_m2 * float(np.sum(np.maximum(truth - floor, 0.0)[counted]))
+    assert abs(s["volume_m3"] - v_truth_counted) <= 0.05 * v_truth_counted
+    assert s["volume_m3"] <= 1.05 * s["truth_volume_m3"] and s["unobserved_area_m2"] > 0
 
 
 def test_session_and_snapshots_are_in_sqlite(demo_run):
