@@ -22,7 +22,7 @@ from .compaction import CompactionState, PassCounter
 from .elevation import TILE_CELLS, ElevationGrid
 from .localization import PoseHistory
 from .scan_points import BodyMask, scan_to_points
-from .volume import FloorModel, TiledVolume, gap_halo, volume_between
+from .volume import FloorModel, TiledVolume, gap_halo
 
 
 class Mapper:
@@ -62,7 +62,10 @@ class Mapper:
         self.body = BodyMask.from_config(mc)
         self.floor = FloorModel.plane(self.grid)
         self._floor32 = self._readonly(self.floor.z.astype(np.float32))
-        self._session_base: np.ndarray | None = None  # surface at the start of the session
+        # lower surface of the session volume: max(surface at the session's start, floor), float32
+        self._session_lower: np.ndarray | None = None
+        self._session_volume = TiledVolume(self.grid, 0, TILE_CELLS)
+        self._session_all_dirty = True
         self._pose_var_sum = 0.0  # Σ over fused scans of their mean vertical pose variance
         gl = cfg.mounts.gnss  # the pass counter re-bases the IMU heading on the course over ground
         self.passes = PassCounter(self.grid, cfg.tractor, gnss_lever_m=(gl.x_m, gl.y_m, gl.z_m))
@@ -81,6 +84,8 @@ class Mapper:
         self.floor = floor
         self._floor32 = self._readonly(floor.z.astype(np.float32))
         self.elevation.dirty_tiles[:] = True  # every tile's volume changes with the floor
+        if self._session_lower is not None:
+            self._set_session_lower()
 
     def reset_map(self) -> None:
         """Forget the surface (an empty-silo survey starts from nothing)."""
@@ -89,14 +94,20 @@ class Mapper:
         self.elevation.reset()
         self._grid_seen = (0, 0, 0, 0)
         self.compaction.reset_layers()
-        self._session_base = None
+        self._session_lower = None
         self._pose_var_sum = 0.0
 
     def reset_passes(self) -> None:
         """A new packing session: passes start from zero (the surface map and layers are kept)."""
         self.passes.reset()
         self.compaction.reset_session(self._newest_ns)
-        self._session_base = self.elevation.snapshot_arrays(("height_m",))["height_m"]
+        self._session_base_h = self.elevation.snapshot_arrays(("height_m",))["height_m"]
+        self._set_session_lower()
+
+    def _set_session_lower(self) -> None:
+        b, f = self._session_base_h, self.floor.z
+        self._session_lower = np.where(np.isfinite(b), np.maximum(b, f), f).astype(np.float32)
+        self._session_all_dirty = True
 
     def update(self, msg: object) -> list[Event]:
         out: list[Event] = []
@@ -224,11 +235,12 @@ class Mapper:
         n_fused = max(self.counters["scans_fused"], 1)
         common = float(np.sqrt(self._pose_var_sum / n_fused))
         vol = self._volume.update(a["height_m"], a["variance_m2"], self.floor.z, self.elevation.dirty_tiles, common)
-        self.elevation.dirty_tiles[:] = False
         vol_session = None
-        if self._session_base is not None:
-            vol_session = volume_between(a["height_m"], a["variance_m2"], self._session_base, self.grid,
-                                         floor=self.floor)
+        if self._session_lower is not None:  # = volume_between(h, P, base, grid, floor), per tile
+            dirty = np.ones_like(self.elevation.dirty_tiles) if self._session_all_dirty else self.elevation.dirty_tiles
+            vol_session = self._session_volume.update(a["height_m"], a["variance_m2"], self._session_lower, dirty)
+            self._session_all_dirty = False
+        self.elevation.dirty_tiles[:] = False
         self.compaction.on_surface(a["height_m"], self._newest_ns)
         comp = self.compaction.arrays()
         summary = self.compaction.summary(self._newest_ns)

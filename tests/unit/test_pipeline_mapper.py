@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from symeterd import geo
 from symeterd.config import Config
@@ -135,6 +136,7 @@ def test_snapshot_carries_floor_session_volume_and_common_std():
         m.update(pose(k * 10 * MS))
     m.update(scan_of_plane(5 * MS, pose(0)))
     m.reset_passes()  # a session starts: the surface now is its base
+    base = m.snapshot().height_m.copy()
     for k in range(5, 10):
         m.update(pose(k * 10 * MS))
     m.update(scan_of_plane(55 * MS, pose(0), z0=SURFACE_Z + 0.2))
@@ -145,6 +147,11 @@ def test_snapshot_carries_floor_session_volume_and_common_std():
     assert snap.floor_source == "plane" and snap.floor_m.shape == snap.height_m.shape
     assert snap.min_m is not None and snap.max_m is not None
     assert snap.volume_session is not None and snap.volume_session.volume_m3 > 0
+    from symeterd.pipeline.volume import volume_between
+
+    want = volume_between(snap.height_m, snap.variance_m2, base, m.grid, floor=m.floor)  # per tile = whole grid
+    assert snap.volume_session.volume_m3 == pytest.approx(want.volume_m3, rel=1e-6)
+    assert snap.volume_session.std_m3 == pytest.approx(want.std_m3, rel=1e-6)
     assert snap.volume.std_common_m3 > snap.volume.std_independent_m3 > 0
 
 
