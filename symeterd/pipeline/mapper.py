@@ -26,7 +26,7 @@ from .volume import FloorModel, TiledVolume, gap_halo
 
 
 class Mapper:
-    """Composition of PoseHistory, PassCounter, scan_to_points, ElevationGrid and compute_volume.
+    """Composition of PoseHistory, PassCounter, scan_to_points, ElevationGrid and TiledVolume.
 
     * ``min_fix``: poses with a worse GNSS solution are not used (a 2.5 m single-point pose
       would smear the map and invent passes); their scans time out and are counted.

@@ -253,7 +253,7 @@ class TiledVolume:
 
     def update(self, height: np.ndarray, variance: np.ndarray, floor: np.ndarray, dirty: np.ndarray,
                common_std_m: float = 0.0) -> VolumeEstimate:
-        g, T, r = self.grid, self.T, self.r
+        g = self.grid
         all_tiles = np.flatnonzero(dirty.reshape(-1))
         for k in range(0, all_tiles.size, self.CHUNK_TILES):  # chunks: bounded temporaries
             self._update_tiles(all_tiles[k:k + self.CHUNK_TILES], height, variance, floor)
