@@ -13,6 +13,7 @@ import asyncio
 import collections
 import logging
 import signal
+import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -95,6 +96,9 @@ class _ResetPasses:
 class _ResetMap:
     """Control message to the mapping worker: an empty-silo survey starts from an empty map."""
 
+
+MAX_UNSTORED_EVENTS = 5000  # events kept for the store while it fails (~1 MB)
+OVERFLOW_EVENT_EVERY_S = 10.0  # at most one queue_overflow event per queue per this many seconds
 
 SURVEY = "empty-silo-survey"  # session kind whose final surface is stored as the silo's floor
 
@@ -182,9 +186,11 @@ class Daemon:
         self._tasks: list[asyncio.Task] = []
         self._workers: list[_Worker] = []
         self._last_publish_wall = 0.0
+        self._overflow_seen: dict[str, tuple[int, int | None]] = {}
         self.notifier = Notifier()
         self.view3d = None
         self.web_server = None
+        self._web_socket = None
         self.started = asyncio.Event()
         # operator inputs and alerts (docs/compaction.md)
         self.inputs = {"dm_fraction": cfg.compaction.dm_fraction, "ballast_kg": cfg.compaction.ballast_kg}
@@ -220,18 +226,29 @@ class Daemon:
             self.counts["imu_samples"] += 1
             self.loc_queue.put(msg)
             if self.recorder is not None:
-                self.recorder.add(msg)
+                self._record(msg)
         elif isinstance(msg, GnssFix):
             self.counts["gnss_fixes"] += 1
             self.loc_queue.put(msg)
             if self.recorder is not None:
-                self.recorder.add(msg)
+                self._record(msg)
         elif isinstance(msg, Event):
             self._record_event(msg)
         elif isinstance(msg, RtcmChunk):
             self.counts["rtcm_frames"] += 1
         else:
             self.counts["other_messages"] += 1
+
+    def _record(self, msg: Any) -> None:
+        # runs inside the drivers' emit path: a recorder failure must never reach a driver
+        try:
+            self.recorder.add(msg)
+        except Exception as exc:
+            self.counts["recorder_errors"] += 1
+            rec, self.recorder = self.recorder, None
+            self.event("recorder", "recorder_failed", Severity.ERROR,
+                       f"Recording to {rec.path} failed ({exc}); recording is off, measuring goes on.",
+                       path=str(rec.path))
 
     def _record_event(self, ev: Event) -> None:
         self.events.append(ev)
@@ -331,6 +348,7 @@ class Daemon:
             "volume": volume,
             "corrections": self.rtcm_relay.status() if self.rtcm_relay is not None else None,
             "queues": {"localization": self.loc_queue.stats(), "mapping": self.map_queue.stats()},
+            "workers": {w.name: {"errors": w.errors, "alive": w.is_alive()} for w in self._workers},
             "counts": dict(self.counts),
             "mapper": dict(self.mapper.counters) if snap is not None else {},
             "events": [
@@ -556,12 +574,36 @@ class Daemon:
     async def _flush_events(self) -> None:
         if self._events_to_store and self.store is not None:
             batch, self._events_to_store = self._events_to_store, []
-            await self._db(self.store.add_events, self.session_id, batch)
+            try:
+                await self._db(self.store.add_events, self.session_id, batch)
+            except Exception:
+                # put the batch back in front of what arrived meanwhile; beyond the bound the
+                # oldest go (counted) so a store that stays broken cannot eat the memory
+                self.counts["event_store_errors"] += 1
+                kept = batch + self._events_to_store
+                lost = max(0, len(kept) - MAX_UNSTORED_EVENTS)
+                if lost:
+                    self.counts["events_unstored_dropped"] += lost
+                self._events_to_store = kept[lost:]
+                raise  # _every logs it and raises a task_error event
 
     def _update_view3d(self) -> None:
         snap = self.map_snapshot()
         if self.view3d is not None and snap is not None:
             self.view3d.update(snap)  # cheap: viser's own thread redraws
+
+    def _check_queues(self) -> None:
+        """A rate-limited ``queue_overflow`` event for each queue that dropped items."""
+        now = self.clock.now_ns()
+        for q in (self.loc_queue, self.map_queue):
+            seen, last_ns = self._overflow_seen.get(q.name, (0, None))
+            new = q.dropped - seen
+            if new <= 0 or (last_ns is not None and now - last_ns < OVERFLOW_EVENT_EVERY_S * 1e9):
+                continue
+            self._overflow_seen[q.name] = (q.dropped, now)
+            self.event("daemon", "queue_overflow", Severity.WARNING,
+                       f"The {q.name} stage is behind: {new} queued items dropped (oldest first), "
+                       f"{q.dropped} in all.", queue=q.name, dropped=new, dropped_total=q.dropped)
 
     def _watchdog(self) -> None:
         # only ping while the workers are alive: a hung pipeline should get us restarted
@@ -586,18 +628,66 @@ class Daemon:
     def request_stop(self) -> None:
         self._stop.set()
 
+    def _preflight(self) -> None:
+        """What an installer can fix, checked before anything starts: the data directory is
+        writable and the dashboard port is free (bound here and handed to uvicorn, so no other
+        process can take it in between)."""
+        from .config import ConfigError
+
+        data_dir = self.db_path.parent
+        try:
+            data_dir.mkdir(parents=True, exist_ok=True)
+            probe = data_dir / ".symeter-write-test"
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as exc:
+            raise ConfigError(self.cfg.source, "daemon.data_dir", f"{str(data_dir)!r} ({exc.strerror or exc})",
+                              "a directory the daemon's user can create and write") from None
+        if self.serve_ui:
+            sock = socket.socket(socket.AF_INET6 if ":" in self.cfg.web.host else socket.AF_INET)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                sock.bind((self.cfg.web.host, self.cfg.web.port))
+            except OSError as exc:
+                sock.close()
+                raise ConfigError(self.cfg.source, "web.port",
+                                  f"{self.cfg.web.port} on {self.cfg.web.host} not available ({exc.strerror or exc})",
+                                  "a free TCP port (another program, or a second symeterd, holds this one)") from None
+            sock.set_inheritable(True)
+            self._web_socket = sock
+
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
+        try:
+            self._preflight()
+        except Exception:
+            self._db_executor.shutdown(wait=False)
+            raise
         self.store = await self._db(Store, self.db_path)
         self.silo_id = await self._db(self.store.ensure_silo, self.cfg.silo)
         if self.model is None:
             cal = density.calibrate(await self._db(self.store.calibration_samples))
             if cal is not None:
                 self.model = {"a": cal.a, "b": cal.b, "c": cal.c, "source": "calibrated", "n": cal.n, "r2": cal.r2}
+        moved = await self._db(self.store.placement_changes, self.silo_id, self.cfg.silo)
         floor = await self._db(self.store.latest_floor, self.silo_id, self.grid)
-        if floor is not None:
+        if floor is not None and moved:
+            # the stored floor was measured on the old placement: applying it would put every
+            # cell's floor height somewhere else. Keep measuring on the configured floor model.
+            self.counts["floor_refused"] += 1
+            what = "; ".join(f"silo.{k} stored {a!r}, configured {b!r}" for k, a, b in moved)
+            self.event("store", "floor_refused", Severity.ERROR,
+                       f"The stored floor of {self.cfg.silo.name} was not applied: the silo was moved in the config "
+                       f"({what}). Restore the stored values, or give the new placement a new silo.name and "
+                       f"survey its floor again.", changes=[list(c) for c in moved])
+        elif floor is not None:
             self.mapper.set_floor(FloorModel.from_survey(self.grid, floor))
+        elif moved:
+            what = "; ".join(f"silo.{k} stored {a!r}, configured {b!r}" for k, a, b in moved)
+            self.event("store", "silo_moved", Severity.WARNING,
+                       f"{self.cfg.silo.name} is placed differently from its stored record ({what}); "
+                       f"earlier sessions do not line up with new ones.", changes=[list(c) for c in moved])
         for row in await self._db(self.store.running_sessions):
             await self._db(self.store.stop_session, row["id"], self.clock.now_ns(), "interrupted")
             self.event("session", "interrupted", Severity.WARNING,
@@ -616,6 +706,7 @@ class Daemon:
             spawn(self._every(self.cfg.daemon.snapshot_interval_s, self._store_snapshot), name="snapshots"),
             spawn(self._every(1.0, self._store_timeseries), name="timeseries"),
             spawn(self._every(1.0, self._flush_events), name="events"),
+            spawn(self._every(1.0, self._check_queues), name="queues"),
         ]
         if self.rtcm_relay is not None:
             self._tasks.append(spawn(self._supervise("rtcm", self.rtcm_relay.run), name="rtcm"))
@@ -640,6 +731,10 @@ class Daemon:
             try:
                 self.view3d = View3D(self.cfg.web.host, self.cfg.web.view3d_port)
                 await asyncio.to_thread(self.view3d.start)
+                if self.view3d.port != self.cfg.web.view3d_port:
+                    self.event("view3d", "port_moved", Severity.WARNING,
+                               f"web.view3d_port {self.cfg.web.view3d_port} is taken; the 3D view serves on "
+                               f"port {self.view3d.port} instead.", port=self.view3d.port)
                 self._tasks.append(asyncio.get_running_loop().create_task(
                     self._every(1.0, self._update_view3d, wall=True), name="view3d"))
             except OSError as exc:
@@ -648,31 +743,51 @@ class Daemon:
                            f"3D view could not start on port {self.cfg.web.view3d_port} ({exc}).")
         app = create_app(self, WEB_DIR, ws_hz=self.cfg.web.ws_hz)
         self.web_server = embedded_server(app, self.cfg.web.host, self.cfg.web.port)
-        self._tasks.append(asyncio.get_running_loop().create_task(self.web_server.serve(), name="web"))
+        sockets = [self._web_socket] if self._web_socket is not None else None
+        self._tasks.append(asyncio.get_running_loop().create_task(self.web_server.serve(sockets=sockets), name="web"))
+
+    async def _step(self, what: str, fn: Callable, *args: Any) -> None:
+        """One shutdown step; a failure is logged and the next steps still run."""
+        try:
+            result = fn(*args)
+            if asyncio.iscoroutine(result):
+                await result
+        except Exception:
+            self.counts["shutdown_errors"] += 1
+            log.exception("shutdown: %s failed", what)
+
+    async def _final_snapshot(self) -> None:
+        if self.session_id is not None and self.store is not None:
+            snap = self.map_snapshot()
+            if snap is not None:
+                await self._db(self.store.add_snapshot, self.session_id, snap)
+
+    async def _cancel_tasks(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+
+    async def _stop_workers(self) -> None:
+        for w in self._workers:
+            w.stop()
+        for w in self._workers:
+            await asyncio.to_thread(w.join, 2.0)
 
     async def shutdown(self) -> None:
         self.notifier.stopping()
         if self.web_server is not None:
             self.web_server.should_exit = True
-        if self.session_id is not None and self.store is not None:
-            snap = self.map_snapshot()
-            if snap is not None:
-                await self._db(self.store.add_snapshot, self.session_id, snap)
-        await self._flush_events()
-        for t in self._tasks:
-            t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
-        self._tasks.clear()
-        for w in self._workers:
-            w.stop()
-        for w in self._workers:
-            await asyncio.to_thread(w.join, 2.0)
+        await self._step("final snapshot", self._final_snapshot)
+        await self._step("storing events", self._flush_events)
+        await self._step("stopping tasks", self._cancel_tasks)
+        await self._step("stopping workers", self._stop_workers)
         if self.view3d is not None:
-            await asyncio.to_thread(self.view3d.stop)
+            await self._step("stopping the 3D view", asyncio.to_thread, self.view3d.stop)
         if self.recorder is not None:
-            await asyncio.to_thread(self.recorder.close)
+            await self._step("closing the recording", asyncio.to_thread, self.recorder.close)
         if self.store is not None:
-            await self._db(self.store.close)
+            await self._step("closing the store", self._db, self.store.close)
         self._db_executor.shutdown(wait=True)
 
     async def run(self) -> None:

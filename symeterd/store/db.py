@@ -153,6 +153,22 @@ class Store:
         record["created_utc"] = utc_now_iso()
         return int(self.db["silos"].insert(record).last_pk)
 
+    # where the silo grid sits on the ground: a change moves every cell, so a floor (or map)
+    # stored under the old values would be applied in the wrong place
+    PLACEMENT_KEYS = ("datum_lat_deg", "datum_lon_deg", "datum_h_m", "axis_azimuth_deg")
+    PLACEMENT_TOL = {"datum_lat_deg": 1e-8, "datum_lon_deg": 1e-8, "datum_h_m": 1e-3, "axis_azimuth_deg": 1e-6}
+
+    def placement_changes(self, silo_id: int, silo_cfg) -> list[tuple[str, float, float]]:
+        """``(key, stored, configured)`` for each placement value of the config that differs
+        from the silo's stored record (1e-8 deg ~ 1 mm; 1 mm; 1e-6 deg)."""
+        row = self.silo(silo_id)
+        out = []
+        for k in self.PLACEMENT_KEYS:
+            stored, configured = float(row[k]), float(getattr(silo_cfg, k))
+            if abs(stored - configured) > self.PLACEMENT_TOL[k]:
+                out.append((k, stored, configured))
+        return out
+
     def silo(self, silo_id: int) -> dict:
         return dict(self.db["silos"].get(silo_id))
 

@@ -1,9 +1,12 @@
 """Recorder of decoded IMU and GNSS messages, for `symeterd calibrate` and replay.
 
 One JSON object per line (gzip-compressed), ``{"k": "imu", ...}`` / ``{"k": "gnss", ...}``
-with the message's fields (arrays as lists, NaN as null). Written from the daemon's loop
-thread (``add`` only appends to a buffer; every ``FLUSH_EVERY`` messages the buffer is
-compressed and written: ~1 ms per second of data, negligible next to the drivers).
+with the message's fields (arrays as lists, NaN as null). ``add`` is called from the daemon's
+loop thread and only appends to a buffer; every ``FLUSH_EVERY`` messages the buffer is handed
+to a writer thread that compresses and writes it, so a slow or full disk never blocks the
+drivers. A write error (disk full) is kept and raised by the next ``add``/``close`` as
+:class:`RecorderError`; batches that find the writer's bounded queue full are dropped and
+counted in ``dropped``.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ import dataclasses
 import gzip
 import json
 import math
+import queue
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +26,7 @@ import numpy as np
 from ..messages import FixType, GnssFix, ImuSample
 
 FLUSH_EVERY = 500
+MAX_PENDING_BATCHES = 20  # ~100 s of IMU data waiting for the disk; beyond that batches go
 
 
 def _clean(v):
@@ -64,6 +70,10 @@ def decode(d: dict):
     raise ValueError(f"unknown record kind {k!r}")
 
 
+class RecorderError(OSError):
+    """The recording could not be written (e.g. disk full); the recorder is unusable."""
+
+
 class Recorder:
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -71,12 +81,35 @@ class Recorder:
         self._f = gzip.open(self.path, "wt", encoding="utf-8")
         self._buf: list[str] = []
         self.count = 0
+        self.dropped = 0  # messages whose batch found the writer queue full
+        self.error: BaseException | None = None
+        self._q: queue.Queue = queue.Queue(maxsize=MAX_PENDING_BATCHES)
+        self._writer = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
+        self._writer.start()
 
     @classmethod
     def in_dir(cls, directory: str | Path) -> "Recorder":
         return cls(Path(directory) / time.strftime("drive-%Y%m%d-%H%M%S.jsonl.gz"))
 
+    def _write_loop(self) -> None:
+        while True:
+            batch = self._q.get()
+            if batch is None:
+                return
+            if self.error is not None:
+                continue  # after a failure nothing more is written; drain until closed
+            try:
+                self._f.write("\n".join(batch) + "\n")
+                self._f.flush()  # each batch reaches the disk (a power cut keeps all but the last)
+            except Exception as exc:  # ENOSPC, EIO, ...: reported by the next add()
+                self.error = exc
+
+    def _check(self) -> None:
+        if self.error is not None:
+            raise RecorderError(f"recording {self.path} failed: {self.error}") from self.error
+
     def add(self, msg) -> None:
+        self._check()
         d = encode(msg)
         if d is None:
             return
@@ -87,12 +120,23 @@ class Recorder:
 
     def flush(self) -> None:
         if self._buf:
-            self._f.write("\n".join(self._buf) + "\n")
-            self._buf = []
+            batch, self._buf = self._buf, []
+            try:
+                self._q.put_nowait(batch)
+            except queue.Full:
+                self.dropped += len(batch)
 
     def close(self) -> None:
+        """Write what is buffered and close the file (blocks until the writer is done)."""
         self.flush()
-        self._f.close()
+        self._q.put(None)
+        self._writer.join()
+        try:
+            self._f.close()
+        except Exception as exc:
+            if self.error is None:
+                self.error = exc
+        self._check()
 
 
 def read(path: str | Path) -> Iterator:
