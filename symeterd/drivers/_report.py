@@ -35,12 +35,14 @@ class DataErrorReporter:
         """Take ``counts`` as already reported (e.g. what was skipped before streaming began)."""
         self._reported = {k: int(v) for k, v in counts.items()}
 
-    def check(self, counts: Mapping[str, int]) -> Event | None:
+    def check(self, counts: Mapping[str, int], force: bool = False) -> Event | None:
+        """``force``: report pending growth now, whatever the interval (end of a stream, before
+        a :meth:`rebase` would take it as reported)."""
         delta = {k: int(v) - self._reported.get(k, 0) for k, v in counts.items() if v != self._reported.get(k, 0)}
         if not delta:
             return None
         now = self.clock.now_ns()
-        if self._last_ns is not None and now - self._last_ns < self.min_interval_ns:
+        if not force and self._last_ns is not None and now - self._last_ns < self.min_interval_ns:
             return None
         self._reported = {k: int(v) for k, v in counts.items()}
         self._last_ns = now

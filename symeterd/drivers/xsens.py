@@ -53,6 +53,9 @@ BACKOFF_MIN_S = 0.1
 GOTO_CONFIG_TRIES = 3  # [cmt] CMT_GOTO_CONFIG_TRIES: the first GoToConfig may drown in MTData
 JUMP_TOLERANCE_S = 0.05  # a sample "arriving" this much before it was measured is a counter jump
 RATE_WINDOW_S = 1.0
+# The MTi outputs a unit quaternion (float32: |q| = 1 within ~1e-7); a norm further off than
+# this is a corrupt value that passed the checksum, and normalising would hide it.
+QUAT_NORM_TOL = 0.05
 
 
 # ------------------------------------------------------------------ the frame adapter (pure)
@@ -154,6 +157,7 @@ class XsensDriver:
             "counter_jumps": 0,
             "duplicates": 0,
             "bad_length": 0,  # MTData whose length does not fit the configured layout
+            "bad_quaternion": 0,  # samples dropped: |q| off 1 by more than QUAT_NORM_TOL
             "device_errors": 0,  # unsolicited Error 0x42 while measuring
         }
         self.device: dict[str, Any] = {}
@@ -244,6 +248,10 @@ class XsensDriver:
             for task in (pump, work):
                 task.cancel()
             await asyncio.gather(pump, work, return_exceptions=True)
+            if self._streaming:
+                # damage counted but held back by the rate limit would be lost to the rebase
+                # of the next configuration: report it now, whatever the interval
+                self._damage.check(self._damage_counts(), force=True)
             self._streaming = False
             self._pending = None
             self._stream = None
@@ -261,7 +269,8 @@ class XsensDriver:
     def _damage_counts(self) -> dict[str, int]:
         rc = self._reader.counters
         return {"bad_checksum": rc.bad_checksum, "bad_length": self.counters["bad_length"],
-                "lost_samples": self.counters["gaps"], "oversize": rc.oversize, "resyncs": rc.resyncs,
+                "lost_samples": self.counters["gaps"], "bad_quaternion": self.counters["bad_quaternion"],
+                "oversize": rc.oversize, "resyncs": rc.resyncs,
                 "garbage_bytes": rc.garbage_bytes}
 
     def _dispatch(self, frame: mt.Frame, arrival_ns: int) -> None:
@@ -490,6 +499,10 @@ class XsensDriver:
         self._last_counter_out = counter
 
         if quat is not None:
+            qw, qx, qy, qz = quat
+            if abs(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) - 1.0) > QUAT_NORM_TOL:
+                self.counters["bad_quaternion"] += 1  # reported by the data_errors check of _pump
+                return
             q = nwu_quat_to_enu_fast(self._q_adapt, quat)
         elif euler is not None:
             r, p, y = euler

@@ -1,0 +1,87 @@
+"""Driver fixes of the robustness audit, over the real transports: a corrupt quaternion that
+passes the checksum, damage pending at a reconnect, and (in test_robustness_io.py) bounded
+output buffers."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from symeterd.config import ImuConfig
+from symeterd.drivers import mt
+from symeterd.drivers.xsens import XsensDriver
+from symeterd.messages import Event, ImuSample
+from symeterd.sim.devices.fake_xsens import FakeXsens
+from symeterd.timebase import MonotonicClock
+
+pytestmark = [pytest.mark.hil, pytest.mark.timeout(60)]
+
+
+async def wait_until(pred, timeout=10.0, what="condition"):
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+class ImuRig:
+    async def __aenter__(self):
+        self.clock = MonotonicClock()
+        self.fake = FakeXsens(self.clock)
+        path = await self.fake.start()
+        self.out: list = []
+        self.driver = XsensDriver(ImuConfig(port=path, stall_timeout_s=0.4, reconnect_max_s=0.3, command_timeout_s=0.3),
+                                  self.clock, self.out.append)
+        self.tasks = [asyncio.create_task(self.fake.run_paced()), asyncio.create_task(self.driver.run())]
+        await wait_until(lambda: len(self.samples()) >= 20, what="20 samples")
+        return self
+
+    async def __aexit__(self, *exc):
+        for t in self.tasks:
+            t.cancel()
+        await asyncio.gather(*self.tasks, return_exceptions=True)
+        await self.fake.stop()
+
+    def samples(self):
+        return [m for m in self.out if isinstance(m, ImuSample)]
+
+    def events(self, kind):
+        return [m for m in self.out if isinstance(m, Event) and m.kind == kind]
+
+
+async def test_corrupt_quaternion_with_a_valid_checksum_is_rejected_and_reported():
+    async with ImuRig() as rig:
+        lay = rig.driver.layout
+        bad_q = (1.2, 0.0, 0.0, 0.0)  # |q| = 1.2: normalising would make it look fine
+        counter = (rig.fake.counter + 1) & 0xFFFF
+        frame = mt.encode_frame(mt.Mid.MT_DATA, mt.encode_mtdata(lay, mt.MTData(
+            sample_counter=counter, status=3, acc_mps2=(0.0, 0.0, 9.81), gyr_radps=(0.0, 0.0, 0.0),
+            mag=(1.0, 0.0, 0.0), quaternion=bad_q)))
+        rig.fake.inject("garbage", data=frame)  # raw bytes on the wire, checksum valid
+        rig.fake.counter = counter  # the fake's next sample follows the injected one
+        await wait_until(lambda: rig.driver.counters.get("bad_quaternion", 0) == 1, what="the rejection")
+        n = len(rig.samples())
+        await wait_until(lambda: len(rig.samples()) >= n + 10, what="10 more samples")
+        assert all(abs(np.linalg.norm(s.quat_enu_wxyz) - 1.0) < 1e-6 for s in rig.samples())
+        # the damage report names it (first damage: reported at once)
+        await wait_until(lambda: any(e.data.get("bad_quaternion") for e in rig.events("data_errors")),
+                         what="a data_errors event with bad_quaternion")
+        assert rig.driver.status()["state"] == "streaming"
+
+
+async def test_damage_pending_at_a_reconnect_is_still_reported():
+    async with ImuRig() as rig:
+        rig.fake.inject("bad_checksum", count=1)
+        await wait_until(lambda: len(rig.events("data_errors")) == 1, what="the first damage report")
+        rig.fake.inject("bad_checksum", count=2)  # within the 10 s rate limit: held back
+        await wait_until(lambda: rig.driver._reader.counters.bad_checksum == 3, what="3 bad checksums counted")
+        rig.fake.inject("unplug", seconds=0.3)
+        await wait_until(lambda: rig.events("reconnected"), what="the reconnect")
+        n = len(rig.samples())
+        await wait_until(lambda: len(rig.samples()) >= n + 20, what="20 samples after the reconnect")
+        reported = sum(e.data.get("bad_checksum", 0) for e in rig.events("data_errors"))
+        assert reported == 3, [e.data for e in rig.events("data_errors")]
