@@ -489,6 +489,9 @@ class GnssStreamDecoder:
 # ===================================================================================== driver
 
 
+RTCM_MAX_PENDING_BYTES = 8192  # ~0.7 s of the port at 115200 bit/s; several epochs of a base's MSM (estimate)
+
+
 class GnssDriver:
     """The RTK receiver on ``cfg.port`` (driver contract in docs/CONTRACTS-for-helpers.md).
 
@@ -523,14 +526,18 @@ class GnssDriver:
 
     # ---------------------------------------------------------------- public
     def write_rtcm(self, frame: bytes) -> bool:
-        """Queue one RTCM frame for the receiver; False (counted) when the port is not open."""
+        """Queue one RTCM frame for the receiver; False (counted in ``rtcm_dropped``) when the
+        port is not open or the receiver is not taking what was queued: more than
+        RTCM_MAX_PENDING_BYTES waiting means corrections seconds old, useless for RTK."""
         stream = self._stream
-        if stream is None:
+        if stream is None or stream.pending_out + len(frame) > RTCM_MAX_PENDING_BYTES:
             self.counters["rtcm_dropped"] += 1
             return False
         try:
-            stream.write(frame)
+            queued = stream.write(frame)
         except OSError:
+            queued = False
+        if not queued:
             self.counters["rtcm_dropped"] += 1
             return False
         self.counters["rtcm_frames_out"] += 1

@@ -15,6 +15,12 @@ import os
 import serial
 
 
+# Bytes queued for a port that does not take them (a receiver that stopped reading, a
+# converter with flow control stuck): 64 KiB is > 5 s at 115200 bit/s; beyond it writes are
+# refused (counted in ``out_dropped_bytes``) instead of growing the buffer without bound.
+MAX_OUT_BYTES = 65536
+
+
 class SerialClosed(OSError):
     """The port went away (unplugged, pty closed)."""
 
@@ -22,8 +28,10 @@ class SerialClosed(OSError):
 class SerialStream:
     """A serial port read and written from the asyncio loop."""
 
-    def __init__(self, port: serial.Serial):
+    def __init__(self, port: serial.Serial, max_out_bytes: int = MAX_OUT_BYTES):
         self._port = port
+        self.max_out_bytes = max_out_bytes
+        self.out_dropped_bytes = 0
         self._fd = port.fileno()
         self._loop = asyncio.get_running_loop()
         # bytes read since the last read() and the one waiter: no queue item per chunk; a burst
@@ -112,12 +120,17 @@ class SerialStream:
         self._inbuf.clear()
         return data
 
-    def write(self, data: bytes) -> None:
-        """Queue bytes for the port; never blocks the loop."""
+    def write(self, data: bytes) -> bool:
+        """Queue bytes for the port; never blocks the loop. False (nothing queued, counted in
+        ``out_dropped_bytes``) when the bytes would take the queue past ``max_out_bytes``."""
         if self._closed:
             raise SerialClosed(errno.EIO, f"{self.path}: closed")
+        if len(self._out) + len(data) > self.max_out_bytes:
+            self.out_dropped_bytes += len(data)
+            return False
         self._out += data
         self._flush()
+        return True
 
     def _flush(self) -> None:
         while self._out:
