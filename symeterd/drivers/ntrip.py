@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import logging
 from dataclasses import dataclass, field
 from typing import Awaitable, Callable, TypeVar
 
@@ -30,6 +31,8 @@ CONNECT_TIMEOUT_S = 10.0
 DATA_TIMEOUT_S = 15.0  # no byte from the caster for this long = dead connection
 
 T = TypeVar("T")
+
+log = logging.getLogger(__name__)
 
 
 class NtripError(Exception):
@@ -238,6 +241,7 @@ class NtripClient:
         self.failures = 0
         self.bytes_in = 0
         self.gga_sent = 0
+        self.gga_errors = 0  # the position provider raised (logged once, counted always)
         self.last_error_kind = ""
         self.sourcetable: list[dict] = []
         self._last_data_ns = 0
@@ -271,7 +275,8 @@ class NtripClient:
         age = (self.clock.now_ns() - self._last_data_ns) * 1e-9 if self._last_data_ns else float("nan")
         return {"name": self.name, "state": self.state, "detail": self.detail, "connects": self.connects,
                 "failures": self.failures, "bytes_in": self.bytes_in, "gga_sent": self.gga_sent,
-                "data_age_s": age, "last_error": self.last_error_kind}
+                "data_age_s": age, "last_error": self.last_error_kind,
+                "gga_errors": self.gga_errors}
 
     # ---------------------------------------------------------------- internals
     def _fail(self, emit, kind: str, severity: Severity, message: str, **data) -> None:
@@ -288,6 +293,9 @@ class NtripClient:
         try:
             gga = self.gga_provider()
         except Exception:  # a provider bug must not kill the correction stream
+            self.gga_errors += 1
+            if self.gga_errors == 1:
+                log.exception("%s: the GGA provider failed; the caster gets no position until it works", self.name)
             return None
         if not gga:
             return None

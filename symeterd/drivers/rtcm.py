@@ -377,6 +377,7 @@ class RtcmRelay:
         self.forwarded = 0
         self.dropped = 0  # valid frames the receiver port could not take (port closed)
         self._stale = True
+        self._lost_reported = False  # one corrections_lost per loss, also when none ever came
         self._started_ns = clock.now_ns()
         self._damage = DataErrorReporter(clock, emit, name, "RTCM corrections", info_only=frozenset({"skipped_bytes"}))
 
@@ -405,6 +406,7 @@ class RtcmRelay:
         self.emit(RtcmChunk(now, fr.raw, fr.msg_type, fr.station_id))
         if self._stale:
             self._stale = False
+            self._lost_reported = False
             self.emit(Event(now, self.name, "corrections_ok", Severity.INFO,
                             f"RTCM corrections arriving (message {fr.msg_type}).", {"msg_type": fr.msg_type}))
         if fr.msg_type in (1005, 1006):
@@ -420,6 +422,8 @@ class RtcmRelay:
 
     async def run(self) -> None:
         """Run all sources and the staleness watchdog until cancelled."""
+        if self.stats.last_ns == 0:
+            self._started_ns = self.clock.now_ns()  # the first loss is timed from here
         tasks = [asyncio.create_task(self._run_source(s), name=f"rtcm-{s.name}") for s in self.sources]
         tasks.append(asyncio.create_task(self._watchdog(), name="rtcm-watchdog"))
         try:
@@ -437,12 +441,15 @@ class RtcmRelay:
             await self.clock.sleep(min(1.0, self.stale_after_s / 4))
             now = self.clock.now_ns()
             last = self.stats.last_ns or self._started_ns
-            if not self._stale and (now - last) * 1e-9 > self.stale_after_s:
-                self._stale = True
+            if not self._lost_reported and (now - last) * 1e-9 > self.stale_after_s:
+                self._stale = self._lost_reported = True
+                never = self.stats.last_ns == 0
+                what = (f"No RTCM corrections received in the {self.stale_after_s:.0f} s since start; RTK cannot fix."
+                        if never else f"No RTCM corrections for {self.stale_after_s:.0f} s; RTK will degrade to "
+                        "float, then single.")
                 self.emit(Event(now, self.name, "corrections_lost", Severity.WARNING,
-                                f"No RTCM corrections for {self.stale_after_s:.0f} s; RTK will degrade to float, "
-                                "then single. Check the NTRIP connection or base radio.",
-                                {"age_s": (now - last) * 1e-9}))
+                                what + " Check the NTRIP connection or base radio.",
+                                {"age_s": (now - last) * 1e-9, "never_received": never}))
 
     def status(self) -> dict:
         now = self.clock.now_ns()

@@ -55,3 +55,63 @@ async def test_rtcm_to_a_receiver_that_stops_reading_is_dropped_and_counted(deaf
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
+
+
+# ------------------------------------------------------------------ corrections that never come
+
+
+async def test_corrections_that_never_arrive_raise_one_lost_event(deaf_pty):
+    from symeterd.drivers.rtcm import RtcmRelay, SerialRtcmSource
+    from symeterd.messages import Event
+
+    clock = MonotonicClock()
+    out: list = []
+    gcfg = GnssConfig(port="/nonexistent", rtcm_source="serial", rtcm_port=deaf_pty)
+    relay = RtcmRelay(GnssDriver(gcfg, clock, out.append), clock, out.append,
+                      sources=[SerialRtcmSource(gcfg, clock)], stale_after_s=0.3)
+    await asyncio.sleep(0.5)  # constructed well before it runs, as in the daemon
+    task = asyncio.create_task(relay.run())
+    try:
+        def lost():
+            return [m for m in out if isinstance(m, Event) and m.kind == "corrections_lost"]
+        t0 = time.monotonic()
+        while not lost():
+            assert time.monotonic() - t0 < 5, "no corrections_lost event"
+            await asyncio.sleep(0.02)
+        assert time.monotonic() - t0 >= 0.25  # timed from run(), not from construction
+        await asyncio.sleep(0.8)  # several more stale periods: still one event
+        assert len(lost()) == 1 and lost()[0].data["never_received"] is True
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+
+async def test_gga_provider_errors_are_counted_and_logged_once(caplog):
+    from symeterd.config import NtripConfig
+    from symeterd.drivers.ntrip import NtripClient
+    from symeterd.sim.devices.fake_ntrip import FakeNtripCaster
+    from tests.conftest import SHARED_DATA
+
+    capture = (SHARED_DATA / "gnss" / "gpsd" / "ublox-zed-f9t-rtcm3.log").read_bytes()
+    caster = FakeNtripCaster(mountpoints={"F9T": capture}, user="u", password="p", rate_bytes_per_s=8000)
+    host, port = await caster.start()
+
+    def broken_provider():
+        raise RuntimeError("receiver state unreadable")
+
+    clock = MonotonicClock()
+    client = NtripClient(NtripConfig(enabled=True, host=host, port=port, mountpoint="F9T", user="u", password="p",
+                                     gga_interval_s=0.05, reconnect_max_s=0.3), clock, broken_provider)
+    got = bytearray()
+    task = asyncio.create_task(client.run(got.extend, lambda m: None))
+    try:
+        t0 = time.monotonic()
+        while client.gga_errors < 5 or len(got) < 1000:
+            assert time.monotonic() - t0 < 10, (client.gga_errors, len(got))
+            await asyncio.sleep(0.02)
+        logged = [r for r in caplog.records if "GGA provider failed" in r.getMessage()]
+        assert len(logged) == 1 and client.status()["gga_errors"] == client.gga_errors
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await caster.stop()
