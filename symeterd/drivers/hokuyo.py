@@ -192,6 +192,7 @@ class HokuyoDriver:
         self._geometry: dict[str, Any] = {}
         self._tm_rtt_ns = 0
         self._damage = DataErrorReporter(clock, emit, name, "lidar", info_only=frozenset({"skipped_blocks"}))
+        self._clamp_reported = False
 
     # ---------------------------------------------------------------- public
 
@@ -339,6 +340,12 @@ class HokuyoDriver:
         if end < start:
             raise _Fault("config_error", f"lidar start_step {cfg.start_step} > end_step {cfg.end_step} "
                          f"(sensor range {p.amin}..{p.amax}); fix [lidar] in config.toml", Severity.ERROR)
+        if (start, end) != (cfg.start_step, cfg.end_step) and not self._clamp_reported:
+            self._clamp_reported = True  # once per driver: the sensor's range does not change
+            self._event("steps_clamped", Severity.WARNING,
+                        f"lidar start_step/end_step {cfg.start_step}..{cfg.end_step} lie outside this sensor's "
+                        f"{p.amin}..{p.amax}; scanning {start}..{end}. Fix [lidar] in config.toml.",
+                        configured=[cfg.start_step, cfg.end_step], used=[start, end])
         cluster = max(1, cfg.cluster)
         self._geometry = {
             "start": start,
@@ -407,7 +414,8 @@ class HokuyoDriver:
     def _report_damage(self) -> None:
         d, c = self._decoder, self._counters
         self._damage.check({"bad_checksum": d.bad_checksum, "malformed_blocks": d.malformed + d.oversize,
-                            "decode_errors": c["decode_errors"], "skipped_blocks": c["skipped_blocks"]})
+                            "decode_errors": c["decode_errors"], "skipped_blocks": c["skipped_blocks"],
+                            "time_suspect": c["time_suspect"]})
 
     # ---------------------------------------------------------------- per block
 

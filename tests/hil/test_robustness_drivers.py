@@ -85,3 +85,64 @@ async def test_damage_pending_at_a_reconnect_is_still_reported():
         await wait_until(lambda: len(rig.samples()) >= n + 20, what="20 samples after the reconnect")
         reported = sum(e.data.get("bad_checksum", 0) for e in rig.events("data_errors"))
         assert reported == 3, [e.data for e in rig.events("data_errors")]
+
+
+# ------------------------------------------------------------------ lidar
+
+
+async def _lidar(out, params=None, **cfg_kw):
+    import dataclasses
+
+    from symeterd.config import LidarConfig
+    from symeterd.drivers import scip
+    from symeterd.drivers.hokuyo import HokuyoDriver
+    from symeterd.sim.devices.fake_hokuyo import FakeHokuyo
+
+    clock = MonotonicClock()
+    fake = FakeHokuyo(clock, seed=5, params={**scip.UTM30LX_EW_PP, **(params or {})})
+    host, port = await fake.start()
+    cfg = dataclasses.replace(LidarConfig(), host=host, port=port, stall_timeout_s=0.5, reconnect_max_s=0.4, **cfg_kw)
+    driver = HokuyoDriver(cfg, clock, out.append)
+    tasks = [asyncio.create_task(fake.run_paced()), asyncio.create_task(driver.run())]
+    return fake, driver, tasks
+
+
+async def _stop(fake, tasks):
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    await fake.stop()
+
+
+def _events(out, kind):
+    return [m for m in out if isinstance(m, Event) and m.kind == kind]
+
+
+async def test_lidar_steps_outside_the_sensor_range_are_clamped_with_a_warning():
+    from symeterd.messages import LidarScan
+
+    out: list = []
+    fake, driver, tasks = await _lidar(out, params={"AMIN": "100", "AMAX": "980"})
+    try:
+        await wait_until(lambda: len([m for m in out if isinstance(m, LidarScan)]) >= 3, what="3 scans")
+        ev = _events(out, "steps_clamped")
+        assert len(ev) == 1 and ev[0].severity.value == "warning"
+        assert ev[0].data == {"configured": [0, 1080], "used": [100, 980]}
+    finally:
+        await _stop(fake, tasks)
+
+
+async def test_lidar_scans_dropped_as_time_suspect_are_reported():
+    from symeterd.messages import LidarScan
+
+    out: list = []
+    fake, driver, tasks = await _lidar(out)
+    try:
+        await wait_until(lambda: len([m for m in out if isinstance(m, LidarScan)]) >= 10, what="10 scans")
+        fake.inject("clock_jump", ms=-1000)  # sensor clock behind: the next scans look 1 s late
+        await wait_until(lambda: driver.status()["counters"]["time_suspect"] >= 1, what="suspect scans")
+        await wait_until(lambda: any(e.data.get("time_suspect") for e in _events(out, "data_errors")),
+                         what="a data_errors event naming time_suspect")
+        assert not _events(out, "steps_clamped")  # the full range fits the UTM-30LX-EW
+    finally:
+        await _stop(fake, tasks)
