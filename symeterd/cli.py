@@ -50,7 +50,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .daemon import Daemon
 
     if args.data_dir:
-        cfg = cfg.replace(daemon={"data_dir": args.data_dir})
+        cfg = cfg.with_overrides("command line", daemon={"data_dir": args.data_dir})
     _setup_logging(cfg.daemon.log_level)
     daemon = Daemon(cfg)
     asyncio.run(daemon.run())
@@ -74,10 +74,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         changes.setdefault("sim", {})["seed"] = args.seed
     if args.data_dir:
         changes["daemon"] = {"data_dir": args.data_dir}
-    if args.port:
+    if args.port is not None:
         changes["web"] = {"port": args.port}
     if changes:
-        cfg = cfg.replace(**changes)
+        cfg = cfg.with_overrides("command line", **changes)  # same checks as the file's values
     _setup_logging("warning" if args.headless else cfg.daemon.log_level)
     summary = asyncio.run(run_demo(cfg, headless=args.headless, duration_s=args.duration,
                                    data_dir=args.data_dir, start_session=args.session))
@@ -135,8 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     k = sub.add_parser("calibrate", help="estimate the IMU mount and antenna lever arm from a recorded drive",
                        description="Estimate the IMU-to-vehicle rotation and the GNSS antenna lever arm from a drive "
-                                   "recorded with [localization] record = true (or `symeterd demo --headless --record "
-                                   "FILE`): stand still 20 s, drive straight, then turn both ways, on level open "
+                                   "recorded with [localization] record = true in the config of `symeterd run` or "
+                                   "`symeterd demo` (the recording goes to <daemon.data_dir>/recordings/): stand still 20 s, drive straight, then turn both ways, on level open "
                                    "ground. Prints [mounts.imu] and [mounts.gnss] lines for config.toml with their "
                                    "1-sigma uncertainties.")
     k.add_argument("file", help="recording (drive-*.jsonl.gz)")

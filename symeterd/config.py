@@ -217,7 +217,7 @@ class WebConfig:
 class SimConfig:
     """Simulator settings for `symeterd demo` (ignored by `symeterd run`)."""
 
-    scenario: str = _f("filling-day", "named scenario")
+    scenario: str = _f("filling-day", "named scenario (`symeterd demo --list-scenarios`)")
     seed: int = _f(1, "random seed (same seed, same bytes)", lo=0, hi=2**31 - 1)
     speed_kmh: float = _f(5.0, "tractor speed while packing", lo=0.5, hi=20)
     heap_height_m: float = _f(1.5, "height of the heap at the start", lo=0.0, hi=8)
@@ -317,6 +317,21 @@ class Config:
             changes[name] = value
         return dataclasses.replace(self, **changes)
 
+    def with_overrides(self, origin: str, **sections: dict[str, Any]) -> "Config":
+        """:meth:`replace` for values from outside the file (command-line options): each value
+        is checked against the schema and the cross-checks run again; a :class:`ConfigError`
+        names ``origin`` (e.g. "command line") instead of the file."""
+        hints = get_type_hints(Config)
+        for name, values in sections.items():
+            cls = hints[name]
+            fields = {f.name: f for f in dataclasses.fields(cls)}
+            sub = get_type_hints(cls)
+            for key, value in values.items():
+                _check_value(origin, f"{name}.{key}", value, sub[key], fields[key].metadata)
+        cfg = self.replace(**sections)
+        _cross_checks(cfg, origin)
+        return cfg
+
 
 # --------------------------------------------------------------------------------------
 # loading and validation
@@ -392,10 +407,24 @@ def _build(cls: type, data: Any, file: str, prefix: str, defaults: Any = None) -
 
 
 def _cross_checks(cfg: Config, file: str) -> None:
-    if cfg.lidar.end_step <= cfg.lidar.start_step:
-        raise ConfigError(file, "lidar.end_step", str(cfg.lidar.end_step), f"a step greater than lidar.start_step ({cfg.lidar.start_step})")
-    if cfg.lidar.max_range_m <= cfg.lidar.min_range_m:
-        raise ConfigError(file, "lidar.max_range_m", str(cfg.lidar.max_range_m), f"more than lidar.min_range_m ({cfg.lidar.min_range_m})")
+    for name in LIDAR_NAMES:
+        lc = getattr(cfg, name)
+        if lc.end_step <= lc.start_step:
+            raise ConfigError(file, f"{name}.end_step", str(lc.end_step), f"a step greater than {name}.start_step ({lc.start_step})")
+        if lc.max_range_m <= lc.min_range_m:
+            raise ConfigError(file, f"{name}.max_range_m", str(lc.max_range_m), f"more than {name}.min_range_m ({lc.min_range_m})")
+    if cfg.web.view3d and cfg.web.port == cfg.web.view3d_port:
+        raise ConfigError(file, "web.view3d_port", str(cfg.web.view3d_port), f"a port other than web.port ({cfg.web.port})")
+    m = cfg.mapping
+    for axis in ("x", "z"):
+        lo, hi = getattr(m, f"body_{axis}_min_m"), getattr(m, f"body_{axis}_max_m")
+        if hi <= lo:
+            raise ConfigError(file, f"mapping.body_{axis}_max_m", str(hi), f"more than mapping.body_{axis}_min_m ({lo})")
+    if cfg.sim.gnss_single_after_s <= cfg.sim.gnss_float_after_s:
+        raise ConfigError(file, "sim.gnss_single_after_s", str(cfg.sim.gnss_single_after_s),
+                          f"more than sim.gnss_float_after_s ({cfg.sim.gnss_float_after_s})")
+    _check_imu_rate(cfg, file)
+    _check_scenario(cfg, file)
     if not cfg.lidar.enabled:
         raise ConfigError(file, "lidar.enabled", "false", "true: the primary lidar is needed to map")
     if cfg.ntrip.enabled:
@@ -404,6 +433,38 @@ def _cross_checks(cfg: Config, file: str) -> None:
                 raise ConfigError(file, f"ntrip.{key}", "an empty string", "a value when ntrip.enabled = true")
     if cfg.gnss.rtcm_source == "ntrip" and not cfg.ntrip.enabled:
         raise ConfigError(file, "gnss.rtcm_source", "'ntrip'", "'ntrip' only with ntrip.enabled = true")
+    if cfg.ntrip.enabled and cfg.gnss.rtcm_source != "ntrip":
+        # an enabled caster that nothing reads: the installer expects corrections and gets none
+        raise ConfigError(file, "gnss.rtcm_source", repr(cfg.gnss.rtcm_source),
+                          "'ntrip' when ntrip.enabled = true (or set ntrip.enabled = false)")
+
+
+IMU_SAMPLE_CLOCK_HZ = 115200  # MTi sampling clock: SetPeriod counts its ticks (PROTOCOLS.md §2.3)
+
+
+def _check_imu_rate(cfg: Config, file: str) -> None:
+    imu = cfg.imu
+    if IMU_SAMPLE_CLOCK_HZ % imu.rate_hz:
+        raise ConfigError(file, "imu.rate_hz", str(imu.rate_hz),
+                          f"a divisor of the MTi's {IMU_SAMPLE_CLOCK_HZ} Hz sample clock (the period is "
+                          f"{IMU_SAMPLE_CLOCK_HZ}/rate_hz ticks), e.g. 50, 100, 128, 200, 400")
+    from .drivers import mt  # lazy: the drivers import this module
+    from .drivers.xsens import output_config
+
+    mode, settings = output_config(imu)
+    frame_bytes = mt.frame_len(mt.mtdata_layout(mode, settings).length)
+    need = imu.rate_hz * frame_bytes * 10  # 8N1: 10 bits on the wire per byte
+    if need > imu.baudrate:
+        raise ConfigError(file, "imu.baudrate", str(imu.baudrate),
+                          f"at least {need} bit/s for {imu.rate_hz} Hz x {frame_bytes}-byte frames "
+                          f"(or a lower imu.rate_hz)")
+
+
+def _check_scenario(cfg: Config, file: str) -> None:
+    from .sim.scenario import SCENARIOS  # lazy: the simulator is not loaded for a config alone
+
+    if cfg.sim.scenario not in SCENARIOS:
+        raise ConfigError(file, "sim.scenario", repr(cfg.sim.scenario), "one of " + ", ".join(repr(n) for n in SCENARIOS))
 
 
 def parse_config(data: dict, file: str = "<memory>") -> Config:

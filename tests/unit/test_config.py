@@ -108,3 +108,66 @@ def test_help_on_every_command():
     for cmd in ([], ["run"], ["demo"], ["check-config"]):
         r = _symeterd(*cmd, "--help")
         assert r.returncode == 0 and "usage" in r.stdout
+
+
+# ------------------------------------------------------------------ cross-checks (robustness audit)
+
+
+@pytest.mark.parametrize(
+    "toml, key, found, expected",
+    [
+        ("[sim]\nscenario = 'filing-day'\n", "sim.scenario", "'filing-day'", "'filling-day'"),
+        ("[lidar2]\nstart_step = 600\nend_step = 500\n", "lidar2.end_step", "500", "greater than lidar2.start_step"),
+        ("[lidar2]\nmin_range_m = 5.0\nmax_range_m = 4.0\n", "lidar2.max_range_m", "4.0", "lidar2.min_range_m"),
+        ("[web]\nport = 9000\nview3d_port = 9000\n", "web.view3d_port", "9000", "other than web.port"),
+        ("[mapping]\nbody_x_min_m = 2.0\nbody_x_max_m = 1.0\n", "mapping.body_x_max_m", "1.0", "body_x_min_m"),
+        ("[mapping]\nbody_z_min_m = 3.0\nbody_z_max_m = 3.0\n", "mapping.body_z_max_m", "3.0", "body_z_min_m"),
+        ("[sim]\ngnss_float_after_s = 20.0\n", "sim.gnss_single_after_s", "15.0", "sim.gnss_float_after_s (20.0)"),
+        ("[imu]\nbaudrate = 38400\n", "imu.baudrate", "38400", "at least 60000 bit/s"),
+        ("[imu]\nrate_hz = 120\nbaudrate = 38400\n", "imu.baudrate", "38400", "120 Hz"),
+        ("[imu]\nrate_hz = 99\n", "imu.rate_hz", "99", "divisor of the MTi's 115200 Hz"),
+        ("[ntrip]\nenabled = true\nhost = 'c'\nmountpoint = 'M'\n", "gnss.rtcm_source", "'none'", "'ntrip' when ntrip.enabled"),
+    ],
+)
+def test_cross_checks_name_file_key_found_and_expected(tmp_path, toml, key, found, expected):
+    path = tmp_path / "config.toml"
+    path.write_text(toml)
+    r = _symeterd("check-config", str(path))
+    assert r.returncode == 2, r.stdout
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr  # one line for the installer
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    e = err.value
+    assert e.key == key and found in e.found and expected in e.expected, str(e)
+    assert str(path) in r.stderr and key in r.stderr
+
+
+def test_valid_imu_rates_and_the_view3d_port_off_pass():
+    assert parse_config({"imu": {"rate_hz": 200, "baudrate": 230400}}).imu.rate_hz == 200
+    assert parse_config({"web": {"view3d": False, "port": 9000, "view3d_port": 9000}}).web.port == 9000
+    assert parse_config({"ntrip": {"enabled": True, "host": "c", "mountpoint": "M"},
+                         "gnss": {"rtcm_source": "ntrip"}}).ntrip.enabled
+
+
+@pytest.mark.parametrize("args, key", [
+    (["--port", "0"], "web.port"),
+    (["--port", "70000"], "web.port"),
+    (["--seed", "-3"], "sim.seed"),
+    (["--scenario", "no-such-scenario"], "sim.scenario"),
+])
+def test_demo_command_line_overrides_are_validated(tmp_path, args, key):
+    r = _symeterd("demo", "--headless", "--duration", "1", "--data-dir", str(tmp_path), "-c", str(ROOT / "config.toml"),
+                  *args)
+    assert r.returncode == 2, r.stderr
+    assert "command line" in r.stderr and key in r.stderr and "Traceback" not in r.stderr
+
+
+def test_unwritable_data_dir_is_a_config_error_naming_the_key(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    conf = tmp_path / "config.toml"
+    conf.write_text(f'[daemon]\ndata_dir = "{blocker / "data"}"\n[lidar]\nhost = "127.0.0.1"\nport = 1\n'
+                    '[web]\nhost = "127.0.0.1"\nview3d = false\n')
+    r = _symeterd("run", "-c", str(conf))
+    assert r.returncode == 2, r.stderr
+    assert "daemon.data_dir" in r.stderr and str(blocker / "data") in r.stderr and "Traceback" not in r.stderr
