@@ -493,7 +493,7 @@ RTCM_MAX_PENDING_BYTES = 8192  # ~0.7 s of the port at 115200 bit/s; several epo
 
 
 class GnssDriver:
-    """The RTK receiver on ``cfg.port`` (driver contract in docs/CONTRACTS-for-helpers.md).
+    """The RTK receiver on ``cfg.port`` (driver contract: docs/drivers.md, opening paragraph).
 
     Emits :class:`GnssFix` per epoch and :class:`Event` for connects, disconnects, stalls
     (no GGA for ``cfg.stall_timeout_s`` of clock time) and fix-type changes. RTCM frames

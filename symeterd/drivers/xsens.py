@@ -23,7 +23,7 @@ this module owns the I/O and the two conversions DESIGN.md assigns to the adapte
   "arrived before it was measured"; the driver then re-anchors on the host clock and emits
   a ``counter_jump`` event. Published ``t_ns`` is strictly increasing over the driver's life.
 
-Fault handling per the driver contract (docs/CONTRACTS-for-helpers.md): every fault (port
+Fault handling per the driver contract (docs/drivers.md, opening and "Faults survived"): every fault (port
 missing, unplugged, stall, refused configuration step, device reset) emits an Event, then the
 driver waits (capped exponential back-off, ``reconnect_max_s``), reopens, reconfigures and
 resumes. Only ``asyncio.CancelledError`` leaves :meth:`XsensDriver.run`.
@@ -125,7 +125,7 @@ def output_config(cfg: ImuConfig) -> tuple[int, int]:
 
 
 class XsensDriver:
-    """Driver for one Xsens MTi-28A on a serial port (contract: docs/CONTRACTS-for-helpers.md)."""
+    """Driver for one Xsens MTi-28A on a serial port (contract: docs/drivers.md, opening paragraph)."""
 
     def __init__(self, cfg: ImuConfig, clock: Clock, emit: Callable[[Message], None], name: str = "imu"):
         self.cfg = cfg

@@ -109,7 +109,7 @@ _FACTORY = {
 
 
 class FakeXsens:
-    """Wire-level MTi-28A emulator on a pty (fake device contract, docs/CONTRACTS-for-helpers.md)."""
+    """Wire-level MTi-28A emulator on a pty (fake device contract: docs/drivers.md, "Fake devices")."""
 
     LINK_NAME = "xsens"
 
