@@ -48,8 +48,8 @@ class DaemonConfig:
 @dataclass(frozen=True)
 class LidarConfig:
     enabled: bool = _f(True, "this lidar is fitted (lidar2: a second lidar, off by default)")
-    host: str = _f("192.168.0.10", "Hokuyo IP address (factory default 192.168.0.10)")
-    port: int = _f(10940, "Hokuyo TCP port (SCIP 2.0 over Ethernet uses 10940)", lo=1, hi=65535)
+    host: str = _f("192.168.0.10", "Hokuyo IP address (factory default 192.168.0.10, PROTOCOLS.md §1.1)")
+    port: int = _f(10940, "Hokuyo TCP port (SCIP 2.0 over Ethernet uses 10940, PROTOCOLS.md §1.1)", lo=1, hi=65535)
     mode: str = _f("MD", "MD = distances, ME = distances + intensities", choices=("MD", "ME"))
     start_step: int = _f(0, "first step requested (0 = -135 deg)", lo=0, hi=1080)
     end_step: int = _f(1080, "last step requested (1080 = +135 deg)", lo=0, hi=1080)
@@ -161,8 +161,9 @@ class SiloConfig:
 
 @dataclass(frozen=True)
 class CompactionConfig:
-    """Compaction advice, layers, density (docs/compaction.md). Extension guidance: layers
-    <= 15 cm, >= 4 passes per layer, >= 240 kg DM/m3 for maize, porosity < 0.40."""
+    """Compaction advice, layers, density (docs/compaction.md). Layers < 6 in (15 cm): Holmes &
+    Muck, Silage Density in Bunker and Bag Silos (UW 2002); >= 240 kg DM/m3: see
+    target_dm_density_kg_m3; the pass count and the porosity limit are assumptions."""
 
     target_passes: int = _f(4, "tractor passes wanted on every layer (advice 'needs passes' below it)", lo=1, hi=50)
     max_layer_m: float = _f(0.15, "largest loose layer thickness before 'layer too thick', m", lo=0.02, hi=2.0)
@@ -170,10 +171,10 @@ class CompactionConfig:
     not_packed_alert_min: float = _f(10.0, "alert when a spread area has had no pass for this many minutes", lo=0.5, hi=600)
     alert_min_area_m2: float = _f(1.0, "smallest area that raises a thick-layer or not-packed alert, m2", lo=0.01, hi=1000)
     layer_growth_window_s: float = _f(60.0, "a layer still grows when its surface rises again within this many s", lo=1, hi=3600)
-    dm_fraction: float = _f(0.33, "crop dry-matter fraction until the operator enters one (maize silage ~0.30-0.38)", lo=0.1, hi=0.9)
-    solids_density_kg_m3: float = _f(1500.0, "particle density of forage dry matter for porosity, kg/m3", lo=800, hi=2500)
-    target_dm_density_kg_m3: float = _f(240.0, "target dry-matter density (maize), kg DM/m3", lo=50, hi=600)
-    max_porosity: float = _f(0.40, "porosity above which the silage is flagged", lo=0.05, hi=0.95)
+    dm_fraction: float = _f(0.33, "crop dry-matter fraction until the operator enters one (maize for bunkers: 60-70 % moisture = DM 0.30-0.40, Saxe, UW Team Forage, Managing Forage in Bunker Silos)", lo=0.1, hi=0.9)
+    solids_density_kg_m3: float = _f(1500.0, "particle density of forage dry matter for porosity, kg/m3 (assumption: a round value, no source verified)", lo=800, hi=2500)
+    target_dm_density_kg_m3: float = _f(240.0, "target dry-matter density (maize), kg DM/m3 (15 lb DM/ft3: the 14-16 lb minimum of Ruppel 1992, per Lawrence, Progressive Dairy, Achieving and measuring silage density)", lo=50, hi=600)
+    max_porosity: float = _f(0.40, "porosity above which the silage is flagged (assumption: no source verified; porosity as in Holmes & Muck, UW Team Forage, Packing Bunker and Pile Silos to Minimize Porosity)", lo=0.05, hi=0.95)
     nominal_load_t: float = _f(10.0, "nominal fresh mass of one load (count x nominal entry), t", lo=0.1, hi=100)
     ballast_kg: float = _f(0.0, "ballast added to tractor.mass_kg until the operator enters one, kg", lo=0, hi=30000)
     model_enabled: bool = _f(False, "show the modelled density (Muck & Holmes 2000 form); off until calibrated")
@@ -278,7 +279,7 @@ class LocalizationConfig:
     selftests: bool = _f(True, "run the start-up self-tests on live data")
     record: bool = _f(False, "record decoded IMU and GNSS messages to daemon.data_dir/recordings (for calibrate)")
     gyro_range_dps: float = _f(300.0, "gyro measurement range; readings beyond it are clipped (MTi-28A standard: 300 deg/s, Xsens MTi/MTx user manual)", lo=10, hi=5000)
-    acc_range_mps2: float = _f(50.0, "accelerometer measurement range; readings beyond it are clipped (MTi-28A standard: 50 m/s^2)", lo=5, hi=2000)
+    acc_range_mps2: float = _f(50.0, "accelerometer measurement range; readings beyond it are clipped (MTi-28A53: 50 m/s^2, PROTOCOLS.md §2.1)", lo=5, hi=2000)
 
 
 LIDAR_NAMES = ("lidar", "lidar2")
