@@ -1,3 +1,4 @@
+import dataclasses
 import sqlite3
 
 import numpy as np
@@ -55,3 +56,18 @@ def test_layers_round_trip_is_lossless():
     for name in ("height_m", "variance_m2", "count", "passes", "last_seen_ns"):
         np.testing.assert_array_equal(layers[name], getattr(snap, name))
         assert layers[name].dtype == getattr(snap, name).dtype
+
+
+def test_placement_changes_name_key_stored_and_configured(tmp_path):
+    cfg = Config()
+    store = Store(tmp_path / "s.sqlite")
+    silo = store.ensure_silo(cfg.silo)
+    assert store.placement_changes(silo, cfg.silo) == []
+    moved = dataclasses.replace(cfg.silo, datum_lat_deg=cfg.silo.datum_lat_deg + 1e-5, axis_azimuth_deg=10.0)
+    changes = store.placement_changes(silo, moved)
+    assert [c[0] for c in changes] == ["datum_lat_deg", "axis_azimuth_deg"]
+    assert changes[1] == ("axis_azimuth_deg", cfg.silo.axis_azimuth_deg, 10.0)
+    assert store.ensure_silo(moved) == silo  # same name, same record: the stored geometry is kept
+    # sub-millimetre float noise is not a move
+    assert store.placement_changes(silo, dataclasses.replace(cfg.silo, datum_h_m=cfg.silo.datum_h_m + 1e-6)) == []
+    store.close()
