@@ -162,7 +162,15 @@ class Daemon:
         if cfg.localization.record:
             from .store.recorder import Recorder
 
-            self.recorder = Recorder.in_dir(Path(cfg.daemon.data_dir) / "recordings")
+            rec_dir = Path(cfg.daemon.data_dir) / "recordings"
+            try:
+                self.recorder = Recorder.in_dir(rec_dir)
+            except OSError as exc:
+                from .config import ConfigError
+
+                raise ConfigError(cfg.source, "daemon.data_dir", f"{str(rec_dir)!r} ({exc.strerror or exc})",
+                                  "a directory the daemon's user can create and write "
+                                  "(localization.record = true writes recordings there)") from None
         self.mapper = Mapper(cfg)
 
         self.lidars = {name: HokuyoDriver(lcfg, self.clock, self._emit, name=name) for name, lcfg, _ in cfg.lidars()}

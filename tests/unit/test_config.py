@@ -171,3 +171,14 @@ def test_unwritable_data_dir_is_a_config_error_naming_the_key(tmp_path):
     r = _symeterd("run", "-c", str(conf))
     assert r.returncode == 2, r.stderr
     assert "daemon.data_dir" in r.stderr and str(blocker / "data") in r.stderr and "Traceback" not in r.stderr
+
+
+def test_unwritable_data_dir_with_recording_on_is_a_config_error_too(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    conf = tmp_path / "config.toml"
+    conf.write_text(f'[daemon]\ndata_dir = "{blocker}"\n[localization]\nrecord = true\n'
+                    '[lidar]\nhost = "127.0.0.1"\nport = 1\n[web]\nhost = "127.0.0.1"\nview3d = false\n')
+    r = _symeterd("run", "-c", str(conf))
+    assert r.returncode == 2, r.stderr
+    assert "daemon.data_dir" in r.stderr and "Traceback" not in r.stderr
