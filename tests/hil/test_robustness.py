@@ -254,3 +254,19 @@ async def test_queue_overflow_event_is_rate_limited(tmp_path):
     assert len([e for e in d.events if e.kind == "queue_overflow"]) == 1
     assert d.status()["queues"]["localization"]["dropped"] == 17
     d._db_executor.shutdown()
+
+
+async def test_view3d_port_taken_moves_the_3d_view_with_an_event(tmp_path):
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    taken = holder.getsockname()[1]
+    d = Daemon(_cfg(tmp_path, web={"port": free_port(), "view3d": True, "view3d_port": taken}), install_signals=False)
+    try:
+        await d.start()
+        moved = [e for e in d.events if e.kind == "port_moved"]
+        assert len(moved) == 1 and "web.view3d_port" in moved[0].message
+        assert d.view3d.port != taken and d.status()["view3d_url"] == f":{d.view3d.port}/"
+    finally:
+        await d.shutdown()
+        holder.close()
