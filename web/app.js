@@ -118,6 +118,7 @@ function onStatus(s) {
   renderView3d(s.view3d_url);
   renderCompaction(s.compaction, s.inputs);
   renderAlerts(s.alerts || []);
+  renderPipeline(s.queues || {}, s.workers || {});
   if (s.pose && s.pose.u_m !== null) {
     const last = ui.trail[ui.trail.length - 1];
     if (!last || Math.hypot(last.u_m - s.pose.u_m, last.v_m - s.pose.v_m) > 0.2) ui.trail.push(s.pose);
@@ -262,6 +263,21 @@ function renderBadges(sensors) {
     div.append(b, document.createTextNode(sensors[n].detail));
     return div;
   }));
+}
+
+// Lost work inside the appliance (queue drops, skipped items): the map has holes the driver
+// cannot see, so it is said on screen; hidden while both counts stay zero.
+function renderPipeline(queues, workers) {
+  const dropped = Object.values(queues).reduce((n, q) => n + (q.dropped || 0), 0);
+  const errors = Object.values(workers).reduce((n, w) => n + (w.errors || 0), 0);
+  const el = $("pipeline-health");
+  el.hidden = dropped === 0 && errors === 0;
+  el.dataset.dropped = String(dropped);
+  el.dataset.errors = String(errors);
+  const parts = [];
+  if (dropped) parts.push(`${dropped} measurement${dropped === 1 ? "" : "s"} dropped (processing behind)`);
+  if (errors) parts.push(`${errors} processing error${errors === 1 ? "" : "s"}`);
+  el.textContent = parts.length ? `PROCESSING: ${parts.join(", ")}` : "";
 }
 
 function renderSession(session) {
