@@ -195,6 +195,7 @@ class Daemon:
         self._workers: list[_Worker] = []
         self._last_publish_wall = 0.0
         self._overflow_seen: dict[str, tuple[int, int | None]] = {}
+        self._event_store_failing = False
         self.notifier = Notifier()
         self.view3d = None
         self.web_server = None
@@ -584,7 +585,7 @@ class Daemon:
             batch, self._events_to_store = self._events_to_store, []
             try:
                 await self._db(self.store.add_events, self.session_id, batch)
-            except Exception:
+            except Exception as exc:
                 # put the batch back in front of what arrived meanwhile; beyond the bound the
                 # oldest go (counted) so a store that stays broken cannot eat the memory
                 self.counts["event_store_errors"] += 1
@@ -593,7 +594,14 @@ class Daemon:
                 if lost:
                     self.counts["events_unstored_dropped"] += lost
                 self._events_to_store = kept[lost:]
-                raise  # _every logs it and raises a task_error event
+                if not self._event_store_failing:  # once per outage, not once a second
+                    self._event_store_failing = True
+                    log.exception("storing events failed")
+                    self.event("store", "events_not_stored", Severity.ERROR,
+                               f"Events could not be stored ({type(exc).__name__}: {exc}); the last "
+                               f"{MAX_UNSTORED_EVENTS} are kept and retried every second.")
+                return
+            self._event_store_failing = False
 
     def _update_view3d(self) -> None:
         snap = self.map_snapshot()

@@ -144,23 +144,23 @@ async def test_events_are_kept_while_the_store_fails(tmp_path):
     d.store = broken
     for i in range(3):
         d.event("test", f"e{i}", Severity.INFO, f"event {i}")
-    with pytest.raises(Exception):
-        await d._flush_events()
+    await d._flush_events()
     d.event("test", "e3", Severity.INFO, "event 3")  # arrives while the store is down
-    assert [e.kind for e in d._events_to_store] == ["e0", "e1", "e2", "e3"]
-    assert d.counts["event_store_errors"] == 1
+    await d._flush_events()  # still down: one events_not_stored event, not one per try
+    assert [e.kind for e in d._events_to_store] == ["e0", "e1", "e2", "events_not_stored", "e3"]
+    assert d.counts["event_store_errors"] == 2
     d.store = good
     await d._flush_events()
     rows = [r["kind"] for r in good.db["events"].rows_where(order_by="id")]
-    assert rows == ["e0", "e1", "e2", "e3"] and not d._events_to_store
+    assert rows == ["e0", "e1", "e2", "events_not_stored", "e3"] and not d._events_to_store
     # bounded: a store that stays down costs at most MAX_UNSTORED_EVENTS events, oldest first
     d.store = broken
     for i in range(MAX_UNSTORED_EVENTS + 7):
         d._events_to_store.append(Event(i, "test", "flood", Severity.INFO, str(i), {}))
-    with pytest.raises(Exception):
-        await d._flush_events()
-    assert len(d._events_to_store) == MAX_UNSTORED_EVENTS
+    await d._flush_events()
+    assert len(d._events_to_store) == MAX_UNSTORED_EVENTS + 1  # + the new events_not_stored
     assert d._events_to_store[0].message == "7" and d.counts["events_unstored_dropped"] == 7
+    assert d._events_to_store[-1].kind == "events_not_stored"
     good.close()
     d._db_executor.shutdown()
 
