@@ -333,6 +333,7 @@ class ElevationGrid:
         h0c = self._h[uc].astype(np.float64)
         P0c = self._var[uc].astype(np.float64)
         l0c = self._last[uc]
+        self._batch_uc, self._batch_l0 = uc, l0c  # last seen before this batch (estimate support)
         seen = l0c > 0
         lr = np.where(seen, l0c - t0, 0).astype(np.float64)  # last seen, relative to t0
         newc = np.isnan(h0c)
@@ -364,7 +365,8 @@ class ElevationGrid:
             # a step inside the k-sigma gate that a neighbour saw alike in another scan is a change
             # (learnt), not noise (fused, which would absorb only part of it)
             dep = dep | self._soft_supported(cells, fidx, single, cand, soft, dm, Pref + vs, scan_no,
-                                             None if single else last_g)
+                                             None if single else last_g, href, Pref,
+                                             l0c if single else l0c[cid])
         wx = np.where(start, 0.0, wm)
         if single:
             W = np.where(dep, 0.0, wx)
@@ -518,7 +520,8 @@ class ElevationGrid:
         self._dep_span[c] = np.minimum(hi - lo, 255)
         self._dep_d[c] = d_step
         self._dep_std[c] = np.sqrt(v_step)
-        support = np.minimum(self._neighbour_support(c, d_step, v_step, lo, hi), 1)
+        l0 = self._batch_l0[np.searchsorted(self._batch_uc, c)]
+        support = np.minimum(self._neighbour_support(c, d_step, v_step, lo, hi, h, Pr, l0), 1)
         pn = self._p_n[c].astype(np.int64)
         psw = self._p_sw[c].astype(np.float64)
         pswz = self._p_swz[c].astype(np.float64)
@@ -554,7 +557,7 @@ class ElevationGrid:
             self.cells_relearnt += int(r.size)
         return fused
 
-    def _soft_supported(self, cells, fidx, single, cand, soft, dm, var, scan_no, last_g) -> np.ndarray:
+    def _soft_supported(self, cells, fidx, single, cand, soft, dm, var, scan_no, last_g, href, Pref, l0) -> np.ndarray:
         """Groups of ``soft`` (k_soft σ < |step| ≤ k σ) whose step a neighbour took alike (support
         rule of :meth:`_neighbour_support`). First every cell with a candidate scan records its
         latest one (its step record, read by its neighbours; departures re-record it later)."""
@@ -576,7 +579,8 @@ class ElevationGrid:
         s = np.flatnonzero(soft)
         # two neighbours, not one: chance 2-3 sigma steps of the same sign next to each other are
         # common on a static surface, two of them around one cell are not
-        sup = self._neighbour_support(cells[s], dm[s], var[s], scan_no[s], scan_no[s]) >= SOFT_SUPPORT
+        Pr = np.broadcast_to(Pref, dm.shape)[s]
+        sup = self._neighbour_support(cells[s], dm[s], var[s], scan_no[s], scan_no[s], href[s], Pr, l0[s]) >= SOFT_SUPPORT
         out = np.zeros(soft.size, dtype=bool)
         out[s[sup]] = True
         return out
@@ -584,26 +588,43 @@ class ElevationGrid:
     _NB_DU = np.array([-1, -1, -1, 0, 0, 1, 1, 1])[:, None]
     _NB_DV = np.array([-1, 0, 1, -1, 1, -1, 0, 1])[:, None]
 
-    def _neighbour_support(self, c, d, v, lo, hi) -> np.ndarray:
-        """How many neighbours of cell c (8-neighbourhood, one (8, n) gather) departed by the same
-        step (within k σ, same sign) no more than ``support_window_scans`` before the cell's
-        departing scans, in at least one scan other than the cell's own (a single outlier scan
-        moves all its cells together: it must not support itself)."""
+    def _neighbour_support(self, c, d, v, lo, hi, h=None, Pr=None, l0=None) -> np.ndarray:
+        """How many neighbours of cell c (8-neighbourhood, one (8, n) gather) support its step d
+        (variance v) from at least one scan other than the cell's own (a single outlier scan
+        moves all its cells together: it must not support itself):
+
+        * its step record: it departed by the same step (within k σ, same sign) no more than
+          ``support_window_scans`` before the cell's departing scans;
+        * its estimate (given the cell's estimate h, variance Pr and last-seen time l0 before
+          this batch): observed after the cell was last seen, it stands clearly (beyond k σ)
+          off the cell's estimate by the same step — the neighbour has already taken the change
+          (its record is cleared once it is seen calm again, so a cell reached by the lidar
+          after its neighbours learnt a layer, e.g. on a later pass, had no support left)."""
         g = self.grid
+        k2 = self.k_sigma ** 2
         iu, iv = np.divmod(c, g.nv)
         ju = iu[None, :] + self._NB_DU
         jv = iv[None, :] + self._NB_DV
         inb = (ju >= 0) & (ju < g.nu) & (jv >= 0) & (jv < g.nv)
         j = np.where(inb, ju * g.nv + jv, 0)
         s = self._dep_hi[j]
-        ok = inb & (s >= lo[None, :] - self.support_window_scans)
         # the same single scan as the cell's own single departing scan is no second piece
-        ok &= ~((self._dep_span[j] == 0) & (s == hi[None, :]) & (lo == hi)[None, :])
-        if not ok.any():
-            return np.zeros(c.size, dtype=np.int64)
-        dj = self._dep_d[j].astype(np.float64)
-        dd = d[None, :] - dj
-        ok &= (dd * dd <= (self.k_sigma ** 2) * (v[None, :] + np.square(self._dep_std[j].astype(np.float64)))) & (d[None, :] * dj > 0)
+        same = (self._dep_span[j] == 0) & (s == hi[None, :]) & (lo == hi)[None, :]
+        ok = inb & (s >= lo[None, :] - self.support_window_scans) & ~same
+        if ok.any():
+            dj = self._dep_d[j].astype(np.float64)
+            dd = d[None, :] - dj
+            ok &= (dd * dd <= k2 * (v[None, :] + np.square(self._dep_std[j].astype(np.float64)))) & (d[None, :] * dj > 0)
+        if h is not None:
+            est = inb & ~same & (self._last[j] > l0[None, :])
+            if est.any():
+                hj = self._h[j].astype(np.float64)
+                Pj = self._var[j].astype(np.float64)
+                sj = hj - h[None, :]
+                dd = d[None, :] - sj
+                with np.errstate(invalid="ignore"):
+                    est &= (sj * d[None, :] > 0) & (sj * sj > k2 * (Pr[None, :] + Pj)) & (dd * dd <= k2 * (v[None, :] + Pj))
+                ok |= est
         return ok.sum(axis=0)
 
     def _mark_dirty(self, uc: np.ndarray) -> None:
