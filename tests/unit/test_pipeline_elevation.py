@@ -290,3 +290,31 @@ def test_soft_step_inside_the_gate_is_learnt_not_absorbed():
         res[soft] = e.snapshot_arrays()["height_m"][cells(area[0] + 2 * c, area[1], -0.9, 0.9)]
     assert np.max(np.abs(res[2.5] - (1.0 + step))) < 0.01  # learnt from the new scan
     assert np.min(np.abs(res[3.0] - (1.0 + step))) > 0.02  # absorbed: stuck part-way
+
+
+def test_a_cell_seen_after_its_neighbours_learnt_a_step_takes_it_at_first_sight():
+    """A row the lidar misses while its neighbours learn a 10 cm layer (and are then seen calm
+    again, which clears their step records) is seen once afterwards: its one departing scan is
+    supported by the neighbours' estimates, which stand off its old height by the same step.
+    The same single scan with the neighbours still at the old height is an outlier: held."""
+    c = GRID.cell_m
+    area, row = (1.0, 3.0, -1.0, 1.0), (2.0, 2.0 + c, -1.0, 1.0)
+    res = {}
+    for layer in (True, False):
+        e = ElevationGrid(GRID)
+        rng = np.random.default_rng(5)
+        t = 1
+        for _ in range(5):
+            e.update(patch_points(*area, 1.0, 0.01, rng=rng, t_ns=t))
+            t += 25_000_000
+        for _ in range(4):  # the neighbours: the layer (or the old surface again), the row unseen
+            for a in ((1.0, 2.0, -1.0, 1.0), (2.0 + c, 3.0, -1.0, 1.0)):
+                e.update(patch_points(*a, 1.10 if layer else 1.0, 0.01, rng=rng, t_ns=t))
+            t += 25_000_000
+        seen0 = e.snapshot_arrays()["last_seen_ns"][cells(*row)].copy()
+        e.update(patch_points(*row, 1.10, 0.01, rng=rng, t_ns=t))  # the row, once
+        a = e.snapshot_arrays()
+        assert np.all(a["last_seen_ns"][cells(*row)] > seen0)
+        res[layer] = a["height_m"][cells(*row)]
+    assert np.max(np.abs(res[True] - 1.10)) < 0.015  # taken at first sight
+    assert np.max(np.abs(res[False] - 1.0)) < 0.01  # a single departing scan alone: not taken
