@@ -617,6 +617,12 @@ class ElevationGrid:
             ok &= (dd * dd <= k2 * (v[None, :] + np.square(self._dep_std[j].astype(np.float64)))) & (d[None, :] * dj > 0)
         if h is not None:
             est = inb & ~same & (self._last[j] > l0[None, :])
+            # a neighbour first seen in this batch holds only this batch's scans (maybe the very
+            # scan the cell departs in: an outlier scan would support itself across the edge
+            # of the known area)
+            bu, bl = self._batch_uc, self._batch_l0
+            jb = np.minimum(np.searchsorted(bu, j), bu.size - 1)
+            est &= ~((bu[jb] == j) & (bl[jb] == 0))
             if est.any():
                 hj = self._h[j].astype(np.float64)
                 Pj = self._var[j].astype(np.float64)

@@ -318,3 +318,18 @@ def test_a_cell_seen_after_its_neighbours_learnt_a_step_takes_it_at_first_sight(
         res[layer] = a["height_m"][cells(*row)]
     assert np.max(np.abs(res[True] - 1.10)) < 0.015  # taken at first sight
     assert np.max(np.abs(res[False] - 1.0)) < 0.01  # a single departing scan alone: not taken
+
+
+def test_an_outlier_scan_over_the_edge_of_the_known_area_does_not_support_itself():
+    """A scan +30 cm everywhere that also covers never-seen cells next to the known area: those
+    start at its height, but a neighbour first seen in that scan is no support for the known
+    cells' departure from it."""
+    e = ElevationGrid(GRID)
+    rng = np.random.default_rng(6)
+    known, wide = (1.0, 2.0, -1.0, 1.0), (1.0, 3.0, -1.0, 1.0)
+    for k in range(5):
+        e.update(patch_points(*known, 1.0, 0.01, rng=rng, t_ns=1 + k * 25_000_000))
+    e.update(patch_points(*wide, 1.30, 0.01, rng=rng, t_ns=200_000_000))
+    a = e.snapshot_arrays()
+    assert np.max(np.abs(a["height_m"][cells(*known)] - 1.0)) < 0.01
+    assert np.all(np.abs(a["height_m"][cells(2.0, 3.0, -1.0, 1.0)] - 1.30) < 0.03)  # new cells: first sight
