@@ -24,7 +24,9 @@ is then compared with the estimate, d = (m − h)/sqrt(P + σ_m²):
   departing scans, plus **support** from a neighbouring cell (8-neighbourhood) that departed,
   or was re-learnt, by the same step (within k σ, same sign) in *another* scan (an earlier
   one no more than ``support_window_scans`` ago, or one of the same batch) — not the same
-  single scan as the cell's own. A moving lidar line sees each 5 cm cell in only one or two
+  single scan as the cell's own — or whose estimate, updated since the cell was last seen,
+  already stands off the cell's estimate by that step (beyond k σ; a neighbour first seen in
+  the same batch does not count). A moving lidar line sees each 5 cm cell in only one or two
   scans per pass; with neighbour support a new layer is learnt as a front at each cell's first
   sight (scan by scan the very first row needs two scans). A single outlier scan (all its
   cells depart together, in the same scan) and isolated outlier points never touch the
