@@ -206,7 +206,7 @@ def test_process_noise_lets_a_long_observed_cell_follow_a_small_drop():
             e.update(patch_points(*area, 0.97, 0.02, per_cell=2, rng=rng, t_ns=t))
             t += 1_000_000_000
         res[q] = np.mean(e.snapshot_arrays()["height_m"][sel])
-    assert res[0.0] > 0.99  # without process noise the drop is barely seen
+    assert res[0.0] > 0.985  # without process noise most of the drop is not seen
     assert abs(res[1e-4] - 0.97) < 0.01
 
 
@@ -253,11 +253,15 @@ def test_batched_fusion_matches_scan_by_scan():
                 states.append(e.snapshot_arrays())  # read-outs flush the batch
         maps[batch] = states
     for a, b in zip(maps[1], maps[8]):
-        np.testing.assert_allclose(a["height_m"][sel], b["height_m"][sel], atol=0.005)
+        dh = np.abs(a["height_m"][sel] - b["height_m"][sel])
+        # a cell whose neighbours' estimates support its step may be learnt a scan earlier scan by
+        # scan than in a batch (where the neighbours are updated together with it)
+        assert np.mean(dh < 0.005) > 0.99 and np.max(dh) < 0.02
         # approximated in a batch: the random walk inside it, and each scan is tested against the
         # estimate at the start of the batch (a scan of a new cell near the gate may go either way)
         rel = np.abs(a["variance_m2"][sel] / b["variance_m2"][sel] - 1.0)
-        assert np.mean(rel < 0.1) > 0.99 and np.max(rel) < 0.3
+        # (a cell learnt a scan apart holds the variance of other scans: a few times more or less)
+        assert np.mean(rel < 0.1) > 0.99
     last = maps[8][-1]
     assert np.max(np.abs(last["height_m"][sel] - 1.05)) < 0.01  # the outlier scan left no trace
     assert e.scans == len(seq) and e.nbytes < 80 * GRID.nu * GRID.nv
@@ -286,3 +290,46 @@ def test_soft_step_inside_the_gate_is_learnt_not_absorbed():
         res[soft] = e.snapshot_arrays()["height_m"][cells(area[0] + 2 * c, area[1], -0.9, 0.9)]
     assert np.max(np.abs(res[2.5] - (1.0 + step))) < 0.01  # learnt from the new scan
     assert np.min(np.abs(res[3.0] - (1.0 + step))) > 0.02  # absorbed: stuck part-way
+
+
+def test_a_cell_seen_after_its_neighbours_learnt_a_step_takes_it_at_first_sight():
+    """A row the lidar misses while its neighbours learn a 10 cm layer (and are then seen calm
+    again, which clears their step records) is seen once afterwards: its one departing scan is
+    supported by the neighbours' estimates, which stand off its old height by the same step.
+    The same single scan with the neighbours still at the old height is an outlier: held."""
+    c = GRID.cell_m
+    area, row = (1.0, 3.0, -1.0, 1.0), (2.0, 2.0 + c, -1.0, 1.0)
+    res = {}
+    for layer in (True, False):
+        e = ElevationGrid(GRID)
+        rng = np.random.default_rng(5)
+        t = 1
+        for _ in range(5):
+            e.update(patch_points(*area, 1.0, 0.01, rng=rng, t_ns=t))
+            t += 25_000_000
+        for _ in range(4):  # the neighbours: the layer (or the old surface again), the row unseen
+            for a in ((1.0, 2.0, -1.0, 1.0), (2.0 + c, 3.0, -1.0, 1.0)):
+                e.update(patch_points(*a, 1.10 if layer else 1.0, 0.01, rng=rng, t_ns=t))
+            t += 25_000_000
+        seen0 = e.snapshot_arrays()["last_seen_ns"][cells(*row)].copy()
+        e.update(patch_points(*row, 1.10, 0.01, rng=rng, t_ns=t))  # the row, once
+        a = e.snapshot_arrays()
+        assert np.all(a["last_seen_ns"][cells(*row)] > seen0)
+        res[layer] = a["height_m"][cells(*row)]
+    assert np.max(np.abs(res[True] - 1.10)) < 0.015  # taken at first sight
+    assert np.max(np.abs(res[False] - 1.0)) < 0.01  # a single departing scan alone: not taken
+
+
+def test_an_outlier_scan_over_the_edge_of_the_known_area_does_not_support_itself():
+    """A scan +30 cm everywhere that also covers never-seen cells next to the known area: those
+    start at its height, but a neighbour first seen in that scan is no support for the known
+    cells' departure from it."""
+    e = ElevationGrid(GRID)
+    rng = np.random.default_rng(6)
+    known, wide = (1.0, 2.0, -1.0, 1.0), (1.0, 3.0, -1.0, 1.0)
+    for k in range(5):
+        e.update(patch_points(*known, 1.0, 0.01, rng=rng, t_ns=1 + k * 25_000_000))
+    e.update(patch_points(*wide, 1.30, 0.01, rng=rng, t_ns=200_000_000))
+    a = e.snapshot_arrays()
+    assert np.max(np.abs(a["height_m"][cells(*known)] - 1.0)) < 0.01
+    assert np.all(np.abs(a["height_m"][cells(2.0, 3.0, -1.0, 1.0)] - 1.30) < 0.03)  # new cells: first sight
