@@ -25,19 +25,31 @@ def test_porosity_volume_balance():
     assert d.porosity(None, 0.33) is None and d.porosity(200.0, 0.0) is None
 
 
+# Ruppel (1992), alfalfa, 180 days, as tabulated by Holmes & Muck (1999) Table 1:
+# density lb DM/ft3 -> DM loss % (typed in from the publication, not read from the module)
+RUPPEL_PUBLISHED = [(10.0, 20.2), (14.0, 16.8), (15.0, 15.9), (16.0, 15.1), (18.0, 13.4), (22.0, 10.0)]
+# 1 lb = 0.45359237 kg and 1 ft = 0.3048 m exactly (international yard and pound, 1959)
+KG_M3_PER_LB_FT3 = 0.45359237 / 0.3048 ** 3
+
+
 def test_dm_loss_reproduces_ruppel_table_and_clamps():
-    for lb, loss in zip(d.RUPPEL_DENSITY_LB_FT3, d.RUPPEL_LOSS_PCT):
-        assert d.dm_loss_pct(lb * d.LB_FT3_TO_KG_M3) == pytest.approx(loss)
-    # 240 kg/m3 = 14.983 lb/ft3, between 14 (16.8 %) and 15 (15.9 %)
-    assert d.dm_loss_pct(240.0) == pytest.approx(16.8 - 0.9 * (240.0 / 16.01846337 - 14.0), abs=1e-6)
+    assert KG_M3_PER_LB_FT3 == pytest.approx(16.01846337, rel=1e-9)
+    for lb, loss in RUPPEL_PUBLISHED:
+        assert d.dm_loss_pct(lb * KG_M3_PER_LB_FT3) == pytest.approx(loss)
+    # 240 kg/m3 = 14.98271 lb/ft3, between 14 (16.8 %) and 15 (15.9 %): 16.8 - 0.9 * 0.98271
+    assert d.dm_loss_pct(240.0) == pytest.approx(15.91556, abs=1e-5)
+    # 17 lb/ft3 (272.31 kg/m3), halfway between 16 and 18: (15.1 + 13.4) / 2
+    assert d.dm_loss_pct(17.0 * KG_M3_PER_LB_FT3) == pytest.approx(14.25)
     assert d.dm_loss_pct(50.0) == pytest.approx(20.2) and d.dm_loss_pct(600.0) == pytest.approx(10.0)
 
 
 def test_packing_factor_and_model():
+    # worked by hand: sqrt(0.05 h/t * 0.33) = sqrt(0.0165) = 0.1284523; * 12000 kg / 0.15 m = 10276.19
     pf = d.packing_factor(12_000.0, 0.05, 0.33, 0.15)
-    assert pf == pytest.approx(12_000.0 * math.sqrt(0.05 * 0.33) / 0.15)
+    assert pf == pytest.approx(10276.186, abs=1e-3)
     assert d.packing_factor(12_000.0, 0.05, 0.33, 0.0) is None
-    assert d.model_density(pf, 2.0, 100.0, 0.01, 5.0) == pytest.approx(100.0 + 0.01 * pf + 10.0)
+    # 100 + 0.01 * 10276.186 + 5 * 2 m = 212.762 kg DM/m3
+    assert d.model_density(pf, 2.0, 100.0, 0.01, 5.0) == pytest.approx(212.762, abs=1e-3)
     assert d.model_density(None, 2.0, 1, 1, 1) is None
 
 
