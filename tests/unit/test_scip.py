@@ -282,12 +282,23 @@ def valid_stream() -> bytes:
 VALID = valid_stream()
 
 
-@given(st.binary(max_size=3000), st.integers(1, 512))
+VALID_BLOCKS = [r.raw for r in feed_all(VALID)[0]]
+
+
+@given(st.lists(st.tuples(st.binary(max_size=600), st.integers(0, len(VALID_BLOCKS) - 1)), max_size=6),
+       st.binary(max_size=600), st.integers(1, 512))
 @settings(max_examples=150, deadline=None)
-def test_random_bytes_never_raise(data, chunk):
+def test_random_bytes_never_raise(pieces, tail, chunk):
+    # random bytes with intact replies between them (each after a block boundary): nothing
+    # raises, every intact reply comes out whole and in order, and the counters add up
+    assert len(VALID_BLOCKS) == 5
+    data = b"".join(noise + b"\n\n" + VALID_BLOCKS[i] for noise, i in pieces) + tail
     replies, reader = feed_all(data, chunk)
+    assert reader.blocks == len(replies)
+    assert all(len(r.status) == 2 and r.raw.endswith(b"\n\n") for r in replies)
+    raws = iter(r.raw for r in replies)
+    assert all(any(raw == VALID_BLOCKS[i] for raw in raws) for _, i in pieces)  # in order
     for r in replies:
-        assert len(r.status) == 2
         try:
             scip.decode_scan(r)
         except scip.ScipError:
