@@ -15,7 +15,7 @@ from symeterd.messages import Event, FixType, GnssFix, RtcmChunk
 from symeterd.sim.devices.fake_gnss import FakeGnss
 from symeterd.sim.devices.fake_ntrip import FakeNtripCaster
 from symeterd.sim.measurements import SimGnssEpoch
-from symeterd.timebase import MonotonicClock
+from symeterd.timebase import MonotonicClock, VirtualClock
 from tests.conftest import SHARED_DATA
 
 pytestmark = pytest.mark.hil
@@ -84,8 +84,43 @@ async def test_fixes_and_fix_change_events():
         ev = [e for e in rig.events("fix_change") if e.data.get("to") == "RTK float"][0]
         assert ev.data["from"] == "RTK fixed" and ev.severity.value == "warning"
         st = rig.driver.status()
-        assert st["state"] == "streaming" and st["fix"] == "RTK float" and st["ok"] and st["rate_hz"] > 5
+        assert st["state"] == "streaming" and st["fix"] == "RTK float" and st["ok"] and st["rate_hz"] > 0
         assert st["counters"]["bad_checksum"] == 0
+
+
+async def test_rate_is_the_fix_rate_in_clock_time():
+    """The reported rate is fixes per second of the driver's clock: a VirtualClock that moves
+    100 ms per epoch gives exactly 10 Hz, whatever the machine's load; it drops to 0 once
+    fixes stop for longer than its window."""
+    clock = VirtualClock()
+    fake = FakeGnss(clock)
+    msgs: list = []
+    driver = GnssDriver(GnssConfig(port=await fake.start(), rate_hz=10.0, stall_timeout_s=30.0), clock, msgs.append)
+    task = asyncio.create_task(driver.run())
+    try:
+        await wait_until(lambda: driver.state == "streaming")
+        utc0 = 1_700_000_000_000_000_000  # a whole second: one ZDA with the first epoch only
+        for i in range(8):
+            if i:
+                clock.advance_to(clock.now_ns() + 100_000_000)  # closes epoch i-1 (quiet line)
+                await wait_until(lambda: driver.counters["fixes"] == i)
+            fake.push_epoch(SimGnssEpoch(
+                t_ns=clock.now_ns(), utc_ns=utc0 + i * 100_000_000, lat_deg=52.0, lon_deg=10.0, alt_msl_m=100.0,
+                geoid_sep_m=45.0, gga_quality=4, num_sats=18, hdop=0.7, age_s=1.0, station_id=5,
+                std_lat_m=0.01, std_lon_m=0.012, std_alt_m=0.02, speed_mps=0.0, course_deg=0.0))
+            # RMC, VTG, GGA, GST (+ ZDA in the first): the whole epoch read before time moves on
+            await wait_until(lambda: driver.decoder.nmea.sentences == 5 + 4 * i)
+        clock.advance_to(clock.now_ns() + 100_000_000)
+        await wait_until(lambda: driver.counters["fixes"] == 8)
+        st = driver.status()
+        assert st["rate_hz"] == pytest.approx(10.0, rel=1e-9) and st["ok"]
+        assert [f.fix for f in msgs if isinstance(f, GnssFix)] == [FixType.RTK_FIXED] * 8
+        clock.advance_to(clock.now_ns() + 3_000_000_000)  # past the rate window, before the stall limit
+        assert driver.status()["rate_hz"] == 0.0
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await fake.stop()
 
 
 async def test_unplug_and_reconnect():
@@ -176,11 +211,11 @@ async def test_ntrip_wrong_password_is_a_clear_event(version):
     task = asyncio.create_task(client.run(lambda b: msgs.append(b), msgs.append))
     try:
         await wait_until(lambda: any(isinstance(m, Event) for m in msgs))
-        await asyncio.sleep(0.6)  # retries happen, but the event is not repeated
-        events = [m for m in msgs if isinstance(m, Event)]
+        await wait_until(lambda: client.failures >= 3, timeout=20)  # retries happen ...
+        events = [m for m in msgs if isinstance(m, Event)]  # ... but the event is not repeated
         assert len(events) == 1 and events[0].kind == "unauthorized" and events[0].severity.value == "error"
         assert "ntrip.password" in events[0].message and "farm" in events[0].message
-        assert client.failures >= 2 and not any(isinstance(m, bytes) for m in msgs)
+        assert not any(isinstance(m, bytes) for m in msgs)
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
