@@ -240,9 +240,8 @@ async def test_missing_port_then_device_appears(tmp_path):
     pusher = None
     try:
         await rig.wait_for(lambda: rig.events("open_failed"), 3.0, "open_failed")
-        await asyncio.sleep(0.8)
+        await rig.wait_for(lambda: driver.status()["counters"]["open_failures"] >= 3, 20.0, "three open failures")
         assert len(rig.events("open_failed")) == 1  # one event per outage, not one per retry
-        assert driver.status()["counters"]["open_failures"] >= 3
         assert not driver.status()["ok"] and port in driver.status()["detail"]
         assert await fake.start() == port
         pusher = asyncio.create_task(_pusher(fake, clock))
@@ -269,10 +268,13 @@ async def test_fake_decimates_a_faster_simulator():
     fake = FakeXsens(clock)
     await fake.start()
     try:
-        await asyncio.sleep(0)  # let the power-up timer start waiting on the virtual clock
-        clock.advance_to(clock.now_ns() + int(0.6e9))  # no WakeUpAck: the device starts measuring
-        await asyncio.sleep(0.01)
-        assert fake.state == "measurement"
+        # no WakeUpAck within the 500 ms window: the device starts measuring. The window's
+        # timer may not be waiting on the clock yet, so move the clock until the state changes.
+        deadline = time.monotonic() + 10.0
+        while fake.state != "measurement":
+            assert fake.state == "waking" and time.monotonic() < deadline, fake.state
+            clock.advance_to(clock.now_ns() + int(0.6e9))
+            await asyncio.sleep(0.001)
         t0 = clock.now_ns()
         for k in range(400):  # 400 Hz for 1 s into a 100 Hz device
             fake.push_sample(SimImuSample(t0 + k * 2_500_000, ACC, GYRO, MAG, Q_NWU))
