@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from symeterd.drivers.hokuyo import HokuyoDriver, SensorTimeMapper
 from symeterd.messages import Event, LidarScan
 from symeterd.sim.devices.fake_hokuyo import FakeHokuyo
 from symeterd.sim.measurements import SimLidarScan
-from symeterd.timebase import MonotonicClock
+from symeterd.timebase import MonotonicClock, VirtualClock
 
 pytestmark = [pytest.mark.hil, pytest.mark.timeout(60)]
 
@@ -37,14 +38,29 @@ def sweep_ranges(k: int) -> tuple[np.ndarray, np.ndarray]:
     return r, (steps % 500).astype(np.int32)
 
 
+PERIOD_NS = 25_000_000  # 40 Hz (PP SCAN 2400)
+
+
 class Harness:
-    def __init__(self, autostart: bool = True, **cfg):
+    """The fake, its feeder and the driver.
+
+    ``virtual=True`` runs them on a :class:`VirtualClock` in lock-step: the feeder moves the
+    clock one scan period, pushes the sweep and waits (in real time) until the driver has
+    taken the block, so every block arrives at the virtual instant it was sent. While the
+    driver connects or waits for a command reply the clock stands still, so the handshake
+    takes no clock time. Times asserted on are then exact whatever the machine's load;
+    the back-off, stall and outage logic runs on clock time as it does in the field.
+    """
+
+    def __init__(self, autostart: bool = True, virtual: bool = False, **cfg):
         self.autostart = autostart
-        self.clock = MonotonicClock()
+        self.virtual = virtual
+        self.clock = VirtualClock() if virtual else MonotonicClock()
         self.fake = FakeHokuyo(self.clock, seed=7)
         self.cfg_overrides = cfg
         self.out: list = []
         self.truth: dict[int, int] = {}  # sensor stamp -> true t_ns of step 0
+        self.hold = None  # virtual: while hold() is true the clock does not move
         self._tasks: list[asyncio.Task] = []
 
     async def __aenter__(self) -> "Harness":
@@ -52,7 +68,7 @@ class Harness:
         base = dict(host=host, port=port, stall_timeout_s=0.4, reconnect_max_s=0.4, connect_timeout_s=1.0)
         self.cfg = dataclasses.replace(LidarConfig(), **{**base, **self.cfg_overrides})
         self.driver = HokuyoDriver(self.cfg, self.clock, self.out.append)
-        self._tasks = [asyncio.ensure_future(self._feed())]
+        self._tasks = [asyncio.ensure_future(self._feed_virtual() if self.virtual else self._feed())]
         if self.autostart:
             self.start_driver()
         return self
@@ -66,15 +82,49 @@ class Harness:
         await asyncio.gather(*self._tasks, return_exceptions=True)
         await self.fake.stop()
 
+    def _push(self, k: int) -> None:
+        t_ns = self.clock.now_ns() - self.fake.sweep_ns  # the sweep that just ended
+        r, inten = sweep_ranges(k)
+        self.truth[self.fake.timer_ms(t_ns)] = t_ns
+        self.fake.push_scan(SimLidarScan(t_ns, r, inten))
+
     async def _feed(self) -> None:
         k = 0
         while True:
-            t_ns = self.clock.now_ns() - self.fake.sweep_ns  # the sweep that just ended
-            r, inten = sweep_ranges(k)
-            self.truth[self.fake.timer_ms(t_ns)] = t_ns
-            self.fake.push_scan(SimLidarScan(t_ns, r, inten))
+            self._push(k)
             k += 1
             await asyncio.sleep(0.025)
+
+    def _blocks_taken(self) -> int:
+        c = self.driver.status()["counters"]
+        return sum(c[n] for n in ("scans", "skipped_blocks", "decode_errors", "time_suspect", "bad_checksum",
+                                  "malformed_blocks"))
+
+    async def _feed_virtual(self) -> None:
+        k = 0
+        idle_polls = 0
+        while True:
+            if self.hold is not None and self.hold():
+                await asyncio.sleep(0.001)
+                continue
+            if self.driver.status()["state"] in ("starting", "connecting", "handshake"):
+                # real I/O in flight: the clock waits for it; only a reply that never comes
+                # (after ~2 s of real time) lets the clock run on to the driver's timeout
+                idle_polls += 1
+                if idle_polls > 2000:
+                    self.clock.advance_to(self.clock.now_ns() + 1_000_000)
+                await asyncio.sleep(0.001)
+                continue
+            idle_polls = 0
+            self.clock.advance_to(self.clock.now_ns() + PERIOD_NS)
+            sent, taken = self.fake.blocks_sent, self._blocks_taken()
+            self._push(k)
+            k += 1
+            for _ in range(3):
+                await asyncio.sleep(0)
+            deadline = time.monotonic() + 2.0
+            while self.fake.blocks_sent > sent and self._blocks_taken() == taken and time.monotonic() < deadline:
+                await asyncio.sleep(0.0005)
 
     @property
     def scans(self) -> list[LidarScan]:
@@ -83,13 +133,13 @@ class Harness:
     def events(self, kind: str | None = None) -> list[Event]:
         return [m for m in self.out if isinstance(m, Event) and (kind is None or m.kind == kind)]
 
-    async def until(self, cond, timeout_s: float = 8.0, what: str = "") -> None:
-        deadline = self.clock.now_s() + timeout_s
+    async def until(self, cond, timeout_s: float = 20.0, what: str = "") -> None:
+        deadline = time.monotonic() + timeout_s  # real time: a guard against a hang, not a measurement
         while not cond():
-            if self.clock.now_s() > deadline:
+            if time.monotonic() > deadline:
                 raise AssertionError(f"timed out waiting for {what}; events: "
                                      f"{[(e.kind, e.message) for e in self.events()]}; {self.driver.status()}")
-            await asyncio.sleep(0.02)
+            await asyncio.sleep(0.005)
 
     async def scans_after(self, n: int = 10) -> None:
         start = len(self.scans)
@@ -97,7 +147,7 @@ class Harness:
 
 
 async def test_handshake_geometry_errors_and_time():
-    async with Harness() as h:
+    async with Harness(virtual=True) as h:
         await h.scans_after(20)
         assert h.fake.commands[:10] == ["QT", "VV", "PP", "II", "TM0", "TM1", "TM1", "TM1", "TM2", "MD0000108001000"]
         assert h.driver.params.model == "UTM-30LX-EW"
@@ -117,7 +167,7 @@ async def test_handshake_geometry_errors_and_time():
         assert np.allclose(scan.range_m[~nan], r[~expected_nan] / 1000.0)
         # t_ns is the host time of step 0, mapped through the TM handshake offset
         errors_ms = [(s.t_ns - h.truth[s.stamp_ms]) / 1e6 for s in h.scans[-20:]]
-        assert max(abs(e) for e in errors_ms) < 5.0
+        assert max(abs(e) for e in errors_ms) < 1.0  # exact to the sensor timer's 1 ms
         assert [s.seq for s in h.scans] == list(range(len(h.scans)))
         st = h.driver.status()
         assert st["ok"] and st["state"] == "streaming" and st["rate_hz"] > 0
@@ -126,7 +176,7 @@ async def test_handshake_geometry_errors_and_time():
 
 
 async def test_me_partial_range_cluster_interval():
-    async with Harness(mode="ME", start_step=100, end_step=980, cluster=3, scan_interval=1) as h:
+    async with Harness(virtual=True, mode="ME", start_step=100, end_step=980, cluster=3, scan_interval=1) as h:
         await h.scans_after(10)
         assert "ME0100098003100" in h.fake.commands
         scan = h.scans[-1]
@@ -142,10 +192,10 @@ async def test_me_partial_range_cluster_interval():
         assert scan.intensity is not None and scan.intensity[(250 - 100) // 3] == inten[251]
         assert scan.range_m[0] == pytest.approx(r[101] / 1000.0)  # step 100 is an error code
         errors_ms = [(s.t_ns - h.truth[s.stamp_ms] - 100 * STEP_NS) / 1e6 for s in h.scans[-10:]]
-        assert max(abs(e) for e in errors_ms) < 5.0
+        assert max(abs(e) for e in errors_ms) < 1.0  # exact to the sensor timer's 1 ms
         # scan interval 1: every second sweep is transmitted
         stamps = np.diff([s.stamp_ms for s in h.scans[-10:]])
-        assert np.median(stamps) >= 40
+        assert stamps.tolist() == [50] * 9
 
 
 async def test_disconnect_then_reconnect():
@@ -164,17 +214,26 @@ async def test_disconnect_then_reconnect():
 
 
 async def test_stall_detected_in_clock_time():
-    async with Harness() as h:
+    async with Harness(virtual=True) as h:
         await h.scans_after(10)
+        h.hold = lambda: bool(h.events("stall"))  # the clock stops at the stall event
+        t_stall = h.clock.now_ns()
         h.fake.inject("stall", seconds=1.0)
         await h.until(lambda: h.events("stall"), what="stall event")
-        assert not h.driver.status()["ok"] or h.driver.status()["state"] != "streaming"
+        st = h.driver.status()
+        # the stream was dropped and the driver waits out its back-off before reconnecting
+        assert st["state"] == "backoff" and not st["ok"] and "no scan for" in st["detail"]
+        assert h.fake.connections == 1
+        # declared after stall_timeout_s (0.4 s) of clock time with no scan, not before
+        silent_s = h.events("stall")[0].data["silent_s"]
+        assert 0.4 < silent_s <= 0.4 + 2 * PERIOD_NS / 1e9
+        assert h.clock.now_ns() - t_stall <= (0.4 + 2 * PERIOD_NS / 1e9) * 1e9
+        h.hold = None
         await h.until(lambda: h.events("reconnected"), what="reconnected")
         await h.scans_after(5)
-        assert h.events("stall")[0].data["silent_s"] >= 0.4
-        assert h.events("reconnected")[0].data["gap_s"] >= 0.9
+        assert h.events("reconnected")[0].data["gap_s"] >= 1.0  # scans came back once the stall ended
         c = h.driver.status()["counters"]
-        assert c["stalls"] >= 1 and c["reconnects"] == 1
+        assert c["stalls"] >= 1 and c["reconnects"] == 1 and h.fake.connections >= 2
         assert h.driver.status()["ok"]
 
 
@@ -211,7 +270,7 @@ async def test_bad_checksum_status_truncate_bitflip_are_counted_and_skipped():
 
 
 async def test_refused_connections_back_off_and_recover():
-    async with Harness() as h:
+    async with Harness(virtual=True) as h:
         await h.scans_after(10)
         h.fake.inject("refuse", seconds=1.5)
         await h.until(lambda: h.events("connect_failed"), what="connect_failed")
@@ -221,9 +280,12 @@ async def test_refused_connections_back_off_and_recover():
         assert h.events("disconnected")
         assert len(h.events("connect_failed")) == 1  # one event per outage, not per attempt
         c = h.driver.status()["counters"]
-        assert c["connect_failures"] >= 2 and c["reconnects"] == 1
+        assert c["reconnects"] == 1
         rec = h.events("reconnected")[0]
-        assert rec.data["gap_s"] >= 1.4 and rec.data["retries"] >= 3
+        # clock time: the drop, then connects at 0.2, 0.6, 1.0, 1.4 s (back-off 0.2 s doubling to
+        # reconnect_max_s 0.4 s) refused within the 1.5 s outage; the one at 1.8 s gets through
+        assert c["connect_failures"] == 4 and rec.data["retries"] == 1 + 4
+        assert rec.data["gap_s"] >= 1.5
 
 
 async def test_driver_starts_before_the_sensor_is_reachable():
@@ -236,11 +298,14 @@ async def test_driver_starts_before_the_sensor_is_reachable():
     driver = HokuyoDriver(cfg, clock, out.append)
     task = asyncio.ensure_future(driver.run())
     try:
-        await asyncio.sleep(0.8)
+        deadline = time.monotonic() + 20.0
+        while driver.status()["counters"]["connect_failures"] < 3:  # the driver keeps trying ...
+            assert time.monotonic() < deadline, driver.status()
+            await asyncio.sleep(0.01)
         kinds = [m.kind for m in out if isinstance(m, Event)]
-        assert kinds == ["connect_failed"]
+        assert kinds == ["connect_failed"]  # ... with one event for the outage, not one per attempt
         st = driver.status()
-        assert not st["ok"] and st["counters"]["connect_failures"] >= 2 and "cannot connect" in st["detail"]
+        assert not st["ok"] and "cannot connect" in st["detail"]
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
@@ -248,7 +313,7 @@ async def test_driver_starts_before_the_sensor_is_reachable():
 
 
 async def test_sensor_clock_jump_is_followed():
-    async with Harness() as h:
+    async with Harness(virtual=True) as h:
         await h.scans_after(10)
         for n, jump_ms in enumerate((-30_000, 45_000), start=1):  # backwards, then forwards
             h.fake.inject("clock_jump", ms=jump_ms)
@@ -257,7 +322,7 @@ async def test_sensor_clock_jump_is_followed():
             assert h.events("clock_jump")[-1].data["jump_ms"] == pytest.approx(jump_ms, abs=30)
             await h.scans_after(10)
             errors_ms = [(s.t_ns - h.truth[s.stamp_ms]) / 1e6 for s in h.scans[-5:]]
-            assert max(abs(e) for e in errors_ms) < 30.0
+            assert max(abs(e) for e in errors_ms) < 1.0  # the new mapping is as exact as the first
         assert h.driver.status()["counters"]["clock_jumps"] == 2
         assert not h.events("disconnected")
 
