@@ -299,10 +299,10 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs, obs
         dens_err = float(100.0 * abs(meas_rho - true_rho) / true_rho)
 
     lat = None
+    lats: list[float] = []
     if puts and pubs:
         pw = np.array([p[0] for p in pubs])
         pt = np.maximum.accumulate(np.array([p[1] for p in pubs]))
-        lats = []
         for w, t_ns in puts:
             i = int(np.searchsorted(pt, t_ns))
             if i < len(pubs):
@@ -333,6 +333,8 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs, obs
         "truth_density_kg_m3": r(true_rho, 1), "volume_gain_m3": r(gain, 3), "truth_gain_m3": r(truth_gain_m3, 3),
         "coverage_target": r((snap.compaction or {}).get("coverage_target"), 4),
         "max_passes_truth": int(truth_p.max()), "max_passes_measured": int(meas_p.max()),
+        "poses_mapped": len(puts), "update_latency_poses": len(lats),
+        "update_latency_finite": bool(lats) and bool(np.all(np.isfinite(lats))),
     }
 
 

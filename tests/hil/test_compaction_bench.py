@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import importlib.util
+import math
 from pathlib import Path
 
 import pytest
@@ -36,7 +37,12 @@ def scores(tmp_path_factory):
 
 
 def test_update_latency_is_measured(scores):
-    assert scores["update_latency_ms"] is not None and scores["update_latency_ms"] > 0.0
+    # a latency for (nearly) every pose that went to the mapper: only the poses after the
+    # last publish have none; every one finite and positive. No wall-clock threshold here.
+    assert scores["poses_mapped"] > 1000
+    assert scores["update_latency_poses"] >= 0.95 * scores["poses_mapped"]
+    assert scores["update_latency_finite"]
+    assert math.isfinite(scores["update_latency_ms"]) and scores["update_latency_ms"] > 0.0
 
 
 def test_pass_counts_against_truth(scores):
