@@ -1,27 +1,25 @@
 """Dashboard API: routes, map encoding, WebSocket pushes, errors as JSON.
 
-``SiloState`` below is a small, complete DashboardState built from real MapSnapshot objects
-(test scaffolding for the daemon's side of the protocol, not a device mock).
+The app runs on a real uvicorn on 127.0.0.1 (tests/live_server.py); requests go over TCP
+with httpx and the websockets client. ``SiloState`` below is a small, complete
+DashboardState built from real MapSnapshot objects (test scaffolding for the daemon's side
+of the protocol, not a device mock).
 """
 
 from __future__ import annotations
 
 import base64
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
-
 from symeterd.api import (
-    DashboardState, SessionError, create_app, encode_map, event_status, pose_status, sensor_level, volume_status,
+    DashboardState, SessionError, encode_map, event_status, pose_status, sensor_level, volume_status,
 )
 from symeterd.config import SiloConfig
 from symeterd.geo import SiloGrid, euler_to_quat
 from symeterd.messages import Event, FixType, MapSnapshot, Pose, Severity, VolumeEstimate
-
-WEB_DIR = Path(__file__).resolve().parents[2] / "web"
+from tests.live_server import live_client
 
 
 def make_grid(**kw) -> SiloGrid:
@@ -112,7 +110,7 @@ def state() -> SiloState:
 
 @pytest.fixture
 def client(state):
-    with TestClient(create_app(state, WEB_DIR, ws_hz=20.0, map_hz=20.0)) as c:
+    with live_client(state, ws_hz=20.0, map_hz=20.0) as c:
         yield c
 
 

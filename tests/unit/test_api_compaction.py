@@ -1,4 +1,6 @@
-"""Compaction routes of the dashboard API: map layers, operator inputs (422/409), alerts."""
+"""Compaction routes of the dashboard API: map layers, operator inputs (422/409), alerts.
+
+Served by a real uvicorn on 127.0.0.1 and called with httpx (tests/live_server.py)."""
 
 from __future__ import annotations
 
@@ -6,10 +8,9 @@ import base64
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
-
-from symeterd.api import SessionError, cell_density, create_app, encode_map, validate_load
-from tests.unit.test_api import WEB_DIR, SiloState
+from symeterd.api import SessionError, cell_density, encode_map, validate_load
+from tests.live_server import live_client
+from tests.unit.test_api import SiloState
 
 
 class CompactionSiloState(SiloState):
@@ -56,7 +57,7 @@ def state():
 
 @pytest.fixture
 def client(state):
-    with TestClient(create_app(state, WEB_DIR)) as c:
+    with live_client(state) as c:
         yield c
 
 
@@ -94,7 +95,7 @@ def test_alert_acknowledgement(client, state):
 
 
 def test_state_without_operator_methods_answers_501():
-    with TestClient(create_app(SiloState(), WEB_DIR)) as c:
+    with live_client(SiloState()) as c:
         assert c.post("/api/loads", json={"mass_t": 1}).status_code == 501
         assert c.get("/api/status").json()["alerts"] == []
 
