@@ -4,11 +4,13 @@ advised maximum) and the driver must see the alert, acknowledge it, and enter a 
 from __future__ import annotations
 
 import sqlite3
+import time
 
 import pytest
-from playwright.sync_api import expect, sync_playwright
+from playwright.sync_api import expect
 
-from tests.e2e.test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, free_port
+from tests.e2e.browser import browser, new_context  # noqa: F401 (fixtures)
+from tests.e2e.test_dashboard_browser import free_port
 from tests.e2e.live_demo import get_json as _get_json
 from tests.e2e.live_demo import live_demo
 
@@ -25,48 +27,55 @@ def thick_demo(tmp_path):
         yield running
 
 
-def test_thick_layer_alert_ack_and_load_entry(thick_demo):
+def test_thick_layer_alert_ack_and_load_entry(thick_demo, new_context):
     base, db, proc = thick_demo
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
-        page.goto(base + "/")
-        expect(page.get_by_test_id("legend")).to_contain_text("ADVICE")
-        alert = page.get_by_test_id("alert-thick_layer")
-        expect(alert).to_be_visible(timeout=50_000)
-        expect(alert).to_contain_text("Layer too thick")
-        page.screenshot(path=str(db.parent / "alert.png"))
-        box = alert.get_by_test_id("alert-ack").bounding_box()
-        assert box["height"] >= 56 and box["width"] >= 120  # a gloved finger hits it
-        alert.get_by_test_id("alert-ack").click()
-        expect(alert).to_be_hidden(timeout=5_000)
-        acked = [a for a in _get_json(base + "/api/status")["alerts"] if a["kind"] == "thick_layer"]
-        assert acked and acked[0]["acked"] is True
-        # the map layers the driver can pick all draw, with units in the legend
-        for layer, text in (("thickness", "cm"), ("settlement", "cm"), ("density", "kg/m³"), ("passes", "PASSES")):
-            page.get_by_test_id(f"layer-{layer}").click()
-            expect(page.get_by_test_id("legend")).to_contain_text(text)
-        # the session is running: a load and the crop's DM on the tablet
-        button = page.get_by_test_id("session-button")
-        expect(button).to_have_attribute("data-running", "true", timeout=10_000)
-        session_id = _get_json(base + "/api/status")["session"]["id"]
-        page.get_by_test_id("inputs-open").click()
-        panel = page.get_by_test_id("inputs-panel")
-        expect(panel).to_be_visible()
-        page.get_by_test_id("input-load-mass").fill("abc")
-        page.get_by_test_id("add-load").click()
-        expect(page.get_by_test_id("input-message")).to_contain_text("must be a number")
-        page.get_by_test_id("input-load-mass").fill("12,5")
-        page.get_by_test_id("add-load").click()
-        expect(page.get_by_test_id("input-message")).to_contain_text("Stored: 12.5 t")
-        page.get_by_test_id("input-dm").fill("35")
-        page.get_by_test_id("save-inputs").click()
-        expect(page.get_by_test_id("input-message")).to_contain_text("DM 35 %")
-        page.get_by_test_id("inputs-close").click()
-        expect(page.get_by_test_id("loads-total")).to_contain_text("12.5 t", timeout=5_000)
-        page.wait_for_timeout(1500)  # events reach SQLite once a second
-        browser.close()
+    page = new_context().new_page()
+    page.goto(base + "/")
+    expect(page.get_by_test_id("legend")).to_contain_text("ADVICE")
+    alert = page.get_by_test_id("alert-thick_layer")
+    expect(alert).to_be_visible(timeout=50_000)
+    expect(alert).to_contain_text("Layer too thick")
+    page.screenshot(path=str(db.parent / "alert.png"))
+    box = alert.get_by_test_id("alert-ack").bounding_box()
+    assert box["height"] >= 56 and box["width"] >= 120  # a gloved finger hits it
+    alert.get_by_test_id("alert-ack").click()
+    expect(alert).to_be_hidden(timeout=5_000)
+    acked = [a for a in _get_json(base + "/api/status")["alerts"] if a["kind"] == "thick_layer"]
+    assert acked and acked[0]["acked"] is True
+    # the map layers the driver can pick all draw, with units in the legend
+    for layer, text in (("thickness", "cm"), ("settlement", "cm"), ("density", "kg/m³"), ("passes", "PASSES")):
+        page.get_by_test_id(f"layer-{layer}").click()
+        expect(page.get_by_test_id("legend")).to_contain_text(text)
+    # the session is running: a load and the crop's DM on the tablet
+    button = page.get_by_test_id("session-button")
+    expect(button).to_have_attribute("data-running", "true", timeout=10_000)
+    session_id = _get_json(base + "/api/status")["session"]["id"]
+    page.get_by_test_id("inputs-open").click()
+    panel = page.get_by_test_id("inputs-panel")
+    expect(panel).to_be_visible()
+    page.get_by_test_id("input-load-mass").fill("abc")
+    page.get_by_test_id("add-load").click()
+    expect(page.get_by_test_id("input-message")).to_contain_text("must be a number")
+    page.get_by_test_id("input-load-mass").fill("12,5")
+    page.get_by_test_id("add-load").click()
+    expect(page.get_by_test_id("input-message")).to_contain_text("Stored: 12.5 t")
+    page.get_by_test_id("input-dm").fill("35")
+    page.get_by_test_id("save-inputs").click()
+    expect(page.get_by_test_id("input-message")).to_contain_text("DM 35 %")
+    page.get_by_test_id("inputs-close").click()
+    expect(page.get_by_test_id("loads-total")).to_contain_text("12.5 t", timeout=5_000)
     conn = sqlite3.connect(db)
+
+    def stored() -> bool:  # the daemon writes events to SQLite in batches: poll for them
+        kinds = {r[0] for r in conn.execute("select source || ':' || kind from events")}
+        return ({"compaction:alert_thick_layer", "operator:alert_ack", "operator:load"} <= kinds
+                and conn.execute("select count(*) from loads").fetchone()[0] >= 1
+                and conn.execute("select count(*) from session_inputs").fetchone()[0] >= 1)
+
+    deadline = time.monotonic() + 30
+    while not stored():
+        assert time.monotonic() < deadline, "the operator's events did not reach SQLite"
+        time.sleep(0.1)
     assert conn.execute("select mass_kg from loads where session_id = ?", (session_id,)).fetchall() == [(12500.0,)]
     assert conn.execute("select dm_fraction from session_inputs where session_id = ? order by id desc limit 1",
                         (session_id,)).fetchone()[0] == pytest.approx(0.35)

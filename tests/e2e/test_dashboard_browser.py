@@ -7,30 +7,26 @@ integrator runs the same browser checks against ``symeterd demo``).
 
 from __future__ import annotations
 
-import asyncio
 import math
 import socket
-import threading
 import time
 import urllib.request
-from pathlib import Path
+from io import BytesIO
 
 import numpy as np
 import pytest
-from playwright.sync_api import expect, sync_playwright
+from PIL import Image
+from playwright.sync_api import expect
 
-from symeterd.api import create_app, embedded_server, event_status, pose_status, volume_status
+from symeterd.api import event_status, pose_status, volume_status
 from symeterd.config import SiloConfig
 from symeterd.geo import SiloGrid, euler_to_quat
 from symeterd.messages import Event, FixType, MapSnapshot, Pose, Severity, VolumeEstimate
 from symeterd.view3d import View3D
+from tests.e2e.browser import CHROMIUM, CHROMIUM_ARGS, OfflineGuard, browser, new_context, page  # noqa: F401
+from tests.live_server import WEB_DIR, ServerThread  # noqa: F401 (other browser tests import them from here)
 
 pytestmark = pytest.mark.e2e
-
-WEB_DIR = Path(__file__).resolve().parents[2] / "web"
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
 def free_port() -> int:
@@ -128,36 +124,6 @@ class FillingSilo:
         return self.session
 
 
-class ServerThread:
-    """The dashboard app on a real uvicorn in its own thread and loop."""
-
-    def __init__(self, state, port: int | None = None):
-        self.port = port or free_port()
-        self.url = f"http://127.0.0.1:{self.port}/"
-        self.server = embedded_server(create_app(state, WEB_DIR, ws_hz=2.0), "127.0.0.1", self.port)
-        self.thread = threading.Thread(target=lambda: asyncio.run(self.server.serve()), daemon=True)
-
-    def start(self) -> "ServerThread":
-        self.thread.start()
-        deadline = time.monotonic() + 10
-        while not self.server.started:
-            assert time.monotonic() < deadline, "uvicorn did not start"
-            time.sleep(0.02)
-        return self
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=10)
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        yield b
-        b.close()
-
-
 @pytest.fixture
 def dashboard():
     state = FillingSilo(view3d_url=":1/")
@@ -166,12 +132,25 @@ def dashboard():
     server.stop()
 
 
-@pytest.fixture
-def page(browser):
-    context = browser.new_context(viewport={"width": 1280, "height": 800})
-    pg = context.new_page()
-    yield pg
-    context.close()
+def wait_until(pred, what: str, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.02)
+
+
+def assert_view3d_renders(pg, url: str) -> None:
+    """The viser client in Chromium: connected to its server (the GUI it sends is shown) and
+    the WebGL canvas draws a scene, not a blank page. The offline guard checks the requests."""
+    pg.goto(url)
+    expect(pg.get_by_text("Symeter 3D")).to_be_visible(timeout=30_000)  # the server's label, over its WebSocket
+    expect(pg.get_by_text("Colour")).to_be_visible()
+    canvas = pg.locator("canvas").last
+    expect(canvas).to_be_visible()
+    box = canvas.bounding_box()
+    assert box["width"] > 400 and box["height"] > 300
+    pixels = np.asarray(Image.open(BytesIO(canvas.screenshot())).convert("RGB")).reshape(-1, 3)
+    assert len(np.unique(pixels, axis=0)) > 50  # walls, surface colours and shading, not one flat fill
 
 
 NON_BLANK_JS = """() => {
@@ -204,38 +183,44 @@ def test_badges_volume_and_live_map(dashboard, page):
     page.screenshot(path="/tmp/dashboard.png")
 
     page.get_by_test_id("layer-height").click()
+    expect(page.get_by_test_id("layer-height")).to_have_attribute("aria-pressed", "true")
     expect(page.get_by_test_id("legend")).to_contain_text("HEIGHT")
     expect(page.get_by_test_id("legend")).to_contain_text(" m")
-    page.wait_for_timeout(600)
+    frames = int(canvas.get_attribute("data-frames"))  # the next snapshot is drawn as heights
+    page.wait_for_function(f"document.querySelector('[data-testid=map-canvas]').dataset.frames > {frames}")
+    assert page.evaluate(NON_BLANK_JS) > 0.2
     page.screenshot(path="/tmp/dashboard-height.png")
     expect(page.get_by_test_id("view3d-toggle")).to_be_enabled()
     expect(page.get_by_test_id("view3d-link")).to_have_attribute("href", "http://127.0.0.1:1/")
 
 
-def test_portrait_layout_draws_map(dashboard, browser):
+def test_portrait_layout_draws_map(dashboard, new_context):
     _, server = dashboard
-    context = browser.new_context(viewport={"width": 800, "height": 1280})
-    pg = context.new_page()
-    try:
-        pg.goto(server.url)
-        pg.wait_for_function("document.querySelector('[data-testid=map-canvas]').dataset.frames > 1")
-        expect(pg.get_by_test_id("session-button")).to_be_visible()
-        box = pg.get_by_test_id("session-button").bounding_box()
-        assert box["height"] >= 96
-        assert pg.evaluate(NON_BLANK_JS) > 0.1
-        pg.screenshot(path="/tmp/dashboard-portrait.png")
-    finally:
-        context.close()
+    pg = new_context(viewport={"width": 800, "height": 1280}).new_page()
+    pg.goto(server.url)
+    pg.wait_for_function("document.querySelector('[data-testid=map-canvas]').dataset.frames > 1")
+    expect(pg.get_by_test_id("session-button")).to_be_visible()
+    box = pg.get_by_test_id("session-button").bounding_box()
+    assert box["height"] >= 96
+    assert pg.evaluate(NON_BLANK_JS) > 0.1
+    pg.screenshot(path="/tmp/dashboard-portrait.png")
 
 
 def test_session_button_starts_and_stops(dashboard, page):
     state, server = dashboard
+    page.clock.install()  # the page's Date.now and timers, under the test's control
     page.goto(server.url)
     button = page.get_by_test_id("session-button")
     expect(button).to_have_attribute("data-running", "false")
     expect(button).to_contain_text("START")
     assert button.bounding_box()["height"] >= 96
 
+    expect(button).to_be_enabled()
+    # page time stands still from here: however slow the machine, the second tap below comes
+    # 0 ms after the first, inside the 1.5 s debounce window
+    page.clock.pause_at(page.evaluate("Date.now()") / 1000 + 0.1)  # seconds
+    sent: list[str] = []
+    page.on("request", lambda r: sent.append(r.url.split("/api/session/")[-1]) if "/api/session/" in r.url else None)
     button.click()
     expect(button).to_have_attribute("data-running", "true")
     expect(button).to_contain_text("STOP")
@@ -243,12 +228,12 @@ def test_session_button_starts_and_stops(dashboard, page):
     expect(page.get_by_test_id("session-info")).to_contain_text("Session 1")
 
     button.click()  # inside the debounce window: a gloved double tap must not stop it
-    page.wait_for_timeout(300)
-    assert state.stop_calls == 0
-    page.wait_for_timeout(1500)
+    page.clock.fast_forward(1600)  # past the window (and short of the 3 s connection-lost alarm)
     button.click()
     expect(button).to_have_attribute("data-running", "false")
     expect(button).to_contain_text("START")
+    # had the second tap counted it would have stopped and the third restarted the session
+    assert sent == ["start", "stop"]
     assert state.stop_calls == 1 and state.start_calls == 1
 
 
@@ -277,7 +262,7 @@ def test_connection_lost_banner_and_reconnect(dashboard, page):
         again.stop()
 
 
-def test_degraded_sensors_say_so_in_words(browser):
+def test_degraded_sensors_say_so_in_words(new_context):
     state = FillingSilo(sensors={
         "lidar": {"ok": False, "state": "disconnected", "rate_hz": 0.0,
                   "detail": "No answer from 192.168.0.10:10940; check the lidar cable."},
@@ -285,9 +270,8 @@ def test_degraded_sensors_say_so_in_words(browser):
                  "detail": "RTK float for 40 s: corrections are 12 s old, check the NTRIP link."},
     })
     server = ServerThread(state).start()
-    context = browser.new_context(viewport={"width": 1280, "height": 800})
     try:
-        pg = context.new_page()
+        pg = new_context().new_page()
         pg.goto(server.url)
         expect(pg.get_by_test_id("badge-lidar")).to_have_attribute("data-state", "error")
         expect(pg.get_by_test_id("badge-lidar")).to_contain_text("FAULT")
@@ -297,7 +281,6 @@ def test_degraded_sensors_say_so_in_words(browser):
         expect(pg.get_by_test_id("sensor-alerts")).to_contain_text("LIDAR: No answer from 192.168.0.10:10940")
         pg.screenshot(path="/tmp/dashboard-degraded.png")
     finally:
-        context.close()
         server.stop()
 
 
@@ -307,14 +290,30 @@ def test_view3d_serves_offline_client_and_accepts_snapshots():
     view.start()
     try:
         view.update(state.map_snapshot())
-        deadline = time.monotonic() + 10
-        while view.renders < 1:
-            assert time.monotonic() < deadline, "3D view never drew the snapshot"
-            time.sleep(0.05)
-        time.sleep(0.3)
+        wait_until(lambda: view.renders >= 1, "3D view never drew the snapshot")
+        # a snapshot handed over inside the throttle interval is drawn once it has passed, not lost
         view.update(state.map_snapshot())
+        wait_until(lambda: view.renders >= 2, "3D view did not draw the second snapshot")
         html = urllib.request.urlopen(f"http://127.0.0.1:{view.port}/", timeout=5).read().decode()
         assert "<html" in html.lower() and "https://" not in html  # its client is bundled: works offline
         assert view.url_path == f":{view.port}/"
     finally:
         view.stop()
+
+
+def test_offline_guard_blocks_and_reports_other_hosts(browser):
+    # the guard itself: a page that pulls a CDN script and a web font is caught (nothing
+    # leaves the machine: the route aborts the requests and no name but loopback resolves)
+    guard = OfflineGuard()
+    context = browser.new_context()
+    try:
+        guard.attach(context)
+        pg = context.new_page()
+        pg.set_content('<script src="https://cdn.example.com/three.min.js"></script>'
+                       '<link rel="stylesheet" href="http://fonts.example.net/roboto.css">')
+        wait_until(lambda: len(guard.blocked) == 2, "the guard did not see both requests")
+        assert sorted(guard.blocked) == ["http://fonts.example.net/roboto.css", "https://cdn.example.com/three.min.js"]
+        with pytest.raises(AssertionError, match="cdn.example.com"):
+            guard.check()
+    finally:
+        context.close()

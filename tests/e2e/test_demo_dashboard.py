@@ -6,11 +6,12 @@ from __future__ import annotations
 import sqlite3
 
 import pytest
-from playwright.sync_api import expect, sync_playwright
+from playwright.sync_api import expect
 
+from tests.e2e.browser import browser, new_context  # noqa: F401 (fixtures)
 from tests.e2e.live_demo import get_json as _get_json
 from tests.e2e.live_demo import live_demo
-from tests.e2e.test_dashboard_browser import CHROMIUM, CHROMIUM_ARGS, free_port
+from tests.e2e.test_dashboard_browser import assert_view3d_renders, free_port
 
 pytestmark = pytest.mark.e2e
 
@@ -19,39 +20,41 @@ pytestmark = pytest.mark.e2e
 def demo(tmp_path):
     web, view3d = free_port(), free_port()
     with live_demo(tmp_path, f'[web]\nhost = "127.0.0.1"\nport = {web}\nview3d_port = {view3d}\n', web) as running:
-        yield running
+        yield running + (view3d,)
 
 
-def test_dashboard_of_the_live_demo(demo):
-    base, db, proc = demo
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
-        page.goto(base + "/")
-        # all three sensors report OK through the real drivers, GNSS with its RTK state
-        for name in ("lidar", "imu", "gnss"):
-            expect(page.get_by_test_id(f"badge-{name}")).to_have_attribute("data-state", "ok", timeout=30_000)
-        expect(page.get_by_test_id("badge-gnss")).to_contain_text("RTK fixed")
-        # the map is drawn from real snapshots
-        canvas = page.get_by_test_id("map-canvas")
-        page.wait_for_function("() => Number(document.querySelector('[data-testid=map-canvas]').dataset.frames) > 1",
-                               timeout=30_000)
-        assert int(canvas.get_attribute("data-seq")) > 0
-        expect(page.get_by_test_id("volume")).to_contain_text("m³", timeout=10_000)
-        # start and stop a session with the big button
-        button = page.get_by_test_id("session-button")
-        expect(button).to_have_attribute("data-running", "false")
-        button.click()
-        expect(button).to_have_attribute("data-running", "true", timeout=10_000)
-        status = _get_json(base + "/api/status")
-        assert status["session"]["running"] is True
-        session_id = status["session"]["id"]
-        page.wait_for_timeout(1600)  # the button ignores a second tap within 1.5 s (gloves)
-        button.click()
-        expect(button).to_have_attribute("data-running", "false", timeout=10_000)
-        assert _get_json(base + "/api/status")["session"] is None
-        page.screenshot(path=str(db.parent / "dashboard.png"))
-        browser.close()
+def test_dashboard_of_the_live_demo(demo, new_context):
+    base, db, proc, view3d_port = demo
+    page = new_context().new_page()
+    page.clock.install()  # the page's Date.now and timers, under the test's control
+    page.goto(base + "/")
+    # all three sensors report OK through the real drivers, GNSS with its RTK state
+    for name in ("lidar", "imu", "gnss"):
+        expect(page.get_by_test_id(f"badge-{name}")).to_have_attribute("data-state", "ok", timeout=30_000)
+    expect(page.get_by_test_id("badge-gnss")).to_contain_text("RTK fixed")
+    # the map is drawn from real snapshots
+    canvas = page.get_by_test_id("map-canvas")
+    page.wait_for_function("() => Number(document.querySelector('[data-testid=map-canvas]').dataset.frames) > 1",
+                           timeout=30_000)
+    assert int(canvas.get_attribute("data-seq")) > 0
+    expect(page.get_by_test_id("volume")).to_contain_text("m³", timeout=10_000)
+    # start and stop a session with the big button
+    button = page.get_by_test_id("session-button")
+    expect(button).to_have_attribute("data-running", "false")
+    button.click()
+    expect(button).to_have_attribute("data-running", "true", timeout=10_000)
+    status = _get_json(base + "/api/status")
+    assert status["session"]["running"] is True
+    session_id = status["session"]["id"]
+    page.clock.fast_forward(1600)  # the button ignores a second tap within 1.5 s (gloves)
+    button.click()
+    expect(button).to_have_attribute("data-running", "false", timeout=10_000)
+    assert _get_json(base + "/api/status")["session"] is None
+    page.screenshot(path=str(db.parent / "dashboard.png"))
+    # the daemon's 3D view (viser, its own port) renders in the browser, offline
+    url = _get_json(base + "/api/status")["view3d_url"]
+    assert url == f":{view3d_port}/"
+    assert_view3d_renders(new_context().new_page(), f"http://127.0.0.1{url}")
     # the session landed in the real SQLite file, with its final snapshot
     conn = sqlite3.connect(db)
     row = conn.execute("select state, stopped_utc from sessions where id = ?", (session_id,)).fetchone()
