@@ -35,6 +35,7 @@ class Rig:
 
     async def __aenter__(self):
         path = await self.fake.start()
+        self.t_start_ns = self.clock.now_ns()
         self.cfg = GnssConfig(port=path, rate_hz=10.0, stall_timeout_s=0.5, reconnect_max_s=0.3)
         self.driver = GnssDriver(self.cfg, self.clock, self.msgs.append)
         self.tasks += [asyncio.create_task(self._pump()), asyncio.create_task(self.driver.run())]
@@ -78,7 +79,10 @@ async def test_fixes_and_fix_change_events():
         f = rig.fixes()[-1]
         assert f.fix == FixType.RTK_FIXED and f.std_north_m == pytest.approx(0.01) and f.num_sats == 18
         assert f.speed_mps == pytest.approx(1.5, abs=1e-3) and f.utc_ns > 0
-        assert abs(f.t_ns - rig.clock.now_ns()) < 1e9
+        # host time of the fix (UTC mapped, latency removed): after the rig started, before now, in order
+        times = [x.t_ns for x in rig.fixes()]
+        assert rig.t_start_ns < times[-5] and times[-1] <= rig.clock.now_ns()
+        assert all(a < b for a, b in zip(times, times[1:]))
         rig.quality = 5
         await wait_until(lambda: any(e.data.get("to") == "RTK float" for e in rig.events("fix_change")))
         ev = [e for e in rig.events("fix_change") if e.data.get("to") == "RTK float"][0]

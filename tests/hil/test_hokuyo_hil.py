@@ -369,8 +369,9 @@ async def test_fake_answers_like_the_sensor():
         assert scip.parse_kv(await ask(b"PP\n")) == scip.UTM30LX_EW_PP
         assert (await ask(b"TM0\n")).status == "00"
         assert (await ask(b"QT\n")).status == "0E"  # refused while in adjust mode
+        before = fake.timer_ms()
         t0 = scip.decode_timer(await ask(b"TM1\n"))
-        assert abs(t0 - fake.timer_ms()) <= 5
+        assert before <= t0 <= fake.timer_ms()  # the timer as it was while the request was answered
         assert (await ask(b"TM2\n")).status == "00"
         # a 3-scan request counts its echo down to 00 and then stops
         assert (await ask(b"MD0000108001003\n")).status == "00"
