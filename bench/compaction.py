@@ -38,7 +38,8 @@ mass brought in since the last entry). Scored at the end, for the session:
 * ``density_error_pct``: measured bulk density (loads / mapped volume gain) against loads /
   true volume gain of the session;
 * ``update_latency_ms``: p95 of wall time from a pose entering the mapping queue to the
-  first published snapshot that includes it.
+  first published snapshot that includes it; ``poses_mapped`` poses went to the mapper and
+  ``update_latency_poses`` of them got a latency (the ones after the last publish get none).
 
 Last line of output: one JSON object.
 """
