@@ -38,7 +38,8 @@ mass brought in since the last entry). Scored at the end, for the session:
 * ``density_error_pct``: measured bulk density (loads / mapped volume gain) against loads /
   true volume gain of the session;
 * ``update_latency_ms``: p95 of wall time from a pose entering the mapping queue to the
-  first published snapshot that includes it.
+  first published snapshot that includes it; ``poses_mapped`` poses went to the mapper and
+  ``update_latency_poses`` of them got a latency (the ones after the last publish get none).
 
 Last line of output: one JSON object.
 """
@@ -299,10 +300,10 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs, obs
         dens_err = float(100.0 * abs(meas_rho - true_rho) / true_rho)
 
     lat = None
+    lats: list[float] = []
     if puts and pubs:
         pw = np.array([p[0] for p in pubs])
         pt = np.maximum.accumulate(np.array([p[1] for p in pubs]))
-        lats = []
         for w, t_ns in puts:
             i = int(np.searchsorted(pt, t_ns))
             if i < len(pubs):
@@ -333,6 +334,8 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs, obs
         "truth_density_kg_m3": r(true_rho, 1), "volume_gain_m3": r(gain, 3), "truth_gain_m3": r(truth_gain_m3, 3),
         "coverage_target": r((snap.compaction or {}).get("coverage_target"), 4),
         "max_passes_truth": int(truth_p.max()), "max_passes_measured": int(meas_p.max()),
+        "poses_mapped": len(puts), "update_latency_poses": len(lats),
+        "update_latency_finite": bool(lats) and bool(np.all(np.isfinite(lats))),
     }
 
 
