@@ -4,6 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 CHROMIUM ?= /usr/bin/chromium
+export CHROMIUM  # the browser tests read it
 
 .PHONY: setup demo test bench clean
 
