@@ -69,6 +69,7 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
     events = []
     counter = 0
     wall = 0.0
+    cpu = 0.0
     step = 1_000_000_000
     t = t0
     dec = cfg.imu.magnetic_declination_deg
@@ -92,6 +93,7 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
                     jump_epochs.add(m.t_ns)
                 msgs.append(gnss_message(m, off, site))
         w0 = time.perf_counter()
+        c0 = time.process_time()
         for msg in msgs:
             if isinstance(msg, GnssFix) and msg.t_ns in jump_epochs:
                 injected += 1
@@ -106,12 +108,15 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
                 else:
                     events.append(o)
         wall += time.perf_counter() - w0
+        cpu += time.process_time() - c0
     tr = sim.truth.pose_history()
     res = score(tr, hist, t0, outage_at_s, outage_s, jumps_at_s)
     res.update({
         "scenario": scenario, "seed": seed, "sim_seconds": duration_s,
         "jumps_injected": injected, "jumps_rejected": jumps_rejected,
         "realtime_factor": round(duration_s / wall, 1) if wall > 0 else None,
+        "realtime_factor_cpu": round(duration_s / cpu, 1) if cpu > 0 else None,
+        "filter_cpu_s": round(cpu, 3), "filter_wall_s": round(wall, 3),
         "events": sorted({e.kind for e in events}),
         "counters": dict(est.counters),
     })

@@ -249,7 +249,7 @@ class SimConfig:
 class LocalizationConfig:
     """Error-state Kalman filter (docs/localization.md): noise densities, gates, ZUPT, self-tests."""
 
-    estimator: str = _f("simple", "simple = IMU attitude + GNSS position (default until the ESKF is tuned, docs/localization.md); eskf = error-state Kalman filter", choices=("eskf", "simple"))
+    estimator: str = _f("eskf", "eskf = error-state Kalman filter (IMU + GNSS, docs/localization.md); simple = the IMU's own attitude + GNSS position, constant velocity between fixes (fallback)", choices=("eskf", "simple"))
     gravity_mps2: float = _f(9.81, "local gravity magnitude used to remove gravity from the accelerometer", lo=9.7, hi=9.9)
     earth_rate: bool = _f(True, "include the Earth's rotation in the attitude propagation")
     gyro_noise_dps_rthz: float = _f(0.01, "gyro white-noise density (deg/s/sqrt(Hz)); includes vibration", lo=1e-5, hi=10, lo_open=True)
@@ -266,6 +266,7 @@ class LocalizationConfig:
     imu_heading_std_deg: float = _f(3.0, "1-sigma of the IMU's (magnetic) heading as a measurement", lo=0.001, hi=180)
     gnss_chi2_gate: float = _f(16.27, "chi-square gate of a 3-D GNSS position innovation (16.27 = 99.9 %)", lo=1, hi=1000)
     gnss_confirm_count: int = _f(10, "consecutive consistent rejected fixes that confirm a persistent offset", lo=2, hi=1000)
+    gnss_error_corr_s: float = _f(10.0, "correlation time of RTK float / DGPS / single position errors: their variance is inflated by 2 x this / fix interval (a wandering solution is not white noise); 0 = treat as white", lo=0, hi=600)
     gnss_max_age_s: float = _f(0.5, "fixes older than this relative to the IMU are dropped", lo=0.01, hi=10)
     nhc_std_mps: float = _f(0.05, "non-holonomic constraint 1-sigma (lateral/vertical speed of the rear axle); 0 = off", lo=0, hi=10)
     cog_min_speed_mps: float = _f(0.8, "course over ground refines the heading above this speed", lo=0.1, hi=20)

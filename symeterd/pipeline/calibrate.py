@@ -91,22 +91,25 @@ def calibrate(cfg: Config, messages) -> Calibration:
     acc = np.array([m.acc_mps2 for m in imus])
     gyr = np.array([m.gyro_radps for m in imus])
     k = np.clip(np.searchsorted(ft, it), 0, len(ft) - 1)
-    slow = fspeed[k] < 0.03
-    gn = np.linalg.norm(gyr, axis=1)
-    quiet = np.convolve(gn, np.ones(25) / 25, mode="same") < math.radians(0.5)
+    # GNSS speed noise (±2 cm/s per axis) makes a standing tractor read 1-5 cm/s: 1 s mean
+    slow = np.convolve(fspeed, np.ones(10) / 10, mode="same")[k] < 0.08
+    # the mean rate vector over 1 s (the engine's vibration averages out; a turning or
+    # rocking tractor does not)
+    gm = np.column_stack([np.convolve(gyr[:, j], np.ones(100) / 100, mode="same") for j in range(3)])
+    quiet = np.linalg.norm(gm, axis=1) < math.radians(0.5)
     static = slow & quiet
     have_q = imus[0].quat_enu_wxyz is not None
     rot_s = None
     if have_q:
         rot_s = geo.quat_to_matrix(np.array([m.quat_enu_wxyz for m in imus]))
-    idx = np.nonzero(static)[0]
+    idx = _settled_standstill(static, it)
     if len(idx) < 500:
-        raise ValueError("the drive has less than 5 s standing still; stand still for 20 s at the start")
-    n_eff = max(1, len(idx) // 10)
+        raise ValueError("the drive has less than 5 s of settled standstill; stand still for 20 s at the start")
+    n_eff = max(1, len(idx) // 100)  # the orientation output is filtered: ~1 independent value a second
     if have_q:
         rp = np.array([geo.quat_to_euler(geo.matrix_to_quat(rot_s[i]))[:2] for i in idx[::10]])
         roll, pitch = (float(np.degrees(np.arctan2(np.mean(np.sin(rp[:, j])), np.mean(np.cos(rp[:, j]))))) for j in (0, 1))
-        rs, ps = (float(np.degrees(np.std(rp[:, j]))) / math.sqrt(len(rp)) for j in (0, 1))
+        rs, ps = (float(np.degrees(np.std(rp[:, j]))) / math.sqrt(n_eff) for j in (0, 1))
     else:
         roll, pitch = level_mount_from_gravity(acc[idx].mean(axis=0))
         sa = acc[idx].std(axis=0) / math.sqrt(n_eff)
@@ -146,6 +149,32 @@ def calibrate(cfg: Config, messages) -> Calibration:
     lever = est.lever + est._r_imu
     lever_std = np.sqrt(np.diag(est.P)[15:18])
     return Calibration(roll, pitch, yaw, rs, ps, ys, lever, lever_std, int(len(idx)), len(yaws), notes)
+
+
+#: the IMU's orientation filter tilts under acceleration and settles over seconds after braking
+#: (docs/localization.md): the first seconds of a standstill are not used
+SETTLE_S = 6.0
+
+
+def _settled_standstill(static: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
+    """Indices of the longest standstill without its first ``SETTLE_S`` (at most half of it)."""
+    best = (0, 0)
+    i, n = 0, len(static)
+    while i < n:
+        if not static[i]:
+            i += 1
+            continue
+        j = i
+        while j < n and static[j]:
+            j += 1
+        if j - i > best[1] - best[0]:
+            best = (i, j)
+        i = j
+    a, b = best
+    if b <= a:
+        return np.zeros(0, dtype=np.intp)
+    t_cut = min(t_ns[a] + int(SETTLE_S * 1e9), (t_ns[a] + t_ns[b - 1]) // 2)
+    return np.arange(a, b)[t_ns[a:b] >= t_cut]
 
 
 def _wrap(a: float) -> float:

@@ -559,6 +559,8 @@ def _wrap(a: float) -> float:
 # error-state indices
 IP, IV, ITH, IBG, IBA, IL = 0, 3, 6, 9, 12, 15
 _COV_DT = 0.05  # covariance propagation batch (s)
+LEVER_XY_STD_M = 0.5  # prior 1-sigma of the estimated lever arm, horizontal ...
+LEVER_Z_STD_M = 0.03  # ... and vertical (measured with a tape; unobservable on level ground)
 
 
 class EskfLocalizer:
@@ -586,6 +588,7 @@ class EskfLocalizer:
         self._q_m_conj = geo.quat_conj(q_m)
         self._R_m = geo.quat_to_matrix(q_m)
         self._r_imu = np.array([mounts.imu.x_m, mounts.imu.y_m, mounts.imu.z_m])
+        self._r_imu_t = (float(mounts.imu.x_m), float(mounts.imu.y_m), float(mounts.imu.z_m))
         self._l_cfg = np.array([mounts.gnss.x_m, mounts.gnss.y_m, mounts.gnss.z_m])
         lat = math.radians(site.lat_deg)
         self._w_ie = (EARTH_RATE_RADPS * np.array([0.0, math.cos(lat), math.sin(lat)])) if c.earth_rate else np.zeros(3)
@@ -615,7 +618,7 @@ class EskfLocalizer:
         self._init_state()
         for k in ("imu", "gnss", "poses", "imu_rejected", "gnss_rejected", "gnss_no_fix", "gnss_jumps",
                   "gnss_offsets_accepted", "gnss_used", "zupt", "nhc", "cog", "imu_att_used", "imu_heading_rejected",
-                  "imu_saturated", "reinit", "diverged", "dead_reckoning_exceeded"):
+                  "imu_saturated", "gnss_fix_type_changes", "reinit", "diverged", "dead_reckoning_exceeded"):
             self.counters[k] = 0
         self._last_imu_ns: int | None = None
         self._last_gnss_ns: int | None = None
@@ -645,10 +648,13 @@ class EskfLocalizer:
         self._static_sum_f = np.zeros(3)
         self._static_sum_w = np.zeros(3)
         self._first_imu_ns: int | None = None
-        self._q_imu_vehicle: np.ndarray | None = None  # latest IMU orientation output, vehicle -> site
+        self._q_imu_raw: list | None = None  # latest IMU orientation output (S -> site), unnormalised
+        self._q_imu_cache: np.ndarray | None = None
         self._pending: list[GnssFix] = []
         self._last_fix_ns: int | None = None
         self._last_fix: GnssFix | None = None
+        self._last_std: np.ndarray | None = None  # sigmas of the last accepted fix
+        self._reanchored_for: FixType | None = None  # P already widened for this new fix type
         self._fix_type = FixType.NONE
         self._rejects: list[np.ndarray] = []
         self._in_outage = False
@@ -660,6 +666,15 @@ class EskfLocalizer:
     @property
     def initialised(self) -> bool:
         return self._initialised
+
+    @property
+    def _q_imu_vehicle(self) -> np.ndarray | None:
+        """The IMU's latest orientation output as vehicle -> site (None without one)."""
+        if self._q_imu_raw is None:
+            return None
+        if self._q_imu_cache is None:
+            self._q_imu_cache = geo.quat_normalize(_qmul(np.array(self._q_imu_raw), self._q_m_conj))
+        return self._q_imu_cache
 
     def status(self) -> dict:
         st = "tracking" if self._initialised and not self._in_outage else (
@@ -737,7 +752,8 @@ class EskfLocalizer:
             if abs(nq - 1.0) > 0.05:
                 self._reject_imu(t, out, "imu_invalid", f"IMU orientation is not a unit quaternion (norm {nq:.3f}); ignored")
                 return
-            self._q_imu_vehicle = geo.quat_normalize(_qmul(np.array(q) / nq, self._q_m_conj))
+            self._q_imu_raw = q  # turned into the vehicle frame only when used (_q_imu_vehicle)
+            self._q_imu_cache = None
         self._last_imu_ns = t
         (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self._R_m_t
         w = (m00 * gyr[0] + m01 * gyr[1] + m02 * gyr[2], m10 * gyr[0] + m11 * gyr[1] + m12 * gyr[2],
@@ -790,9 +806,12 @@ class EskfLocalizer:
         c = self.cfg
         if self._first_imu_ns is None:
             self._first_imu_ns = t
-        still = (len(self._win_f) >= 10 and float(np.max(np.std(np.array(self._win_f), axis=0))) < c.zupt_acc_std_mps2
+        # window statistics only: a single sample's |f| swings by ±0.5 m/s² with the engine's
+        # vibration, which would reset the standstill count every second or so
+        Fw = np.array(self._win_f)
+        still = (len(self._win_f) >= 10 and float(np.max(np.std(Fw, axis=0))) < c.zupt_acc_std_mps2
                  and float(np.linalg.norm(np.mean(np.array(self._win_w), axis=0))) < math.radians(max(c.zupt_gyro_dps, 0.5))
-                 and abs(float(np.linalg.norm(f)) - c.gravity_mps2) < 0.5)
+                 and abs(float(np.linalg.norm(Fw.mean(axis=0))) - c.gravity_mps2) < 0.5)
         if still:
             self._static_n += 1
             self._static_sum_f += f
@@ -838,7 +857,11 @@ class EskfLocalizer:
         P[IP:IP + 3, IP:IP + 3] = np.eye(3) * 100.0
         P[IV:IV + 3, IV:IV + 3] = np.eye(3) * 1.0
         if self.n > 15:
-            P[IL:IL + 3, IL:IL + 3] = np.eye(3) * 0.5 ** 2
+            # horizontal: unknown within half a metre; the height is not observable on level
+            # ground (it trades against the IMU point's height), so it keeps the tape measure's
+            # value within LEVER_Z_STD_M
+            P[IL, IL] = P[IL + 1, IL + 1] = LEVER_XY_STD_M ** 2
+            P[IL + 2, IL + 2] = LEVER_Z_STD_M ** 2
         self.P = P
 
     def _propagate(self, dt: float, w, f) -> None:
@@ -952,21 +975,24 @@ class EskfLocalizer:
     def _zupt_or_nhc(self) -> None:
         c = self.cfg
         R = _rot(self.q)
-        W = np.array(self._win_w)
-        Fw = np.array(self._win_f)
         fix_speed = None
         if self._last_fix is not None and self._t - self._last_fix_ns < 0.15e9 and math.isfinite(self._last_fix.speed_mps):
             fix_speed = self._last_fix.speed_mps
-        speed = float(np.linalg.norm(self.v))
+        vx, vy, vz = self.v.tolist()
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         slow = (fix_speed is not None and fix_speed < c.zupt_speed_mps and speed < 3 * c.zupt_speed_mps + 0.05) or (
             fix_speed is None and speed < c.zupt_speed_mps)
-        wm = W.mean(axis=0)
-        a_mean = R @ (Fw.mean(axis=0) - self.ba) + self._g  # mean kinematic acceleration over the window
-        quiet = (float(np.linalg.norm(wm - self.bg - R.T @ self._w_ie)) < math.radians(c.zupt_gyro_dps)
-                 and float(np.max(Fw.std(axis=0))) < c.zupt_acc_std_mps2
-                 and float(np.linalg.norm(a_mean[:2])) < 0.1)
+        quiet = False
+        if slow and c.zupt_speed_mps > 0:  # the window statistics only when it may be a standstill
+            W = np.array(self._win_w)
+            Fw = np.array(self._win_f)
+            wm = W.mean(axis=0)
+            a_mean = R @ (Fw.mean(axis=0) - self.ba) + self._g  # mean kinematic acceleration over the window
+            quiet = (float(np.linalg.norm(wm - self.bg - R.T @ self._w_ie)) < math.radians(c.zupt_gyro_dps)
+                     and float(np.max(Fw.std(axis=0))) < c.zupt_acc_std_mps2
+                     and float(np.linalg.norm(a_mean[:2])) < 0.1)
         n = self.n
-        if slow and quiet and c.zupt_speed_mps > 0:
+        if slow and quiet:
             self.counters["zupt"] += 1
             H = np.zeros((6, n))
             H[0:3, IV:IV + 3] = np.eye(3)
@@ -981,7 +1007,8 @@ class EskfLocalizer:
         # rear axle has no lateral / vertical speed in the vehicle frame
         # (lateral only: on a ramp's onset the front axle climbs first and the rear axle moves
         # along the body's z axis, so a vertical constraint would be wrong)
-        vb = R.T @ self.v - np.cross(self._w_last, self._r_imu)
+        w, r = self._w_last, self._r_imu
+        vb = R.T @ self.v - np.array([w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2], w[0] * r[1] - w[1] * r[0]])
         H = np.zeros((1, n))
         H[0, IV:IV + 3] = R.T[1]
         H[0, ITH:ITH + 3] = (R.T @ _skew(self.v))[1]
@@ -1089,9 +1116,16 @@ class EskfLocalizer:
             self.P[:, 0:6] = 0.0
             self.P[IP:IP + 3, IP:IP + 3] = np.diag(std ** 2) + 1e-4
             self.P[IV:IV + 3, IV:IV + 3] = np.eye(3) * 0.1 ** 2
+            if self.n > 15:
+                # p = p_ant − R l: an uncertain lever arm makes the IMU point as uncertain, and
+                # correlated with it (else the first fixes would "measure" the lever arm at rest)
+                Pll = self.P[IL:IL + 3, IL:IL + 3]
+                self.P[IP:IP + 3, IP:IP + 3] += R @ Pll @ R.T
+                self.P[IP:IP + 3, IL:IL + 3] = -R @ Pll
+                self.P[IL:IL + 3, IP:IP + 3] = -(R @ Pll).T
             self._initialised = True
             self._fix_type = f.fix
-            self._last_fix_ns, self._last_fix = t, f
+            self._last_fix_ns, self._last_fix, self._last_std = t, f, std
             self._ev.always(t, "localization_ready", Severity.INFO,
                             f"Localization ready ({f.fix.label}); poses are being produced", out, fix=f.fix.label)
             return
@@ -1106,6 +1140,19 @@ class EskfLocalizer:
         if n > 15:
             H[:, IL:IL + 3] = R
         Rm = np.diag(std ** 2)
+        if f.fix != FixType.RTK_FIXED and c.gnss_error_corr_s > 0:
+            # float / DGPS / single errors wander (a Gauss-Markov error of correlation time τ),
+            # not white: fused as white noise at 10 Hz the filter would average them in and
+            # follow the wander. Variance × 2τ/Δt gives a correlated error's information rate.
+            dt_fix = min(max((t - self._last_fix_ns) * _NS, 0.05), 1.0)
+            Rm = Rm * max(1.0, 2.0 * c.gnss_error_corr_s / dt_fix)
+        if f.fix != self._fix_type and self._last_std is not None and f.fix != self._reanchored_for:
+            # a new solution type re-anchors: the old one's error is a bias (RTK float drifts by
+            # decimetres for seconds), which its white-noise sigma hid from P. Its sigma is
+            # added back, so float -> fixed is a correction, not a rejected jump.
+            self.P[IP:IP + 3, IP:IP + 3] += np.diag(self._last_std ** 2)
+            self._reanchored_for = f.fix
+            self.counters["gnss_fix_type_changes"] += 1
         ok, nis = self._correct(r, H, Rm, gate=c.gnss_chi2_gate)
         if not ok:
             self.counters["gnss_jumps"] += 1
@@ -1143,7 +1190,8 @@ class EskfLocalizer:
                             f"GNSS fix back ({f.fix.label}) after {(t - self._last_fix_ns) * _NS:.1f} s", out)
         if f.fix != self._fix_type:
             self._fix_type = f.fix
-        self._last_fix_ns, self._last_fix = t, f
+        self._last_fix_ns, self._last_fix, self._last_std = t, f, std
+        self._reanchored_for = None
         self._course_update(f)
 
     def _consistent_offset(self) -> bool:
@@ -1196,7 +1244,6 @@ class EskfLocalizer:
 
     def _emit_pose(self, t: int, out: list) -> None:
         c = self.cfg
-        R = _rot(self.q)
         age = (t - self._last_fix_ns) * _NS if self._last_fix_ns is not None else math.inf
         fix = self._fix_type
         if age > 1.0 and not self._in_outage:
@@ -1209,12 +1256,22 @@ class EskfLocalizer:
                 self._ev.always(t, "dead_reckoning_exceeded", Severity.WARNING,
                                 f"No GNSS fix for {age:.0f} s; poses are marked 'no fix' and not mapped", out)
             fix = self._fix_type = FixType.NONE
-        Rr = R @ self._r_imu
-        pos = self.p - Rr
-        w = self._w_last
-        r = self._r_imu
-        vel = self.v - R @ np.array([w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2], w[0] * r[1] - w[1] * r[0]])
+        # plain floats: this runs at the IMU rate (numpy's per-call cost would dominate)
+        qw, qx, qy, qz = self.q.tolist()
+        r00 = 1 - 2 * (qy * qy + qz * qz); r01 = 2 * (qx * qy - qw * qz); r02 = 2 * (qx * qz + qw * qy)  # noqa: E702
+        r10 = 2 * (qx * qy + qw * qz); r11 = 1 - 2 * (qx * qx + qz * qz); r12 = 2 * (qy * qz - qw * qx)  # noqa: E702
+        r20 = 2 * (qx * qz - qw * qy); r21 = 2 * (qy * qz + qw * qx); r22 = 1 - 2 * (qx * qx + qy * qy)  # noqa: E702
+        rx, ry, rz = self._r_imu_t
+        wx, wy, wz = self._w_last.tolist()
+        cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx  # w × r
+        px, py, pz = self.p.tolist()
+        vx, vy, vz = self.v.tolist()
+        Rr = (r00 * rx + r01 * ry + r02 * rz, r10 * rx + r11 * ry + r12 * rz, r20 * rx + r21 * ry + r22 * rz)
+        pos = np.array((px - Rr[0], py - Rr[1], pz - Rr[2]))
+        vel = np.array((vx - (r00 * cx + r01 * cy + r02 * cz), vy - (r10 * cx + r11 * cy + r12 * cz),
+                        vz - (r20 * cx + r21 * cy + r22 * cz)))
         if self._std_cache is None or self._n_imu_since % 5 == 0:
+            R = _rot(self.q)
             P = self.P  # the last propagated covariance (at most _COV_DT old)
             S = _skew(Rr)
             Pp = P[0:3, 0:3] + S @ P[6:9, 6:9] @ S.T  # origin = p − R r: δ = δp + [R r]× δθ
@@ -1223,9 +1280,9 @@ class EskfLocalizer:
             att_std = np.sqrt(np.array([max(Pb[0, 0], 0.0), max(Pb[1, 1], 0.0), max(P[8, 8], 0.0)]))
             self._std_cache = (pos_std, att_std)
         pos_std, att_std = self._std_cache
-        q = self.q if self.q[0] >= 0 else -self.q
+        q = np.array((qw, qx, qy, qz)) if qw >= 0 else np.array((-qw, -qx, -qy, -qz))
         self.counters["poses"] += 1
-        out.append(Pose(t, pos, q.copy(), vel, pos_std.copy(), att_std.copy(), fix))
+        out.append(Pose(t, pos, q, vel, pos_std.copy(), att_std.copy(), fix))
 
 
 def make_localizer(cfg) -> "PoseEstimator":

@@ -29,9 +29,11 @@ from .. import geo
 from ..messages import Event, GnssFix, ImuSample, Severity
 
 GRAVITY_TOL_DEG = 15.0
-HEADING_TOL_DEG = 5.0
+# steel-reinforced walls turn the magnetic heading by up to ~6° at the face (the lanes run
+# 0.35 m off them): only a gross yaw mount error is named here; calibrate measures small ones
+HEADING_TOL_DEG = 10.0
 HEADING_MIN_SPEED = 1.0
-HEADING_EPOCHS = 30
+HEADING_EPOCHS = 50
 NIS_FIXES = 200
 NIS_MAX_MEAN = 12.0  # 4x the expectation of a chi-square with 3 degrees of freedom
 

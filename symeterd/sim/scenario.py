@@ -36,6 +36,8 @@ Scenarios (``SCENARIOS``; each is a function of the config returning a :class:`S
 * ``feed-out``: the filling-day heap with vertical faces cut at u = 8, 9, 10 m after 2, 30,
   60 s (``FEED_OUT_CUTS``); the tractor shuttles on the apron facing the face.
 * ``drive-over-pile``: no walls; the heap tapers 1:4 on all sides; packing lanes.
+* ``calibration-drive``: level open ground (no heap, no walls, level floor); 20 s standstill,
+  then straight legs at 5 km/h with stops and turns both ways (``symeterd calibrate``).
 
 A load is tipped, and a face cut, only when the tractor's tyres are clear of it
 (``TYRE_CLEARANCE_M``): nothing appears on or vanishes from under a tyre.
@@ -102,6 +104,7 @@ class ScenarioSpec:
     speed_kmh: float | None = None  # None: cfg.sim.speed_kmh
     outages: tuple[tuple[float, float], ...] = ()  # corrections lost (sim seconds)
     face_cuts: tuple[tuple[float, float], ...] = ()  # (t_s, u_face_m) feed-out cuts
+    standstill_s: float = 5.0  # the tractor stands still this long at the start
     config: dict = field(default_factory=dict)  # config sections changed by the scenario
 
 
@@ -187,9 +190,27 @@ def _drive_over_pile(cfg) -> ScenarioSpec:
     return ScenarioSpec("drive-over-pile", H, min(0.25, H), (), walls=False)
 
 
+#: calibration drive (u, v, direction, speed_kmh): straight runs along the silo axis, stops and
+#: turns at the corners, left-hand then right-hand (a figure of eight of straight legs)
+CALIBRATION_WAYPOINTS = (
+    (0.0, -3.5, 1, 5.0), (22.0, -3.5, 1, 5.0), (26.0, 0.0, 1, 5.0), (22.0, 3.5, 1, 5.0), (4.0, 3.5, 1, 5.0),
+    (0.0, 0.0, 1, 5.0), (4.0, -3.5, 1, 5.0), (22.0, 3.5, 1, 5.0), (26.0, 0.0, 1, 5.0), (22.0, -3.5, 1, 5.0),
+    (4.0, -3.5, 1, 5.0), (0.0, 0.0, 1, 5.0), (4.0, 3.5, 1, 5.0), (22.0, -3.5, 1, 5.0), (0.0, -3.5, 1, 5.0),
+)
+
+
+def _calibration_drive(cfg) -> ScenarioSpec:
+    """``symeterd calibrate``'s drive (docs/localization.md): level open ground (no heap, no
+    walls, a level floor), 20 s standing still, then straight runs at 5 km/h with stops and
+    turns both ways, repeated."""
+    return ScenarioSpec("calibration-drive", 0.0, 0.0, (), walls=False, waypoints=CALIBRATION_WAYPOINTS,
+                        standstill_s=20.0, config={"silo": {"floor_slope_pct": 0.0}})
+
+
 SCENARIOS = {"filling-day": _filling_day, "empty-silo-survey": _empty_survey, "rtk-dropout": _rtk_dropout,
              "steep-heap": _steep_heap, "two-lidars": _two_lidars,
-             "thick-layer": _thick_layer, "feed-out": _feed_out, "drive-over-pile": _drive_over_pile}
+             "thick-layer": _thick_layer, "feed-out": _feed_out, "drive-over-pile": _drive_over_pile,
+             "calibration-drive": _calibration_drive}
 
 #: one line per scenario (``symeterd demo --list-scenarios``)
 SCENARIO_DESCRIPTIONS = {
@@ -201,6 +222,7 @@ SCENARIO_DESCRIPTIONS = {
     "thick-layer": "filling-day heap with one 0.3 m loose layer laid 8-16 s (the compaction alert's case)",
     "feed-out": "feed-out: vertical faces cut at u = 8, 9, 10 m after 2, 30, 60 s; the tractor shuttles on the apron",
     "drive-over-pile": "wall-less pile tapering 1:4 on all sides, packed along lanes",
+    "calibration-drive": "level open ground: 20 s standstill, straight runs, stops and turns both ways (for symeterd calibrate)",
 }
 
 
@@ -241,7 +263,7 @@ class Simulation:
         speed = (spec.speed_kmh if spec.speed_kmh is not None else cfg.sim.speed_kmh) / 3.6
         plan = (WaypointPlan(spec.waypoints) if spec.waypoints
                 else named_plan(spec.plan, self.grid, cfg.tractor, speed, lane_margin_m=spec.lane_margin_m))
-        self.tractor = Tractor(cfg, self.world, r_tractor, plan=plan)
+        self.tractor = Tractor(cfg, self.world, r_tractor, plan=plan, standstill_s=spec.standstill_s)
         rngs = {"lidar": r_lidar, "lidar2": r_lidar2}
         self.lidars = [LidarModel(cfg, rngs[n], name=n) for n, _, _ in cfg.lidars()]
         self.lidar = self.lidars[0]

@@ -335,11 +335,28 @@ class ImuModel:
         ]
 
     def measure(self, t_ns, t_s, tractor) -> list[SimImuSample]:
+        t_s = np.atleast_1d(np.asarray(t_s, dtype=float))
         k = tractor.kinematics(t_s)
         q_vs = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
         pos = k["pos_enu"] + np.einsum("nij,j->ni", k["rot"], self.r_m)
         dmag = self.mag_disturbance_rad(getattr(tractor, "world", None), pos)
-        return self.measure_truth(t_ns, q_vs, k["acc_enu"], k["omega_body"], k["alpha_body"], mag_dist_rad=dmag)
+        # The accelerometer reads the mean over its sample interval (delta-v / dt), not a point
+        # sample: the tractor's followers change their acceleration every integration step
+        # (5 ms), and a 100 Hz point sample of that aliases into a velocity bias (≈2 m/s
+        # vertically over 6 s on the filling-day ramp). Passed as the origin acceleration that
+        # measure_truth's lever term turns into this IMU-point mean.
+        t_a = np.maximum(t_s - self.dt_s, min(0.0, float(t_s.min())))
+        ka = tractor.kinematics(t_a)
+        span = np.maximum(t_s - t_a, 1e-9)[:, None]
+        a_imu = (self._imu_velocity(k) - self._imu_velocity(ka)) / span
+        w, al, r = k["omega_body"], k["alpha_body"], self.r_m
+        lever = np.einsum("nij,nj->ni", k["rot"], np.cross(al, r) + np.cross(w, np.cross(w, r)))
+        acc = np.where(span > 1e-6, a_imu - lever, k["acc_enu"])
+        return self.measure_truth(t_ns, q_vs, acc, w, al, mag_dist_rad=dmag)
+
+    def _imu_velocity(self, k) -> np.ndarray:
+        """Site-ENU velocity of the IMU point, v + R_v (w x r)."""
+        return k["vel_enu"] + np.einsum("nij,nj->ni", k["rot"], np.cross(k["omega_body"], self.r_m))
 
 
 # ---------------------------------------------------------------------- RTK GNSS

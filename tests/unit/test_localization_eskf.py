@@ -193,7 +193,7 @@ def test_selftest_names_a_rotated_imu_and_a_yaw_error():
     out: list = []
     R = geo.quat_to_matrix(geo.euler_to_quat(0.0, 0.0, 0.5))
     est.update(imu_at(0, R, true_m))
-    for k in range(40):
+    for k in range(60):
         f = fix_at(k * 100 * MS, np.zeros(3), speed=2.0, course=(90.0 - math.degrees(0.5)) % 360)
         st.update(f, est, out)
     (ev,) = [e for e in out if e.kind == "heading_failed"]
