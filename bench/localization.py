@@ -34,6 +34,9 @@ from symeterd.sim.measurements import SimGnssEpoch, SimImuSample  # noqa: E402
 from symeterd.sim.scenario import Simulation  # noqa: E402
 
 
+RECONVERGED_HOLD_S = 2.0
+
+
 def imu_message(m: SimImuSample, counter: int, declination_deg: float) -> ImuSample:
     return ImuSample(t_ns=m.t_ns, counter=counter, acc_mps2=np.asarray(m.acc_mps2, float),
                      gyro_radps=np.asarray(m.gyro_radps, float), mag=m.mag,
@@ -170,10 +173,14 @@ def score(tr: dict, hist: PoseHistory, t0: int, outage_at_s, outage_s, jumps_at_
         tw, dpw, *_ = _errors(tr, hist, win)
         hw = np.hypot(dpw[:, 0], dpw[:, 1])
         thr = max(0.03, 2.0 * out["pos_h_rmse_m"])
+        # back within the fixed-RTK error: the first time from which the error stays below the
+        # threshold for RECONVERGED_HOLD_S (a later RTK-float excursion is not a reconvergence)
         rec = float("nan")
+        tws = (tw - t0) * 1e-9
         for i in range(len(hw)):
-            if np.all(hw[i:] <= thr):
-                rec = (tw[i] - t0) * 1e-9 - end
+            j = int(np.searchsorted(tws, tws[i] + RECONVERGED_HOLD_S))
+            if j < len(hw) and np.all(hw[i:j] <= thr):
+                rec = tws[i] - end
                 break
         out["reconverge_s"] = round(max(rec, 0.0), 2) if math.isfinite(rec) else None
         out["reconverge_threshold_m"] = round(thr, 4)

@@ -647,6 +647,7 @@ class EskfLocalizer:
         self._static_n = 0
         self._static_sum_f = np.zeros(3)
         self._static_sum_w = np.zeros(3)
+        self._refined = False
         self._first_imu_ns: int | None = None
         self._q_imu_raw: list | None = None  # latest IMU orientation output (S -> site), unnormalised
         self._q_imu_cache: np.ndarray | None = None
@@ -768,6 +769,8 @@ class EskfLocalizer:
             self._try_level(t, np.array(w), np.array(f), out)
             self._prev_w, self._prev_f = w, f
             return
+        if not self._refined:
+            self._refine_level(np.array(w), np.array(f))
         dt = (t - self._t) * _NS
         if dt > 0.5:  # IMU gap: integrating across it would be fiction
             self._ev.always(t, "imu_gap", Severity.WARNING,
@@ -801,11 +804,9 @@ class EskfLocalizer:
             return
         self._emit_pose(t, out)
 
-    def _try_level(self, t: int, w: np.ndarray, f: np.ndarray, out: list) -> None:
-        """Roll/pitch from gravity while static (heading from the IMU orientation output)."""
+    def _count_static(self, w: np.ndarray, f: np.ndarray) -> bool:
+        """Accumulate the standstill sums while the window is still; reset them otherwise."""
         c = self.cfg
-        if self._first_imu_ns is None:
-            self._first_imu_ns = t
         # window statistics only: a single sample's |f| swings by ±0.5 m/s² with the engine's
         # vibration, which would reset the standstill count every second or so
         Fw = np.array(self._win_f)
@@ -820,6 +821,54 @@ class EskfLocalizer:
             self._static_n = 0
             self._static_sum_f[:] = 0.0
             self._static_sum_w[:] = 0.0
+        return still
+
+    def _level_stds(self, n: int) -> tuple[float, float]:
+        """(tilt, gyro bias) 1-sigma of a levelling over n static samples: the spread of the
+        last window (engine vibration included) gives the standard error of the means."""
+        c = self.cfg
+        d2r = math.pi / 180
+        sw = float(np.max(np.std(np.array(self._win_w), axis=0)))
+        sf = float(np.max(np.std(np.array(self._win_f), axis=0)))
+        tilt_std = max(c.init_acc_bias_std_mps2 / c.gravity_mps2, sf / math.sqrt(n) / c.gravity_mps2, 1e-4)
+        bg_std = max(c.gyro_noise_dps_rthz * d2r / math.sqrt(n * 0.01), sw / math.sqrt(n), 0.02 * d2r)
+        return tilt_std, bg_std
+
+    def _refine_level(self, w: np.ndarray, f: np.ndarray) -> None:
+        """Once, if the standstill of the levelling lasts ``level_refine_s``: roll, pitch and
+        gyro bias again from its longer means (the quick levelling lets poses start early)."""
+        c = self.cfg
+        if not self._count_static(w, f):
+            self._refined = True  # it moved: the filter refines the tilt from here on
+            return
+        if self._static_n < int(c.level_refine_s * 100):
+            return
+        self._refined = True
+        self._flush_cov()
+        n = self._static_n
+        fm = self._static_sum_f / n  # the tilt/acc-bias split is not observable at rest: as at the start
+        self.ba = np.zeros(3)
+        _, _, yaw = geo.quat_to_euler(self.q)
+        self.q = geo.euler_to_quat(math.atan2(fm[1], fm[2]), math.atan2(-fm[0], math.hypot(fm[1], fm[2])), float(yaw))
+        R = _rot(self.q)
+        self.bg = self._static_sum_w / n - R.T @ self._w_ie
+        tilt_std, bg_std = self._level_stds(n)
+        P = self.P
+        for i, sd in ((ITH, tilt_std), (ITH + 1, tilt_std)) + tuple((IBG + k, bg_std) for k in range(3)) + tuple(
+                (IBA + k, c.init_acc_bias_std_mps2) for k in range(3)):
+            P[i, :] = 0.0
+            P[:, i] = 0.0
+            P[i, i] = sd * sd
+        self._std_cache = None
+
+    def _try_level(self, t: int, w: np.ndarray, f: np.ndarray, out: list) -> None:
+        """Roll/pitch from gravity while static (heading from the IMU orientation output)."""
+        c = self.cfg
+        if self._first_imu_ns is None:
+            self._first_imu_ns = t
+        # window statistics only: a single sample's |f| swings by ±0.5 m/s² with the engine's
+        # vibration, which would reset the standstill count every second or so
+        self._count_static(w, f)
         need = max(10, int(c.init_static_s * 100))
         d2r = math.pi / 180
         if self._static_n >= need:
@@ -834,11 +883,12 @@ class EskfLocalizer:
             self.q = geo.euler_to_quat(roll, pitch, yaw)
             R = _rot(self.q)
             self.bg = self._static_sum_w / self._static_n - R.T @ self._w_ie
-            tilt_std = max(c.init_acc_bias_std_mps2 / c.gravity_mps2, 1e-4)
-            bg_std = max(c.gyro_noise_dps_rthz * d2r / math.sqrt(c.init_static_s), 0.02 * d2r)
+            tilt_std, bg_std = self._level_stds(self._static_n)
+            self._refined = c.level_refine_s <= c.init_static_s
             self._set_att_cov(tilt_std, yaw_std, bg_std)
         elif t - self._first_imu_ns > 3e9 and self._q_imu_vehicle is not None:
             self.q = self._q_imu_vehicle.copy()  # moving at start-up: take the IMU's own attitude
+            self._refined = True
             self._set_att_cov(math.radians(c.imu_tilt_std_deg), c.init_heading_std_deg * d2r,
                               c.init_gyro_bias_std_dps * d2r)
         else:

@@ -1,0 +1,51 @@
+"""The issue-5 accuracy targets on a 60 s filling-day segment, scored against the simulator's
+truth by the benchmark's own harness (bench/localization.py): a regression fails CI.
+
+The segment: standstill and levelling, the ramp and a tipped load's transient, RTK float near
+a wall, a 10 s GNSS outage while reversing at 5 km/h (30–40 s), four 1 m single-epoch jumps.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from bench.localization import run
+from symeterd.config import Config
+
+TARGETS = {  # issue 5, "Numbers": RTK fixed, filling-day
+    "pos_h_rmse_m": 0.02,
+    "pos_v_rmse_m": 0.03,
+    "roll_rmse_deg": 0.15,
+    "pitch_rmse_deg": 0.15,
+    "yaw_rmse_deg": 0.5,
+    "outage_10s_end_error_m": 0.5,
+    "reconverge_s": 3.0,
+}
+JUMPS_AT_S = (22.0, 26.0, 50.0, 55.0)
+
+
+@pytest.fixture(scope="module")
+def scores():
+    cfg = Config()
+    assert cfg.localization.estimator == "eskf"  # the default is what is scored
+    return run(cfg, scenario="filling-day", duration_s=60.0, seed=1, outage_at_s=30.0, outage_s=10.0,
+               jumps_at_s=JUMPS_AT_S)
+
+
+@pytest.mark.parametrize("key", list(TARGETS))
+def test_accuracy_target(scores, key):
+    assert scores[key] is not None, f"{key} not measured"
+    assert scores[key] <= TARGETS[key], f"{key} = {scores[key]} > {TARGETS[key]}"
+
+
+def test_enough_driving_was_scored_and_nothing_diverged(scores):
+    assert scores["scored_samples"] >= 1500  # 100 Hz truth while driving, outside the outage window
+    c = scores["counters"]
+    assert c["diverged"] == 0 and c["reinit"] == 0 and c["imu_rejected"] == 0
+    assert "localization_ready" in scores["events"]
+
+
+def test_every_injected_jump_rejected(scores):
+    assert scores["jumps_injected"] == len(JUMPS_AT_S)
+    assert scores["jumps_rejected"] == scores["jumps_injected"]
+    assert scores["counters"]["gnss_offsets_accepted"] == 0  # single epochs are not "persistent"
