@@ -1345,7 +1345,7 @@ def make_localizer(cfg) -> "PoseEstimator":
     if loc.selftests:
         from .selftest import SelfTests
 
-        est.selftest = SelfTests(cfg.mounts, loc)
+        est.selftest = SelfTests(cfg.mounts, loc, site=site, gnss=cfg.gnss)
     return est
 
 

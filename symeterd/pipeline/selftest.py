@@ -14,9 +14,14 @@ dashboard (``results()``). A failing test names the mount and the config line th
   ground modulo 180° (reversing is normal driving, so a 180° error cannot be told apart from
   reversing here; the lever-arm test catches it in turns).
 * ``lever_arm``: the configured antenna position is plausible (above the IMU's ground, less
-  than 8 m from the rear axle) and, once driving, the GNSS innovations the filter accepts are
-  as small as the receiver's sigmas say (mean normalised innovation squared ≲ 3 per fix for a
-  3-D position; a wrong lever arm or IMU mount shows as a mean several times larger).
+  than 8 m from the rear axle) and, once driving with turns, a shadow filter that estimates
+  the horizontal lever arm (``EskfLocalizer`` with ``estimate_lever_arm``, fed the same
+  messages until the verdict) agrees with it: a difference beyond ``max(LEVER_TOL_M, 4σ)``
+  fails, naming the lines to set. The GNSS innovations of the main filter are reported
+  alongside (mean normalised innovation squared per fix; 3 expected for a 3-D position), and
+  a mean beyond ``NIS_MAX_MEAN`` fails at once (a grossly wrong lever arm or IMU mount). A
+  lever-arm error is invisible while driving straight or on a steady circle (there it equals
+  a constant acceleration bias); it shows when the turn rate changes.
 """
 
 from __future__ import annotations
@@ -36,6 +41,9 @@ HEADING_MIN_SPEED = 1.0
 HEADING_EPOCHS = 50
 NIS_FIXES = 200
 NIS_MAX_MEAN = 12.0  # 4x the expectation of a chi-square with 3 degrees of freedom
+LEVER_TOL_M = 0.10  # horizontal difference to the shadow estimate that fails the test ...
+LEVER_DECIDE_STD_M = 0.04  # ... once its 1-sigma (x and y) is below this
+LEVER_GIVE_UP_S = 900.0  # no verdict after this much driving: the shadow filter is dropped
 
 
 def level_mount_from_gravity(f_s) -> tuple[float, float]:
@@ -52,8 +60,22 @@ def describe_up_axis(f_s) -> str:
 
 
 class SelfTests:
-    def __init__(self, mounts, loc=None):
+    def __init__(self, mounts, loc=None, *, site=None, gnss=None):
         self.mounts = mounts
+        self._shadow = None
+        if site is not None:
+            import dataclasses
+
+            from .localization import EskfLocalizer
+
+            sl = dataclasses.replace(loc, estimate_lever_arm=True, selftests=False) if loc is not None else None
+            if sl is None:
+                from ..config import LocalizationConfig
+
+                sl = LocalizationConfig(estimate_lever_arm=True, selftests=False)
+            self._shadow = EskfLocalizer(mounts, site, gnss=gnss, loc=sl)
+        self._moving_s = 0.0
+        self._last_fix_t: int | None = None
         m = mounts.imu
         self._R_m = geo.quat_to_matrix(geo.mount_quat(m.roll_deg, m.pitch_deg, m.yaw_deg))
         self._res: dict[str, dict] = {k: {"name": k, "state": "pending", "message": "", "fix": ""}
@@ -62,6 +84,7 @@ class SelfTests:
         self._static: list[np.ndarray] = []
         self._head: list[float] = []
         self._nis_seen = 0
+        self._nis_last: float | None = None
         self._lever_config_checked = False
 
     def results(self) -> list[dict]:
@@ -74,6 +97,8 @@ class SelfTests:
                          {"test": name, "fix": fix, **data}))
 
     def update(self, msg, est, out: list) -> None:
+        if self._shadow is not None:
+            self._shadow.update(msg)
         if isinstance(msg, ImuSample):
             if self._res["gravity"]["state"] == "pending":
                 self._gravity(msg, out)
@@ -84,6 +109,10 @@ class SelfTests:
                 self._heading(msg, est, out)
             if self._res["lever_arm"]["state"] == "pending":
                 self._innovations(msg, est, out)
+            if self._res["lever_arm"]["state"] == "pending":
+                self._shadow_lever(msg, out)
+            if self._res["lever_arm"]["state"] != "pending":
+                self._shadow = None  # decided: stop paying for it
 
     # ---------------------------------------------------------------- gravity
 
@@ -150,7 +179,11 @@ class SelfTests:
             self._set("heading", True, f.t_ns, f"IMU heading matches the GNSS course within {abs(med):.1f}° while driving straight.",
                       "", out, offset_deg=round(med, 2))
         else:
-            fix = f"set [mounts.imu] yaw_deg = {geo.wrap_deg(m.yaw_deg + med):.0f} (or check imu.magnetic_declination_deg)"
+            y = float(geo.wrap_deg(m.yaw_deg + med))
+            fix = f"set [mounts.imu] yaw_deg = {y:.0f}"
+            if abs(med) > 45.0:  # modulo 180°: the other candidate, if the test ran while reversing
+                fix += f" (or yaw_deg = {float(geo.wrap_deg(y + 180.0)):.0f} if the tractor was reversing)"
+            fix += "; or check imu.magnetic_declination_deg"
             self._set("heading", False, f.t_ns, f"IMU heading is {med:.0f}° off the GNSS course while driving straight: "
                       "the IMU's yaw mount (or the magnetic declination) is wrong.", fix, out, offset_deg=round(med, 1))
 
@@ -166,6 +199,42 @@ class SelfTests:
                       "measure the antenna from the rear-axle centre on the ground and set [mounts.gnss] x_m, y_m, z_m", out)
         del i
 
+    def _shadow_lever(self, f: GnssFix, out: list) -> None:
+        sh = self._shadow
+        if sh is None or not sh.initialised:
+            return
+        if self._last_fix_t is not None and math.isfinite(f.speed_mps) and f.speed_mps > 0.5:
+            self._moving_s += (f.t_ns - self._last_fix_t) * 1e-9
+        self._last_fix_t = f.t_ns
+        sh._flush_cov()
+        sd = np.sqrt(np.maximum(np.diag(sh.P)[15:17], 0.0))
+        g = self.mounts.gnss
+        if float(np.max(sd)) > LEVER_DECIDE_STD_M or self._moving_s < 20.0:
+            if self._moving_s > LEVER_GIVE_UP_S:
+                self._shadow = None
+                self._res["lever_arm"]["message"] = ("No verdict on the lever arm: not enough turning while driving "
+                                                     "(the config sanity check passed).")
+            return
+        lev = sh.lever + sh._r_imu
+        d = lev[:2] - np.array([g.x_m, g.y_m])
+        dist = float(np.hypot(*d))
+        tol = max(LEVER_TOL_M, 4.0 * float(np.hypot(*sd)))
+        nis = self._mean_nis()
+        if dist <= tol:
+            self._set("lever_arm", True, f.t_ns, f"The antenna lever arm agrees with the filter's estimate within {dist * 100:.0f} cm "
+                      f"(± {np.hypot(*sd) * 100:.0f} cm): lever arm plausible.", "", out,
+                      estimate_m=[round(float(x), 3) for x in lev], difference_m=round(dist, 3), mean_nis=nis)
+        else:
+            fix = (f"set [mounts.gnss] x_m = {lev[0]:.2f}, y_m = {lev[1]:.2f} (estimated ± {np.max(sd):.2f} m), or run "
+                   "`symeterd calibrate` on a recorded drive")
+            self._set("lever_arm", False, f.t_ns, f"The antenna lever arm is {dist:.2f} m off the filter's estimate while "
+                      "driving: [mounts.gnss] is wrong (or the IMU mount).", fix, out,
+                      estimate_m=[round(float(x), 3) for x in lev], difference_m=round(dist, 3), mean_nis=nis)
+
+    def _mean_nis(self) -> float | None:
+        nis = self._nis_last
+        return None if nis is None else round(nis, 2)
+
     def _innovations(self, f: GnssFix, est, out: list) -> None:
         nis = getattr(est, "_nis_recent", None)
         if not nis or not (math.isfinite(f.speed_mps) and f.speed_mps > 0.5):
@@ -174,9 +243,11 @@ class SelfTests:
         if self._nis_seen < NIS_FIXES:
             return
         mean = float(np.mean(nis[-NIS_FIXES // 2:]))
+        self._nis_last = mean
         if mean <= NIS_MAX_MEAN:
-            self._set("lever_arm", True, f.t_ns, f"GNSS innovations agree with the receiver's accuracy (mean χ² {mean:.1f} "
-                      "per fix, 3 expected): lever arm plausible.", "", out, mean_nis=round(mean, 2))
+            if self._shadow is None:  # no shadow filter: the innovations are the verdict
+                self._set("lever_arm", True, f.t_ns, f"GNSS innovations agree with the receiver's accuracy (mean χ² {mean:.1f} "
+                          "per fix, 3 expected): lever arm plausible.", "", out, mean_nis=round(mean, 2))
         else:
             self._set("lever_arm", False, f.t_ns, f"GNSS innovations are {mean / 3:.0f}× larger than the receiver's accuracy "
                       "while driving: the antenna lever arm or the IMU mount is wrong.",

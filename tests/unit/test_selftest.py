@@ -1,0 +1,173 @@
+"""Each start-up self-test fails on a deliberately wrong mount, names it, and its fix makes it
+pass; closed-form cases (exact IMU readings for a known vehicle motion)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+
+import numpy as np
+import pytest
+
+from symeterd import geo
+from symeterd.config import MountConfig
+from symeterd.pipeline.localization import EskfLocalizer
+from symeterd.pipeline.selftest import SelfTests, describe_up_axis, level_mount_from_gravity
+
+from tests.unit.test_localization_eskf import G, MS, SITE, fix_at, imu_at, mounts
+
+IMU_AT = {"x_m": 1.0, "z_m": 1.2}
+
+
+def _gravity_run(true_imu: MountConfig, cfg_imu: MountConfig, R_v=np.eye(3)):
+    st = SelfTests(mounts(imu=cfg_imu))
+    out: list = []
+    for k in range(300):
+        st.update(imu_at(k * 10 * MS, R_v, mounts(imu=true_imu)), None, out)
+    return st, [e for e in out if e.source == "selftest"]
+
+
+@pytest.mark.parametrize("roll, pitch, words, up", [
+    (180.0, 0.0, "upside down", "-z"),
+    (0.0, 180.0, "upside down", "-z"),
+    (90.0, 0.0, "rotated by 90°", "+y"),  # on its side: the sensor's y axis points up
+    (-90.0, 0.0, "rotated by 90°", "-y"),
+    (0.0, -90.0, "rotated by 90°", "+x"),  # x axis up (standing on its connector end)
+    (0.0, 40.0, "rotated by 40°", "+z"),  # tilted 40°: z still the most upward axis
+])
+def test_gravity_names_a_wrong_imu_mount_and_its_fix_passes(roll, pitch, words, up):
+    true_imu = MountConfig(**IMU_AT, roll_deg=roll, pitch_deg=pitch)
+    st, ev = _gravity_run(true_imu, MountConfig(**IMU_AT))
+    (e,) = ev
+    assert e.kind == "gravity_failed" and words in e.message and e.data["up_axis"] == up
+    assert "[mounts.imu]" in e.data["fix"]
+    assert {r["name"]: r for r in st.results()}["gravity"]["state"] == "fail"
+    # the fix printed is the mount to set: applying it makes the test pass
+    m = re.search(r"roll_deg = (-?\d+), pitch_deg = (-?\d+)", e.data["fix"])
+    fixed = MountConfig(**IMU_AT, roll_deg=float(m.group(1)), pitch_deg=float(m.group(2)))
+    _, ev2 = _gravity_run(true_imu, fixed)
+    assert [x.kind for x in ev2] == ["gravity_ok"]
+
+
+def test_gravity_accepts_a_tractor_parked_on_a_ramp():
+    ramp = geo.quat_to_matrix(geo.euler_to_quat(0.0, math.radians(-14.0), 0.4))  # 1:4 ramp, nose up
+    st, ev = _gravity_run(MountConfig(**IMU_AT), MountConfig(**IMU_AT), R_v=ramp)
+    assert [e.kind for e in ev] == ["gravity_ok"]
+
+
+def test_gravity_flags_uncalibrated_output():
+    st = SelfTests(mounts())
+    out: list = []
+    for k in range(300):
+        s = imu_at(k * 10 * MS, np.eye(3), mounts())
+        st.update(dataclasses.replace(s, acc_mps2=s.acc_mps2 / G), None, out)  # in g, not m/s²
+    (e,) = [x for x in out if x.source == "selftest"]
+    assert e.kind == "gravity_failed" and "calibrated data" in e.data["fix"]
+
+
+def test_level_mount_closed_form():
+    assert level_mount_from_gravity([0.0, 0.0, G]) == pytest.approx((0.0, 0.0))
+    assert level_mount_from_gravity([0.0, G, 0.0]) == pytest.approx((90.0, 0.0))
+    assert level_mount_from_gravity([-G, 0.0, 0.0])[1] == pytest.approx(90.0)
+    r, p = level_mount_from_gravity([0.0, G * math.sin(math.radians(10)), G * math.cos(math.radians(10))])
+    assert r == pytest.approx(10.0) and p == pytest.approx(0.0)
+    assert describe_up_axis([0.1, -9.7, 0.3]) == "-y"
+
+
+def _heading_run(true_yaw_deg: float, cfg_yaw_deg: float, course_offset_deg: float = 0.0):
+    true_m = mounts(imu=MountConfig(**IMU_AT, yaw_deg=true_yaw_deg))
+    cfg_m = mounts(imu=MountConfig(**IMU_AT, yaw_deg=cfg_yaw_deg))
+    st = SelfTests(cfg_m)
+    est = EskfLocalizer(cfg_m, SITE)
+    yaw = 0.5
+    est.update(imu_at(0, geo.quat_to_matrix(geo.euler_to_quat(0.0, 0.0, yaw)), true_m))
+    out: list = []
+    course = (90.0 - math.degrees(yaw) + course_offset_deg) % 360  # azimuth of the motion
+    for k in range(80):
+        st.update(fix_at(k * 100 * MS, np.zeros(3), speed=2.0, course=course), est, out)
+    return st, [e for e in out if e.source == "selftest" and e.data["test"] == "heading"]
+
+
+@pytest.mark.parametrize("true_yaw, cfg_yaw", [(90.0, 0.0), (0.0, -25.0), (30.0, 0.0), (-45.0, 0.0)])
+def test_heading_names_a_wrong_yaw_mount(true_yaw, cfg_yaw):
+    st, ev = _heading_run(true_yaw, cfg_yaw)
+    (e,) = ev
+    assert e.kind == "heading_failed" and "yaw mount" in e.message
+    # reversing is normal driving, so the heading is known modulo 180°: the fix names both
+    cands = [float(x) for x in re.findall(r"yaw_deg = (-?\d+)", e.data["fix"])]
+    good = [c for c in cands if abs(float(geo.wrap_deg(c - true_yaw))) <= 1.0]
+    assert good, e.data["fix"]
+    _, ev2 = _heading_run(true_yaw, good[0])  # the fix applied
+    assert [x.kind for x in ev2] == ["heading_ok"]
+
+
+def test_heading_passes_when_reversing_and_within_the_steel_wall_tolerance():
+    _, ev = _heading_run(0.0, 0.0, course_offset_deg=180.0)  # reversing: course behind the vehicle
+    assert [e.kind for e in ev] == ["heading_ok"]
+    _, ev = _heading_run(6.0, 0.0)  # the magnetic heading near a wall face is off by up to ~6°
+    assert [e.kind for e in ev] == ["heading_ok"]
+
+
+@pytest.mark.parametrize("gnss, why", [
+    (MountConfig(x_m=1.0, z_m=0.0), "below the cab"),
+    (MountConfig(x_m=12.0, z_m=3.0), "far from the rear axle"),
+])
+def test_lever_arm_config_sanity_names_the_antenna_mount(gnss, why):
+    st = SelfTests(mounts(gnss=gnss))
+    out: list = []
+    st.update(fix_at(0, np.zeros(3)), None, out)
+    (e,) = out
+    assert e.kind == "lever_arm_failed" and why in e.message and "[mounts.gnss]" in e.data["fix"]
+
+
+def _s_curve_drive(true_lever, cfg_lever, seconds=32.0, v_max=1.5, yaw_amp_rad=0.8, period_s=8.0):
+    """Stand 2 s, speed up over 2 s, then S-curves (heading 0.8·(1 − cos(2πt/8 s)): left and
+    right turns between straight stretches): the exact IMU readings of that motion and the
+    GNSS fixes of the true antenna; the filter and self-tests are told ``cfg_lever``. (A lever
+    arm error is invisible on a steady circle, where it equals a constant body-frame
+    acceleration bias; it shows when the turn rate changes.)"""
+    true_m = mounts(gnss=MountConfig(x_m=true_lever[0], y_m=true_lever[1], z_m=true_lever[2]))
+    cfg_m = mounts(gnss=MountConfig(x_m=cfg_lever[0], y_m=cfg_lever[1], z_m=cfg_lever[2]))
+    est = EskfLocalizer(cfg_m, SITE)
+    st = SelfTests(cfg_m, site=SITE)
+    est.selftest = st
+    dt = 1e-3
+    t = np.arange(0.0, seconds + 0.1, dt)
+    speed = v_max * np.clip((t - 2.0) / 2.0, 0.0, 1.0)
+    tc = np.clip(t - 4.0, 0.0, None)
+    psi = yaw_amp_rad * (1.0 - np.cos(2 * math.pi * tc / period_s))
+    vel = np.column_stack([speed * np.cos(psi), speed * np.sin(psi), np.zeros_like(t)])
+    pos = np.vstack([np.zeros(3), np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt, axis=0)])
+    rot = geo.quat_to_matrix(geo.euler_to_quat(np.zeros_like(t), np.zeros_like(t), psi))
+    r_imu = np.array([true_m.imu.x_m, true_m.imu.y_m, true_m.imu.z_m])
+    p_imu = pos + rot @ r_imu
+    p_ant = pos + rot @ np.array(true_lever)
+    a_imu = np.gradient(np.gradient(p_imu, dt, axis=0), dt, axis=0)
+    v_ant = np.gradient(p_ant, dt, axis=0)
+    w_z = np.gradient(psi, dt)
+    out = []
+    for k in range(int(seconds * 100)):
+        i = k * 10
+        out += est.update(imu_at(int(round(t[i] * 1e9)), rot[i], true_m, w_v=np.array([0.0, 0.0, w_z[i]]), a_imu=a_imu[i]))
+        if k % 10 == 5:
+            j = i + 5
+            v = v_ant[j]
+            out += est.update(fix_at(int(round(t[j] * 1e9)), p_ant[j], float(np.hypot(v[0], v[1])),
+                                     math.degrees(math.atan2(v[0], v[1])) % 360))
+    return st, [e for e in out if getattr(e, "source", "") == "selftest" and e.data.get("test") == "lever_arm"]
+
+
+@pytest.mark.parametrize("told", [(1.0, 0.3, 3.2), (1.25, 0.0, 3.2), (0.8, -0.15, 3.2)])
+def test_lever_arm_names_a_wrong_antenna_mount_and_its_fix_passes(told):
+    true_lever = (1.0, 0.0, 3.2)
+    st, ev = _s_curve_drive(true_lever, told)
+    (e,) = ev
+    assert e.kind == "lever_arm_failed" and "[mounts.gnss]" in e.message and "[mounts.gnss]" in e.data["fix"]
+    assert e.data["difference_m"] == pytest.approx(math.hypot(told[0] - 1.0, told[1]), abs=0.03)
+    m = re.search(r"x_m = (-?[\d.]+), y_m = (-?[\d.]+)", e.data["fix"])
+    fixed = (float(m.group(1)), float(m.group(2)), told[2])
+    assert math.hypot(fixed[0] - 1.0, fixed[1]) <= 0.03
+    _, ok = _s_curve_drive(true_lever, fixed)
+    assert [x.kind for x in ok] == ["lever_arm_ok"]
+    assert {r["name"]: r["state"] for r in st.results()}["lever_arm"] == "fail"
