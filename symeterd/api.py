@@ -79,7 +79,9 @@ class DashboardState(Protocol):
          "queues": {"<queue name>": {"dropped": int, ...}, ...},
          "events": [{"t_utc": str, "source": str, "severity": "info|warning|error",
                      "message": str}, ...],                              # last 20, oldest first
-         "view3d_url": str | None}   # absolute URL, or ":PORT/" = same host as the dashboard
+         "view3d_url": str | None,   # absolute URL, or ":PORT/" = same host as the dashboard
+         "selftests": [{"name": "gravity"|"heading"|"lever_arm", "title": str,
+                        "state": "pending"|"pass"|"fail", "message": str, "fix": str}, ...]}
 
     A sensor dict may carry ``"level": "ok"|"warn"|"error"``; without it the API derives one
     (see :func:`sensor_level`). The helpers :func:`pose_status`, :func:`volume_status` and

@@ -319,6 +319,7 @@ class Daemon:
         view3d_url = None
         if self.view3d is not None:
             view3d_url = self.view3d.url_path
+        loc_status = self.localizer.status()
         return {
             "silo": {
                 "name": self.cfg.silo.name, "length_m": self.cfg.silo.length_m, "width_m": self.cfg.silo.width_m,
@@ -341,8 +342,8 @@ class Daemon:
                 for e in list(self.events)[-20:]
             ],
             "view3d_url": view3d_url,
-            "localization": {k: v for k, v in self.localizer.status().items() if k != "selftests"},
-            "selftests": self.localizer.status().get("selftests", []),
+            "localization": {k: v for k, v in loc_status.items() if k != "selftests"},
+            "selftests": loc_status.get("selftests", []),
             "compaction": self.compaction_status(snap),
             "alerts": self.alert_status(snap),
             "inputs": {**self.inputs, "loads": len(self.loads), "loads_t": sum(ld["mass_kg"] for ld in self.loads) / 1000.0,

@@ -115,6 +115,7 @@ function onStatus(s) {
   renderSession(s.session);
   renderVolume(s.volume);
   renderEvents(s.events || []);
+  renderSelftests(s.selftests || []);
   renderView3d(s.view3d_url);
   renderCompaction(s.compaction, s.inputs);
   renderAlerts(s.alerts || []);
@@ -338,6 +339,49 @@ function renderEvents(events) {
     when.textContent = `${clockTime(e.t_utc)} ${e.source} `;
     text.append(when, document.createTextNode(e.message));
     li.append(sev, text);
+    return li;
+  }));
+}
+
+// ------------------------------------------------------------------ self-tests (mounts)
+
+// status.selftests: [{name, title, state: pending|pass|fail, message, fix}]. A failing test
+// shows what is wrong and the config line that fixes it; a passed one only its name.
+function renderSelftests(tests) {
+  const card = document.querySelector('[data-testid="selftests"]');
+  const list = $("selftests");
+  const key = tests.map((t) => t.name + t.state + t.message + t.fix).join("|");
+  if (list.dataset.key === key) return;
+  list.dataset.key = key;
+  card.hidden = tests.length === 0;  // the simple estimator runs none
+  card.dataset.state = tests.some((t) => t.state === "fail") ? "fail"
+    : tests.length && tests.every((t) => t.state === "pass") ? "pass" : "pending";
+  list.replaceChildren(...tests.map((t) => {
+    const li = document.createElement("li");
+    li.dataset.state = t.state;
+    li.setAttribute("data-testid", `selftest-${t.name}`);
+    const chip = document.createElement("span");
+    chip.className = `verdict ${t.state}`;
+    chip.textContent = t.state === "pass" ? "OK" : t.state === "fail" ? "FAIL" : "WAIT";
+    const body = document.createElement("span");
+    const title = document.createElement("span");
+    title.className = "st-title";
+    title.textContent = t.title || t.name;
+    body.append(title);
+    if (t.state !== "pass" && t.message) {
+      const msg = document.createElement("span");
+      msg.className = "st-msg";
+      msg.textContent = t.message;
+      body.append(msg);
+    }
+    if (t.state === "fail" && t.fix) {
+      const fix = document.createElement("span");
+      fix.className = "st-fix";
+      fix.setAttribute("data-testid", `selftest-${t.name}-fix`);
+      fix.textContent = `FIX: ${t.fix}`;
+      body.append(fix);
+    }
+    li.append(chip, body);
     return li;
   }));
 }

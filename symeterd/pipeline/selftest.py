@@ -46,6 +46,14 @@ LEVER_DECIDE_STD_M = 0.04  # ... once its 1-sigma (x and y) is below this
 LEVER_GIVE_UP_S = 900.0  # no verdict after this much driving: the shadow filter is dropped
 
 
+#: what the dashboard calls each test, and what a pending one waits for
+TITLES = {"gravity": "IMU mount (gravity at rest)", "heading": "IMU heading vs GNSS course",
+          "lever_arm": "Antenna lever arm"}
+WAITING = {"gravity": "Waiting for 1 s standing still.",
+           "heading": f"Waiting for {HEADING_EPOCHS / 10:.0f} s of straight driving above {HEADING_MIN_SPEED:g} m/s.",
+           "lever_arm": "Waiting for driving with turns."}
+
+
 def level_mount_from_gravity(f_s) -> tuple[float, float]:
     """(roll_deg, pitch_deg) of a mount that makes sensor-frame specific force ``f_s`` point up."""
     f = np.asarray(f_s, dtype=float)
@@ -78,7 +86,7 @@ class SelfTests:
         self._last_fix_t: int | None = None
         m = mounts.imu
         self._R_m = geo.quat_to_matrix(geo.mount_quat(m.roll_deg, m.pitch_deg, m.yaw_deg))
-        self._res: dict[str, dict] = {k: {"name": k, "state": "pending", "message": "", "fix": ""}
+        self._res: dict[str, dict] = {k: {"name": k, "title": TITLES[k], "state": "pending", "message": WAITING[k], "fix": ""}
                                       for k in ("gravity", "heading", "lever_arm")}
         self._win: list[np.ndarray] = []
         self._static: list[np.ndarray] = []
@@ -91,7 +99,8 @@ class SelfTests:
         return [dict(v) for v in self._res.values()]
 
     def _set(self, name: str, ok: bool, t: int, message: str, fix: str, out: list, **data) -> None:
-        self._res[name] = {"name": name, "state": "pass" if ok else "fail", "message": message, "fix": fix}
+        self._res[name] = {"name": name, "title": TITLES[name], "state": "pass" if ok else "fail", "message": message,
+                           "fix": fix}
         out.append(Event(int(t), "selftest", f"{name}_{'ok' if ok else 'failed'}",
                          Severity.INFO if ok else Severity.ERROR, message + (f" Fix: {fix}" if fix else ""),
                          {"test": name, "fix": fix, **data}))
@@ -151,7 +160,7 @@ class SelfTests:
         roll, pitch = level_mount_from_gravity(f_s)
         up = describe_up_axis(f_s)
         what = "upside down" if ang > 150 else f"rotated by {ang:.0f}° (its {up} axis points up)"
-        fix = f"set [mounts.imu] roll_deg = {roll:.0f}, pitch_deg = {pitch:.0f} (keep yaw_deg = {m.yaw_deg:g})"
+        fix = f"set [mounts.imu] roll_deg = {int(round(roll))}, pitch_deg = {int(round(pitch))} (keep yaw_deg = {m.yaw_deg:g})"
         self._set("gravity", False, t, f"IMU appears mounted {what}: gravity is {ang:.0f}° from the vehicle's up axis "
                   "with the configured [mounts.imu].", fix, out, angle_deg=round(ang, 1), up_axis=up,
                   roll_deg=round(roll, 1), pitch_deg=round(pitch, 1))
@@ -180,9 +189,9 @@ class SelfTests:
                       "", out, offset_deg=round(med, 2))
         else:
             y = float(geo.wrap_deg(m.yaw_deg + med))
-            fix = f"set [mounts.imu] yaw_deg = {y:.0f}"
+            fix = f"set [mounts.imu] yaw_deg = {int(round(y))}"
             if abs(med) > 45.0:  # modulo 180°: the other candidate, if the test ran while reversing
-                fix += f" (or yaw_deg = {float(geo.wrap_deg(y + 180.0)):.0f} if the tractor was reversing)"
+                fix += f" (or yaw_deg = {int(round(float(geo.wrap_deg(y + 180.0))))} if the tractor was reversing)"
             fix += "; or check imu.magnetic_declination_deg"
             self._set("heading", False, f.t_ns, f"IMU heading is {med:.0f}° off the GNSS course while driving straight: "
                       "the IMU's yaw mount (or the magnetic declination) is wrong.", fix, out, offset_deg=round(med, 1))

@@ -32,6 +32,11 @@ def test_dashboard_of_the_live_demo(demo):
         for name in ("lidar", "imu", "gnss"):
             expect(page.get_by_test_id(f"badge-{name}")).to_have_attribute("data-state", "ok", timeout=30_000)
         expect(page.get_by_test_id("badge-gnss")).to_contain_text("RTK fixed")
+        # the daemon's own mount self-tests: the IMU's gravity check passes at the first standstill
+        grav = page.get_by_test_id("selftest-gravity")
+        expect(grav).to_have_attribute("data-state", "pass", timeout=30_000)
+        expect(grav).to_contain_text("OK")
+        assert {t["name"]: t["state"] for t in _get_json(base + "/api/status")["selftests"]}["gravity"] == "pass"
         # the map is drawn from real snapshots
         canvas = page.get_by_test_id("map-canvas")
         page.wait_for_function("() => Number(document.querySelector('[data-testid=map-canvas]').dataset.frames) > 1",
