@@ -135,9 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     k = sub.add_parser("calibrate", help="estimate the IMU mount and antenna lever arm from a recorded drive",
                        description="Estimate the IMU-to-vehicle rotation and the GNSS antenna lever arm from a drive "
-                                   "recorded with [localization] record = true (or `symeterd demo --headless --record "
-                                   "FILE`): stand still 20 s, drive straight, then turn both ways, on level open "
-                                   "ground. Prints [mounts.imu] and [mounts.gnss] lines for config.toml with their "
+                                   "recorded with [localization] record = true (the daemon writes data_dir/recordings/drive-*.jsonl.gz): "
+                                   "stand still 20 s, drive straight at >= 1 m/s, then turn both ways with stops, on "
+                                   "level open ground. Prints [mounts.imu] and [mounts.gnss] lines for config.toml with their "
                                    "1-sigma uncertainties.")
     k.add_argument("file", help="recording (drive-*.jsonl.gz)")
     k.add_argument("--config", "-c", help="config file the drive was recorded with (default: ./config.toml)")

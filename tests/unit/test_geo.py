@@ -70,3 +70,32 @@ def test_silo_grid_frame_and_cells():
     assert np.min(np.abs(edges - cfg.silo.width_m / 2)) < 1e-9
     iu, iv, ok = g.cell_of(np.array([[0.05, 0.05], [-100.0, 0.0]]))
     assert ok.tolist() == [True, False]
+
+
+# Device orientations as the MTi-28A reports them (NWU, magnetic = true north here) and where
+# its axes point in the site frame (ENU) after the adapter: (sensor axes in NWU) -> (in ENU).
+_N, _W, _U = np.eye(3)
+_E, _No = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+DEVICE_ORIENTATIONS = [
+    # x, y, z of the sensor in NWU                  x, y, z of the sensor in ENU
+    ((_N, _W, _U), (_No, -_E, _U)),                 # level, x north
+    ((-_W, _N, _U), (_E, _No, _U)),                 # level, x east
+    ((_N, -_W, -_U), (_No, _E, -_U)),               # upside down (rolled 180°), x north
+    ((_N, _U, -_W), (_No, _U, _E)),                 # on its side: y up, z east
+    ((_U, _W, -_N), (_U, -_E, -_No)),               # standing on its end: x up
+    ((-_N, -_W, _U), (-_No, _E, _U)),               # level, x south
+]
+
+
+@pytest.mark.parametrize("nwu_axes, enu_axes", DEVICE_ORIENTATIONS)
+def test_nwu_to_enu_adapter_device_orientation_table(nwu_axes, enu_axes):
+    from symeterd.drivers.xsens import nwu_quat_to_enu
+
+    R_nwu = np.column_stack(nwu_axes)  # columns: the sensor's axes in NWU
+    assert np.linalg.det(R_nwu) == pytest.approx(1.0)
+    q = nwu_quat_to_enu(geo.matrix_to_quat(R_nwu), 0.0)
+    R_enu = geo.quat_to_matrix(q)
+    np.testing.assert_allclose(R_enu, np.column_stack(enu_axes), atol=1e-12)
+    # gravity read by the sensor at rest (+g along the up direction in its own frame) is up in ENU
+    f_s = R_nwu.T @ np.array([0.0, 0.0, 9.81])
+    np.testing.assert_allclose(R_enu @ f_s, [0.0, 0.0, 9.81], atol=1e-9)
