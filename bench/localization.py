@@ -69,6 +69,7 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
     injected = 0
     checks: list[tuple[int, int]] = []  # (jump epoch, rejection counter before it)
     jumps_rejected = 0
+    jumps_fixed = [0, 0]  # (injected, rejected) into RTK-fixed epochs
     events = []
     counter = 0
     wall = 0.0
@@ -100,11 +101,15 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
         for msg in msgs:
             if isinstance(msg, GnssFix) and msg.t_ns in jump_epochs:
                 injected += 1
-                checks.append((msg.t_ns, est.counters.get("gnss_jumps", 0)))
+                checks.append((msg.t_ns, est.counters.get("gnss_jumps", 0), msg.fix == FixType.RTK_FIXED))
             out = est.update(msg)
             # a filter may hold a fix until the IMU reaches its time: judge it 50 ms later
             while checks and isinstance(msg, ImuSample) and msg.t_ns >= checks[0][0] + 50_000_000:
-                jumps_rejected += int(est.counters.get("gnss_jumps", 0) > checks.pop(0)[1])
+                _, before, fixed = checks.pop(0)
+                rej = int(est.counters.get("gnss_jumps", 0) > before)
+                jumps_rejected += rej
+                jumps_fixed[0] += int(fixed)
+                jumps_fixed[1] += rej * int(fixed)
             for o in out:
                 if isinstance(o, Pose):
                     hist.add(o)
@@ -117,6 +122,7 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
     res.update({
         "scenario": scenario, "seed": seed, "sim_seconds": duration_s,
         "jumps_injected": injected, "jumps_rejected": jumps_rejected,
+        "jumps_injected_rtk_fixed": jumps_fixed[0], "jumps_rejected_rtk_fixed": jumps_fixed[1],
         "realtime_factor": round(duration_s / wall, 1) if wall > 0 else None,
         "realtime_factor_cpu": round(duration_s / cpu, 1) if cpu > 0 else None,
         "filter_cpu_s": round(cpu, 3), "filter_wall_s": round(wall, 3),
@@ -157,11 +163,16 @@ def score(tr: dict, hist: PoseHistory, t0: int, outage_at_s, outage_s, jumps_at_
         base &= ~((ts >= outage_at_s) & (ts < outage_at_s + outage_s + 5.0))
     t, dp, er, ep, ey, _ = _errors(tr, hist, base)
     h = np.hypot(dp[:, 0], dp[:, 1])
+    # the targets are for RTK fixed: the same errors where the filter's pose carried a fixed fix
+    # (RTK float near walls is a GNSS limit, scored in the all-epochs figures)
+    fixed = np.array([(p := hist.at(int(x))) is not None and p.fix == FixType.RTK_FIXED for x in t], dtype=bool)
     out = {
         "pos_h_rmse_m": round(_rms(h), 4), "pos_v_rmse_m": round(_rms(dp[:, 2]), 4),
         "roll_rmse_deg": round(_rms(er), 4), "pitch_rmse_deg": round(_rms(ep), 4), "yaw_rmse_deg": round(_rms(ey), 4),
         "pos_h_max_m": round(float(h.max()) if h.size else float("nan"), 4),
         "scored_samples": int(h.size),
+        "rtk_fixed_fraction": round(float(fixed.mean()) if fixed.size else float("nan"), 3),
+        "pos_h_rmse_rtk_fixed_m": round(_rms(h[fixed]), 4), "pos_v_rmse_rtk_fixed_m": round(_rms(dp[fixed, 2]), 4),
     }
     if outage_at_s is not None:
         end = outage_at_s + outage_s
@@ -172,7 +183,8 @@ def score(tr: dict, hist: PoseHistory, t0: int, outage_at_s, outage_s, jumps_at_
         win = (ts >= end) & (ts < end + 15.0)
         tw, dpw, *_ = _errors(tr, hist, win)
         hw = np.hypot(dpw[:, 0], dpw[:, 1])
-        thr = max(0.03, 2.0 * out["pos_h_rmse_m"])
+        ref = out["pos_h_rmse_rtk_fixed_m"] if math.isfinite(out["pos_h_rmse_rtk_fixed_m"]) else out["pos_h_rmse_m"]
+        thr = max(0.03, 2.0 * ref)
         # back within the fixed-RTK error: the first time from which the error stays below the
         # threshold for RECONVERGED_HOLD_S (a later RTK-float excursion is not a reconvergence)
         rec = float("nan")
@@ -182,7 +194,7 @@ def score(tr: dict, hist: PoseHistory, t0: int, outage_at_s, outage_s, jumps_at_
             if j < len(hw) and np.all(hw[i:j] <= thr):
                 rec = tws[i] - end
                 break
-        out["reconverge_s"] = round(max(rec, 0.0), 2) if math.isfinite(rec) else None
+        out["reconverge_s"] = round(float(max(rec, 0.0)), 2) if math.isfinite(rec) else None
         out["reconverge_threshold_m"] = round(thr, 4)
     return out
 

@@ -610,6 +610,7 @@ class EskfLocalizer:
         self._ev = EventLimiter("localization")
         self.counters: dict[str, int] = {}
         self.selftest = None
+        self.emit_poses = True  # False for a shadow filter whose state alone is used
         self.reset()
 
     # ------------------------------------------------------------------ public
@@ -802,7 +803,8 @@ class EskfLocalizer:
             self._imu_attitude_update(t, out)
         if self._n_imu_since % 10 == 5 and self._check_divergence(t, out):
             return
-        self._emit_pose(t, out)
+        if self.emit_poses:
+            self._emit_pose(t, out)
 
     def _count_static(self, w: np.ndarray, f: np.ndarray) -> bool:
         """Accumulate the standstill sums while the window is still; reset them otherwise."""

@@ -82,6 +82,7 @@ class SelfTests:
 
                 sl = LocalizationConfig(estimate_lever_arm=True, selftests=False)
             self._shadow = EskfLocalizer(mounts, site, gnss=gnss, loc=sl)
+            self._shadow.emit_poses = False
         self._moving_s = 0.0
         self._last_fix_t: int | None = None
         m = mounts.imu
