@@ -250,7 +250,7 @@ class SimConfig:
 class LocalizationConfig:
     """Error-state Kalman filter (docs/localization.md): noise densities, gates, ZUPT, self-tests."""
 
-    estimator: str = _f("simple", "simple = IMU attitude + GNSS position (default until the ESKF is tuned, docs/localization.md); eskf = error-state Kalman filter", choices=("eskf", "simple"))
+    estimator: str = _f("eskf", "eskf = error-state Kalman filter (IMU + GNSS, docs/localization.md); simple = the IMU's own attitude + GNSS position, constant velocity between fixes (fallback)", choices=("eskf", "simple"))
     gravity_mps2: float = _f(9.81, "local gravity magnitude used to remove gravity from the accelerometer", lo=9.7, hi=9.9)
     earth_rate: bool = _f(True, "include the Earth's rotation in the attitude propagation")
     gyro_noise_dps_rthz: float = _f(0.01, "gyro white-noise density (deg/s/sqrt(Hz)); includes vibration", lo=1e-5, hi=10, lo_open=True)
@@ -260,13 +260,15 @@ class LocalizationConfig:
     init_gyro_bias_std_dps: float = _f(0.2, "initial 1-sigma of the gyro bias", lo=1e-4, hi=10)
     init_acc_bias_std_mps2: float = _f(0.05, "initial 1-sigma of the accelerometer bias", lo=1e-4, hi=10)
     init_heading_std_deg: float = _f(5.0, "initial 1-sigma of the heading taken from the IMU orientation", lo=0.01, hi=180)
-    init_static_s: float = _f(1.0, "standstill needed to level from gravity at start-up", lo=0.1, hi=30)
+    init_static_s: float = _f(0.3, "standstill needed to level from gravity at start-up (the tilt is refined by the zero-velocity updates that follow)", lo=0.1, hi=30)
+    level_refine_s: float = _f(2.0, "if that first standstill lasts this long, roll, pitch and gyro bias are levelled again from its longer means", lo=0.1, hi=60)
     fuse_imu_orientation: bool = _f(False, "fuse the MTi's own orientation output as a measurement (off: its roll/pitch carry dynamic errors under acceleration that cost the ESKF accuracy, docs/localization.md; the heading still initialises the filter)")
     imu_orientation_hz: float = _f(10.0, "rate at which the IMU orientation output is fused", lo=0.1, hi=100)
     imu_tilt_std_deg: float = _f(0.5, "1-sigma of the IMU's roll/pitch output as a measurement", lo=0.001, hi=30)
     imu_heading_std_deg: float = _f(3.0, "1-sigma of the IMU's (magnetic) heading as a measurement", lo=0.001, hi=180)
     gnss_chi2_gate: float = _f(16.27, "chi-square gate of a 3-D GNSS position innovation (16.27 = 99.9 %)", lo=1, hi=1000)
     gnss_confirm_count: int = _f(10, "consecutive consistent rejected fixes that confirm a persistent offset", lo=2, hi=1000)
+    gnss_error_corr_s: float = _f(10.0, "correlation time of RTK float / DGPS / single position errors: their variance is inflated by 2 x this / fix interval (a wandering solution is not white noise); 0 = treat as white", lo=0, hi=600)
     gnss_max_age_s: float = _f(0.5, "fixes older than this relative to the IMU are dropped", lo=0.01, hi=10)
     nhc_std_mps: float = _f(0.05, "non-holonomic constraint 1-sigma (lateral/vertical speed of the rear axle); 0 = off", lo=0, hi=10)
     cog_min_speed_mps: float = _f(0.8, "course over ground refines the heading above this speed", lo=0.1, hi=20)
