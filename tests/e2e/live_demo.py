@@ -25,9 +25,12 @@ def live_demo(tmp_path: Path, config_text: str, web_port: int, *extra_args: str)
     cfg = tmp_path / "config.toml"
     cfg.write_text(config_text)
     data = tmp_path / "data"
+    # the log goes to a file: an unread pipe fills (64 KiB) and blocks the daemon's logging
+    log_path = tmp_path / "demo.log"
+    log = open(log_path, "w")
     proc = subprocess.Popen(
         [sys.executable, "-m", "symeterd", "demo", *extra_args, "--config", str(cfg), "--data-dir", str(data)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        stdout=log, stderr=subprocess.STDOUT, text=True,
     )
     base = f"http://127.0.0.1:{web_port}"
     deadline = time.monotonic() + 60
@@ -37,8 +40,10 @@ def live_demo(tmp_path: Path, config_text: str, web_port: int, *extra_args: str)
             break
         except OSError:
             if proc.poll() is not None or time.monotonic() > deadline:
-                out = proc.stdout.read() if proc.poll() is not None else ""
                 proc.kill()
+                proc.wait()
+                log.close()
+                out = log_path.read_text()
                 raise RuntimeError(f"symeterd demo did not serve the dashboard: {out[-2000:]}")
             time.sleep(0.2)
     try:
@@ -49,4 +54,7 @@ def live_demo(tmp_path: Path, config_text: str, web_port: int, *extra_args: str)
             proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.kill()
-            raise
+            proc.wait()
+            raise AssertionError(f"symeterd demo did not stop within 20 s of SIGTERM: {log_path.read_text()[-2000:]}")
+        finally:
+            log.close()

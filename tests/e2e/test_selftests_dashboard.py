@@ -11,7 +11,8 @@ from playwright.sync_api import expect
 
 from symeterd.config import MountConfig
 from symeterd.pipeline.selftest import SelfTests
-from tests.e2e.test_dashboard_browser import FillingSilo, ServerThread, browser, page  # noqa: F401 (fixtures)
+from tests.e2e.browser import browser, new_context, page  # noqa: F401 (fixtures)
+from tests.e2e.test_dashboard_browser import FillingSilo, ServerThread
 from tests.unit.test_localization_eskf import MS, fix_at, imu_at, mounts
 
 pytestmark = pytest.mark.e2e
