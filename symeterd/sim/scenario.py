@@ -354,26 +354,28 @@ class Simulation:
 
     def _update_world(self, tau: float, t_ns: int) -> None:
         self._update_layers(tau, t_ns)
-        k = self.tractor.kinematics([tau])
-        uv, psi, steer = k["uv"][0], float(k["psi_silo"][0]), float(k["steer"][0])
-        patches = self.tractor.patches_from(float(uv[0]), float(uv[1]), psi, steer)
-        self.truth.count_passes(patches, float(uv[0]), float(uv[1]), psi, float(k["speed"][0]))
+        u, v, psi, steer, speed = self.tractor.pose_silo_at(tau)
+        patches = self.tractor.patches_from(u, v, psi, steer)
+        self.truth.count_passes(patches, u, v, psi, speed)
         covered = [self.world.nodes_in_rect(p.centre_uv, p.yaw_silo_rad, p.length_m, p.width_m) for p in patches]
         for new in self._world_traversal.update(covered):
             self.world.compact_nodes(new)
         self.truth.tick(t_ns)
 
-    def _record_poses(self, T1: int) -> None:
+    def _pose_times_ns(self, T1: int) -> np.ndarray:
+        """Truth pose times not yet recorded before ``T1``."""
         j1 = self._pose_j
         while self.t0_ns + round(j1 * self._pose_period_ns) < T1:
             j1 += 1
-        if j1 == self._pose_j:
-            return
         t = self.t0_ns + np.rint(np.arange(self._pose_j, j1) * self._pose_period_ns).astype(np.int64)
-        k = self.tractor.kinematics(self.sim_s(t))
-        q = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
-        self.truth.record_poses(t, k["pos_enu"], q, k["vel_enu"], k["speed"], k["steer"])
         self._pose_j = j1
+        return t
+
+    def _record_poses(self, T1: int) -> None:
+        t = self._pose_times_ns(T1)
+        if len(t):
+            k = self.tractor.kinematics(self.sim_s(t), quat=True)
+            self.truth.record_poses(t, k["pos_enu"], k["quat_wxyz"], k["vel_enu"], k["speed"], k["steer"])
 
     def _push(self, due_ns: int, m) -> None:
         heapq.heappush(self._pending, (int(due_ns), _KIND_RANK[type(m)], self._seq, m))
@@ -387,8 +389,10 @@ class Simulation:
         self.tractor.advance_to(tau0)
         self._update_world(tau0, T0)
         self.tractor.advance_to(self.sim_s(T1))
-        self._record_poses(T1)
-        # lidar scans completing in [T0, T1)
+        # what is due in [T0, T1): truth poses, lidar scans completing, IMU samples, GNSS
+        # epochs going on the wire; one kinematics query serves them all
+        t_pose = self._pose_times_ns(T1)
+        scans = []
         for li, lid in enumerate(self.lidars):
             sweep = lid.sweep_ns
             starts = []
@@ -397,27 +401,38 @@ class Simulation:
                 self._lidar_j[li] += 1
             if starts:
                 t_ns = np.array(starts, dtype=np.int64)
-                for t, scan in zip(starts, lid.measure_many(t_ns, self.sim_s(t_ns), self.tractor, self.world)):
-                    self._push(t + sweep, scan)
-        # IMU samples in [T0, T1)
+                scans.append((lid, t_ns, lid.knot_times_s(self.sim_s(t_ns))))
         j1 = self._imu_j
         while self._imu_t_ns(j1) < T1:
             j1 += 1
-        if j1 > self._imu_j:
-            t = self._imu_t_ns(np.arange(self._imu_j, j1))
-            for m in self.imu.measure(t, (t - self.t0_ns) * 1e-9, self.tractor):
-                self._push(m.t_ns, m)
-            self._imu_j = j1
-        # GNSS epochs due in [T0, T1)
+        t_imu = self._imu_t_ns(np.arange(self._imu_j, j1))
+        self._imu_j = j1
         lat = self.gnss.latency_ns
         j1 = self._gnss_j
         while self._gnss_t_ns(j1) + lat < T1:
             j1 += 1
-        if j1 > self._gnss_j:
-            t = self._gnss_t_ns(np.arange(self._gnss_j, j1))
-            for m in self.gnss.measure(t, (t - self.t0_ns) * 1e-9, self.tractor):
+        t_gnss = self._gnss_t_ns(np.arange(self._gnss_j, j1))
+        self._gnss_j = j1
+        parts = [self.sim_s(t_pose), *(kn for _, _, kn in scans), self.sim_s(t_imu), self.sim_s(t_gnss)]
+        bounds = np.cumsum([0] + [len(x) for x in parts])
+        kin = self.tractor.kinematics(np.concatenate(parts), quat=True)
+
+        def part(i):
+            a, b = bounds[i], bounds[i + 1]
+            return {key: val[a:b] for key, val in kin.items()}
+
+        if len(t_pose):
+            kp = part(0)
+            self.truth.record_poses(t_pose, kp["pos_enu"], kp["quat_wxyz"], kp["vel_enu"], kp["speed"], kp["steer"])
+        for i, (lid, t_ns, _) in enumerate(scans):
+            for t, scan in zip(t_ns.tolist(), lid.measure_many(t_ns, None, self.tractor, self.world, kin=part(1 + i))):
+                self._push(t + lid.sweep_ns, scan)
+        if len(t_imu):
+            for m in self.imu.measure(t_imu, self.sim_s(t_imu), self.tractor, kin=part(1 + len(scans))):
+                self._push(m.t_ns, m)
+        if len(t_gnss):
+            for m in self.gnss.measure(t_gnss, self.sim_s(t_gnss), self.tractor, kin=part(2 + len(scans))):
                 self._push(m.t_ns + lat, m)
-            self._gnss_j = j1
             for t_ev, kind, data in self.gnss.events[self._gnss_events_seen:]:
                 self.truth.event(t_ev, "gnss", kind, **data)
             self._gnss_events_seen = len(self.gnss.events)

@@ -146,17 +146,22 @@ class LidarModel:
         pos, rot = self.beam_poses(t_s, tractor)
         return self.measure_poses(t_ns, pos, rot, world)
 
-    def measure_many(self, t_ns, t_s, tractor, world, n_knots: int = 12) -> list[SimLidarScan]:
+    def knot_times_s(self, t_s, n_knots: int = 12) -> np.ndarray:
+        """The pose knots of :meth:`measure_many` for the scans whose step 0 is at ``t_s``."""
+        t_s = np.asarray(t_s, dtype=float).reshape(-1)
+        span = (self.N_STEPS - 1) * self.step_s
+        return (t_s[:, None] + np.linspace(0.0, span, n_knots)[None, :]).reshape(-1)
+
+    def measure_many(self, t_ns, t_s, tractor, world, n_knots: int = 12, kin: dict | None = None) -> list[SimLidarScan]:
         """The scans whose step 0 is at ``t_ns[i]`` (= ``t_s[i]``), all against the same world:
         one pose query and one ray cast for all their beams (the per-call overhead dominates
-        at 1081 rays). Each scan equals :meth:`measure`'s, random draws in scan order."""
-        t_s = np.asarray(t_s, dtype=float)
-        n = len(t_s)
+        at 1081 rays). Each scan equals :meth:`measure`'s, random draws in scan order.
+        ``kin``: the tractor's kinematics at :meth:`knot_times_s` (``t_s`` then unused)."""
+        n = len(t_ns)
         if n == 0:
             return []
         span = (self.N_STEPS - 1) * self.step_s
-        knots = (t_s[:, None] + np.linspace(0.0, span, n_knots)[None, :]).reshape(-1)
-        k = tractor.kinematics(knots)
+        k = kin if kin is not None else tractor.kinematics(self.knot_times_s(t_s, n_knots))
         x = np.arange(self.N_STEPS) * self.step_s * ((n_knots - 1) / span)
         i0 = np.minimum(x.astype(np.intp), n_knots - 2)
         f = (x - i0)[None, :]
@@ -334,9 +339,10 @@ class ImuModel:
             for i in range(n)
         ]
 
-    def measure(self, t_ns, t_s, tractor) -> list[SimImuSample]:
-        k = tractor.kinematics(t_s)
-        q_vs = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
+    def measure(self, t_ns, t_s, tractor, kin: dict | None = None) -> list[SimImuSample]:
+        """Samples at ``t_ns`` (= ``t_s``); ``kin``: the tractor's kinematics there, if known."""
+        k = kin if kin is not None else tractor.kinematics(t_s, quat=True)
+        q_vs = k["quat_wxyz"]
         pos = k["pos_enu"] + np.einsum("nij,j->ni", k["rot"], self.r_m)
         dmag = self.mag_disturbance_rad(getattr(tractor, "world", None), pos)
         return self.measure_truth(t_ns, q_vs, k["acc_enu"], k["omega_body"], k["alpha_body"], mag_dist_rad=dmag)
@@ -512,8 +518,9 @@ class GnssModel:
             for i in range(n)
         ]
 
-    def measure(self, t_ns, t_s, tractor) -> list[SimGnssEpoch]:
+    def measure(self, t_ns, t_s, tractor, kin: dict | None = None) -> list[SimGnssEpoch]:
+        """Epochs at ``t_ns`` (= ``t_s``); ``kin``: the tractor's kinematics there, if known."""
         if self.world is None:
             self.world = getattr(tractor, "world", None)
-        pos, vel = self.antenna_truth(tractor.kinematics(t_s))
+        pos, vel = self.antenna_truth(kin if kin is not None else tractor.kinematics(t_s))
         return self.measure_truth(t_ns, pos, vel)

@@ -29,12 +29,13 @@ small steps compaction leaves, so the IMU stays inside the MTi-28A's ranges.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..geo import SiloGrid, matrix_to_quat
+from ..geo import SiloGrid, euler_to_quat, matrix_to_quat
 
 #: internal integration step (s)
 DT_S = 0.005
@@ -123,30 +124,32 @@ class Leg:
         self._cum = np.concatenate([[0.0], np.cumsum(self._len)])
         self._unit = seg / self._len[:, None]
         self.length = float(self._cum[-1])
+        # plain floats for the per-step queries (numpy scalars are slow one at a time)
+        self._segs = [(float(p[0]), float(p[1]), float(e[0]), float(e[1]), float(ln), float(c))
+                      for p, e, ln, c in zip(self.points, self._unit, self._len, self._cum)]
+        self._cum_list = [float(c) for c in self._cum]
 
     def project(self, u: float, v: float) -> float:
         """Arc length of the closest point of the polyline (extended beyond both ends)."""
         best_d, best_s = math.inf, 0.0
-        n = len(self._len)
-        for i in range(n):
-            p = self.points[i]
-            e = self._unit[i]
-            a = (u - p[0]) * e[0] + (v - p[1]) * e[1]
+        n = len(self._segs)
+        for i, (px, py, ex, ey, ln, cum) in enumerate(self._segs):
+            a = (u - px) * ex + (v - py) * ey
             lo = -math.inf if i == 0 else 0.0
-            hi = math.inf if i == n - 1 else self._len[i]
+            hi = math.inf if i == n - 1 else ln
             a = min(max(a, lo), hi)
-            du, dv = u - (p[0] + a * e[0]), v - (p[1] + a * e[1])
+            du, dv = u - (px + a * ex), v - (py + a * ey)
             d = du * du + dv * dv
             if d < best_d:
-                best_d, best_s = d, self._cum[i] + a
+                best_d, best_s = d, cum + a
         return best_s
 
     def point_at(self, s: float) -> tuple[float, float]:
-        i = int(np.searchsorted(self._cum, s, side="right")) - 1
-        i = min(max(i, 0), len(self._len) - 1)
-        a = s - self._cum[i]
-        p, e = self.points[i], self._unit[i]
-        return p[0] + a * e[0], p[1] + a * e[1]
+        i = bisect.bisect_right(self._cum_list, s) - 1
+        i = min(max(i, 0), len(self._segs) - 1)
+        px, py, ex, ey, _, cum = self._segs[i]
+        a = s - cum
+        return px + a * ex, py + a * ey
 
 
 class PackingPlan:
@@ -348,35 +351,50 @@ class Tractor:
             self._patch_xy = np.array(pts)
         return self._patch_xy
 
-    def _contact_heights(self, u: float, v: float, psi: float) -> np.ndarray:
-        """(4,) ground height under each tyre: the mean of the surface over its contact patch
-        (a tyre of ~0.7-0.9 m radius bridges the 5 cm steps that compaction leaves between
-        patches; a point contact would follow each step's kink and give the IMU spikes of
-        tens of m/s^2). The mean of a plane is its centre value, so ramps are unchanged."""
+    def _contact_heights(self, u, v, psi) -> np.ndarray:
+        """(4,) ground height under each tyre (or (M, 4) for M poses): the mean of the surface
+        over its contact patch (a tyre of ~0.7-0.9 m radius bridges the 5 cm steps that
+        compaction leaves between patches; a point contact would follow each step's kink
+        and give the IMU spikes of tens of m/s^2). The mean of a plane is its centre value,
+        so ramps are unchanged."""
         xy = self._patch_offsets()
-        c, s = math.cos(psi), math.sin(psi)
-        uu = u + xy[..., 0] * c - xy[..., 1] * s
-        vv = v + xy[..., 0] * s + xy[..., 1] * c
-        return self.world.surface_z(uu.reshape(-1), vv.reshape(-1)).reshape(4, -1).mean(axis=1)
+        u, v, psi = np.asarray(u, dtype=float), np.asarray(v, dtype=float), np.asarray(psi, dtype=float)
+        c, s = np.cos(psi)[..., None, None], np.sin(psi)[..., None, None]
+        uu = u[..., None, None] + xy[..., 0] * c - xy[..., 1] * s
+        vv = v[..., None, None] + xy[..., 0] * s + xy[..., 1] * c
+        z = self.world.surface_z(uu.reshape(-1), vv.reshape(-1))
+        return z.reshape(uu.shape).mean(axis=-1)
+
+    def _targets_many(self, u, v, psi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(height, pitch, roll) targets of the body for poses (M,) (module doc)."""
+        z = self._contact_heights(u, v, psi).reshape(-1, 4)
+        zf = 0.5 * (z[:, 0] + z[:, 1])
+        zr = 0.5 * (z[:, 2] + z[:, 3])
+        pitch = -np.arctan2(zf - zr, self.L)
+        roll = np.arctan2(z[:, 2] - z[:, 3], self.tc.rear_track_m)
+        return zr, pitch, roll
 
     def _targets(self, u: float, v: float, psi: float) -> tuple[float, float, float]:
-        z = self._contact_heights(u, v, psi)
-        zf = 0.5 * (z[0] + z[1])
-        zr = 0.5 * (z[2] + z[3])
-        pitch = -math.atan2(zf - zr, self.L)
-        roll = math.atan2(z[2] - z[3], self.tc.rear_track_m)
-        return zr, pitch, roll
+        zr, pitch, roll = self._targets_many([u], [v], [psi])
+        return float(zr[0]), float(pitch[0]), float(roll[0])
 
     # ------------------------------------------------------------------ integration
 
-    def _push(self, a, psid, psidd, zdd, pdd, rdd):
-        if self._n >= len(self._hist):
+    def _reserve(self, n: int) -> int:
+        """Room for ``n`` more history rows (dropping the oldest beyond ``history_s``);
+        returns the index of the first."""
+        if self._n + n > len(self._hist):
             keep = self._cap
+            if keep + n > len(self._hist):
+                self._hist = np.concatenate([self._hist, np.zeros((keep + n, _NCOL))])
             self._hist[:keep] = self._hist[self._n - keep:self._n]
             self._n = keep
-        row = self._hist[self._n]
-        row[:] = (self.t, self.u, self.v, self.psi, self.s, a, psid, psidd, self.z, self.zd, zdd,
-                  self.p, self.pd, pdd, self.r, self.rd, rdd, self.steer)
+        return self._n
+
+    def _push(self, a, psid, psidd, zdd, pdd, rdd):
+        i = self._reserve(1)
+        self._hist[i] = (self.t, self.u, self.v, self.psi, self.s, a, psid, psidd, self.z, self.zd, zdd,
+                         self.p, self.pd, pdd, self.r, self.rd, rdd, self.steer)
         self._n += 1
 
     def _control(self) -> tuple[float, float]:
@@ -402,7 +420,9 @@ class Tractor:
         v_lim = math.sqrt(2.0 * 0.8 * self.acc_max * max(remaining, 0.0))
         return leg.direction * min(leg.speed_mps, v_lim), steer
 
-    def _step(self) -> None:
+    def _step_horizontal(self) -> tuple[float, float, float]:
+        """One ``DT_S`` step of the plan, speed, steering and the Ackermann arc; returns
+        (acceleration, yaw rate, yaw acceleration) at the step's end."""
         dt = DT_S
         s_target, steer_target = self._control()
         steer_target = min(max(steer_target, -self.max_steer), self.max_steer)
@@ -412,7 +432,6 @@ class Tractor:
         limit = self.acc_max if abs(s_target) > abs(self.s) else self.dec_max
         a = min(max((s_target - self.s) / dt, -limit), limit)
         s_new = self.s + a * dt
-        prev_pose = (self.u, self.v, self.psi)
         # exact arc over the step with the mean speed and the mean steering angle
         s_mid = 0.5 * (self.s + s_new)
         steer_mid = self.steer + 0.5 * d_steer
@@ -425,37 +444,78 @@ class Tractor:
         self.s = s_new
         self.steer += d_steer
         self.t += dt
-        psid_end = self.s * math.tan(self.steer) / self.L
-        psidd = (a * math.tan(self.steer) + self.s * steer_rate / math.cos(self.steer) ** 2) / self.L
-        # vertical: second-order followers with target-rate feed-forward
-        zt, pt, rt = self._targets(self.u, self.v, self.psi)
-        # the feed-forward rate is the change of the target along the motion, both on the current
-        # surface: a world edit under the tyres (a tipped load, a spread second, compaction) is a
-        # step of the target, whose difference quotient would be a one-step impulse of ~1/dt
+        tan_end = math.tan(self.steer)
+        psid_end = self.s * tan_end / self.L
+        psidd = (a * tan_end + self.s * steer_rate / math.cos(self.steer) ** 2) / self.L
+        return a, psid_end, psidd
+
+    def _step(self) -> None:
+        """One integration step (:meth:`advance_to` with one step)."""
+        self._advance_steps(1)
+
+    def _advance_steps(self, n: int) -> None:
+        """``n`` steps against the current surface: the horizontal motion step by step, the
+        terrain targets of all the new poses in one query, then the vertical followers.
+        The world does not change inside a call, so this equals stepping one by one."""
+        dt = DT_S
+        C = _C
+        i0 = self._reserve(n)
+        rows = self._hist[i0:i0 + n]
+        prev_pose = (self.u, self.v, self.psi)
+        for k in range(n):
+            a, psid, psidd = self._step_horizontal()
+            row = rows[k]
+            row[C["t"]], row[C["u"]], row[C["v"]], row[C["psi"]], row[C["s"]], row[C["a"]] = self.t, self.u, self.v, self.psi, self.s, a
+            row[C["psid"]], row[C["psidd"]], row[C["steer"]] = psid, psidd, self.steer
+        # vertical: second-order followers with target-rate feed-forward. The feed-forward
+        # rate is the change of the target along the motion, both on the current surface: a
+        # world edit under the tyres (a tipped load, a spread second, compaction) is a step of
+        # the target, whose difference quotient would be a one-step impulse of ~1/dt
         rev = getattr(self.world, "revision", None)
-        if rev is not None and rev == self._tgt_rev:
-            zp, pp, rp = self._tgt_prev  # the surface is unchanged since the previous step
+        fresh = rev is None or rev != self._tgt_rev
+        pu, pv, pp = rows[:, C["u"]], rows[:, C["v"]], rows[:, C["psi"]]
+        if fresh:  # the surface changed since the previous step: the previous target again
+            pu = np.concatenate([[prev_pose[0]], pu])
+            pv = np.concatenate([[prev_pose[1]], pv])
+            pp = np.concatenate([[prev_pose[2]], pp])
+        zt, ptg, rt = (x.tolist() for x in self._targets_many(pu, pv, pp))
+        if fresh:
+            zp, pq, rp = zt.pop(0), ptg.pop(0), rt.pop(0)
         else:
-            zp, pp, rp = self._targets(*prev_pose)
-        self._tgt_prev = (zt, pt, rt)
-        self._tgt_rev = rev
+            zp, pq, rp = self._tgt_prev
         w2, c = self.omega_n ** 2, 2 * self.zeta * self.omega_n
-        zdd = w2 * (zt - self.z) + c * ((zt - zp) / dt - self.zd)
-        pdd = w2 * (pt - self.p) + c * ((pt - pp) / dt - self.pd)
-        rdd = w2 * (rt - self.r) + c * ((rt - rp) / dt - self.rd)
-        # semi-implicit Euler (stable at omega_n dt = 0.09)
-        self.zd += zdd * dt
-        self.z += self.zd * dt
-        self.pd += pdd * dt
-        self.p += self.pd * dt
-        self.rd += rdd * dt
-        self.r += self.rd * dt
-        self._push(a, psid_end, psidd, zdd, pdd, rdd)
+        z, zd, p, pd, r, rd = self.z, self.zd, self.p, self.pd, self.r, self.rd
+        for k in range(n):
+            zk, pk, rk = zt[k], ptg[k], rt[k]
+            zdd = w2 * (zk - z) + c * ((zk - zp) / dt - zd)
+            pdd = w2 * (pk - p) + c * ((pk - pq) / dt - pd)
+            rdd = w2 * (rk - r) + c * ((rk - rp) / dt - rd)
+            # semi-implicit Euler (stable at omega_n dt = 0.09)
+            zd += zdd * dt
+            z += zd * dt
+            pd += pdd * dt
+            p += pd * dt
+            rd += rdd * dt
+            r += rd * dt
+            row = rows[k]
+            row[C["z"]], row[C["zd"]], row[C["zdd"]] = z, zd, zdd
+            row[C["p"]], row[C["pd"]], row[C["pdd"]] = p, pd, pdd
+            row[C["r"]], row[C["rd"]], row[C["rdd"]] = r, rd, rdd
+            zp, pq, rp = zk, pk, rk
+        self.z, self.zd, self.p, self.pd, self.r, self.rd = z, zd, p, pd, r, rd
+        self._tgt_prev = (zp, pq, rp)
+        self._tgt_rev = rev
+        self._n += n
 
     def advance_to(self, t_s: float) -> None:
         """Integrate until the history covers ``t_s``."""
-        while self.t < t_s - 1e-12:
-            self._step()
+        n = 0
+        t = self.t
+        while t < t_s - 1e-12:  # the same float sums as stepping one by one
+            t += DT_S
+            n += 1
+        if n:
+            self._advance_steps(n)
 
     # ------------------------------------------------------------------ queries
 
@@ -474,33 +534,50 @@ class Tractor:
         f = np.clip(x - i0, 0.0, 1.0)[:, None]
         return h[i0] * (1.0 - f) + h[i0 + 1] * f
 
-    def kinematics(self, t_s) -> dict[str, np.ndarray]:
+    def kinematics(self, t_s, *, quat: bool = False) -> dict[str, np.ndarray]:
         """Vectorised truth at times ``t_s`` (N,): site ENU position, rotation vehicle->site
         (N, 3, 3), velocity, acceleration (kinematic), body angular rate and acceleration,
-        Euler angles, signed speed, steering."""
+        Euler angles, signed speed, steering; with ``quat`` also the attitude quaternion
+        ``quat_wxyz`` (vehicle -> site)."""
         t_s = np.atleast_1d(np.asarray(t_s, dtype=float))
+        n = len(t_s)
         h = self._interp(t_s)
         C = _C
         z, zd, zdd = h[:, C["z"]], h[:, C["zd"]], h[:, C["zdd"]]
         p, pd, pdd = h[:, C["p"]], h[:, C["pd"]], h[:, C["pdd"]]
         r, rd, rdd = h[:, C["r"]], h[:, C["rd"]], h[:, C["rdd"]]
         if self.vibration:
-            vz = _vibration("z", t_s, self._vib_phase["z"])
-            vp = _vibration("p", t_s, self._vib_phase["p"])
-            vr = _vibration("r", t_s, self._vib_phase["r"])
-            z, zd, zdd = z + vz[0], zd + vz[1], zdd + vz[2]
-            p, pd, pdd = p + vp[0], pd + vp[1], pdd + vp[2]
-            r, rd, rdd = r + vr[0], rd + vr[1], rdd + vr[2]
-        yaw = self.grid.yaw_rad + h[:, C["psi"]]
+            # every vibration term at once: sines (N, terms) mapped onto (z, pitch, roll)
+            w, ph, m0, m1, m2 = self._vib_terms()
+            arg = t_s[:, None] * w + ph
+            sn, cs = np.sin(arg), np.cos(arg)
+            x, xd, xdd = sn @ m0, cs @ m1, sn @ m2
+            z, zd, zdd = z + x[:, 0], zd + xd[:, 0], zdd + xdd[:, 0]
+            p, pd, pdd = p + x[:, 1], pd + xd[:, 1], pdd + xdd[:, 1]
+            r, rd, rdd = r + x[:, 2], rd + xd[:, 2], rdd + xdd[:, 2]
+        psi_s = h[:, C["psi"]]
+        yaw = self.grid.yaw_rad + psi_s
         yd, ydd = h[:, C["psid"]], h[:, C["psidd"]]
         s, a = h[:, C["s"]], h[:, C["a"]]
-        en = self.grid.silo_to_site(h[:, [C["u"], C["v"]]])
-        pos = np.column_stack([en, z])
+        uv = h[:, C["u"]:C["v"] + 1]
+        u, v = uv[:, 0], uv[:, 1]
+        ua, va = self.grid.u_axis, self.grid.v_axis
+        pos = np.empty((n, 3))
+        pos[:, 0] = u * ua[0] + v * va[0]
+        pos[:, 1] = u * ua[1] + v * va[1]
+        pos[:, 2] = z
         cy, sy = np.cos(yaw), np.sin(yaw)
-        vel = np.column_stack([s * cy, s * sy, zd])
-        acc = np.column_stack([a * cy - s * yd * sy, a * sy + s * yd * cy, zdd])
+        vel = np.empty((n, 3))
+        vel[:, 0] = s * cy
+        vel[:, 1] = s * sy
+        vel[:, 2] = zd
+        acc = np.empty((n, 3))
+        syd = s * yd
+        acc[:, 0] = a * cy - syd * sy
+        acc[:, 1] = a * sy + syd * cy
+        acc[:, 2] = zdd
         cp, sp, cr, sr = np.cos(p), np.sin(p), np.cos(r), np.sin(r)
-        R = np.empty((len(t_s), 3, 3))
+        R = np.empty((n, 3, 3))
         R[:, 0, 0] = cy * cp
         R[:, 0, 1] = cy * sp * sr - sy * cr
         R[:, 0, 2] = cy * sp * cr + sy * sr
@@ -511,17 +588,47 @@ class Tractor:
         R[:, 2, 1] = cp * sr
         R[:, 2, 2] = cp * cr
         # body rates of R = Rz(y) Ry(p) Rx(r) and their time derivatives
-        w = np.column_stack([rd - yd * sp, pd * cr + yd * cp * sr, -pd * sr + yd * cp * cr])
-        al = np.column_stack([
-            rdd - ydd * sp - yd * cp * pd,
-            pdd * cr - pd * sr * rd + ydd * cp * sr - yd * sp * pd * sr + yd * cp * cr * rd,
-            -pdd * sr - pd * cr * rd + ydd * cp * cr - yd * sp * pd * cr - yd * cp * sr * rd,
-        ])
-        return {
-            "t_s": t_s, "pos_enu": pos, "rot": R, "vel_enu": vel, "acc_enu": acc, "omega_body": w,
+        om = np.empty((n, 3))
+        ycp = yd * cp
+        om[:, 0] = rd - yd * sp
+        om[:, 1] = pd * cr + ycp * sr
+        om[:, 2] = -pd * sr + ycp * cr
+        al = np.empty((n, 3))
+        al[:, 0] = rdd - ydd * sp - ycp * pd
+        al[:, 1] = pdd * cr - pd * sr * rd + ydd * cp * sr - yd * sp * pd * sr + ycp * cr * rd
+        al[:, 2] = -pdd * sr - pd * cr * rd + ydd * cp * cr - yd * sp * pd * cr - ycp * sr * rd
+        out = {
+            "t_s": t_s, "pos_enu": pos, "rot": R, "vel_enu": vel, "acc_enu": acc, "omega_body": om,
             "alpha_body": al, "roll": r, "pitch": p, "yaw": yaw, "speed": s, "steer": h[:, C["steer"]],
-            "uv": h[:, [C["u"], C["v"]]], "psi_silo": h[:, C["psi"]],
+            "uv": uv, "psi_silo": psi_s,
         }
+        if quat:
+            out["quat_wxyz"] = euler_to_quat(r, p, yaw)
+        return out
+
+    def _vib_terms(self):
+        """Angular frequencies and phases of every vibration term and the matrices that map
+        their sines / cosines onto (z, pitch, roll) and its two time derivatives."""
+        if getattr(self, "_vib_cache", None) is None:
+            w, ph, rows = [], [], []
+            for axis, key in enumerate(("z", "p", "r")):
+                for i, (amp, f, phase) in enumerate(_VIB[key]):
+                    w.append(2 * math.pi * f)
+                    ph.append(phase + self._vib_phase[key][i])
+                    rows.append((axis, amp))
+            w, ph = np.array(w), np.array(ph)
+            m0 = np.zeros((len(w), 3))
+            for k, (axis, amp) in enumerate(rows):
+                m0[k, axis] = amp
+            self._vib_cache = (w, ph, m0, m0 * w[:, None], -m0 * (w * w)[:, None])
+        return self._vib_cache
+
+    def pose_silo_at(self, t_s: float) -> tuple[float, float, float, float, float]:
+        """(u, v, psi_silo, steer, signed speed) of the rear axle at ``t_s`` from the history
+        (no vibration: what the tyres do)."""
+        h = self._interp([t_s])[0]
+        C = _C
+        return float(h[C["u"]]), float(h[C["v"]]), float(h[C["psi"]]), float(h[C["steer"]]), float(h[C["s"]])
 
     def patches_from(self, u: float, v: float, psi_silo: float, steer: float, z_ref: float | None = None) -> tuple[TyrePatch, ...]:
         """The four tyre contact patches for a rear-axle pose in the silo frame."""

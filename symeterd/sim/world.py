@@ -169,6 +169,8 @@ class SiloWorld:
         self.zmin = min(0.0, self.slope * self.L)
         self._floor_max = max(0.0, self.slope * self.L)
         self._boxes = self._wall_boxes() if self.walls else (np.zeros((0, 3)), np.zeros(0), 0)
+        if not self.walls:
+            self._slabs = tuple(np.zeros(0) for _ in range(6))
         self.heap_height_m = float(heap_height_m)
         self.heap_toe_u_m = HEAP_TOE_U_M
         if heap_height_m > 0:
@@ -482,47 +484,58 @@ class SiloWorld:
             [n[5 * b + 4, 0] for b in range(nb)], [d[5 * b + 4] for b in range(nb)]))
         return n, d, nb
 
-    def _cast_walls(self, O: np.ndarray, D: np.ndarray) -> np.ndarray:
-        """Distance to the nearest wall box along each ray (inf for none) and the unit normal
-        of the face hit (its sign is not fixed); Cyrus-Beck: ``t_in = max over entering
-        planes``, ``t_out = min over exiting planes``, hit if ``t_in <= t_out`` and
-        ``t_out >= 0``. The boxes are u and v slabs under a top plane ``a u + z <= c``, so
-        the planes are taken two by two (slab method) for all boxes at once."""
+    def _cast_walls(self, O: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distance to the nearest wall box along each ray (inf for none), the box hit and
+        the face hit (0: a u face, 1: a v face, 2: the top; :meth:`_wall_normals`).
+        Cyrus-Beck: ``t_in = max over entering planes``, ``t_out = min over exiting planes``,
+        hit if ``t_in <= t_out`` and ``t_out >= 0``. The boxes are u and v slabs under a top
+        plane ``a u + z <= c``, so the planes are taken two by two (slab method) for all
+        boxes at once (arrays (boxes, rays))."""
         n, d, nb = self._boxes
+        N = len(O)
         if nb == 0:
-            return np.full(len(O), np.inf), np.zeros((len(O), 3))
-        u_lo, u_hi, v_lo, v_hi, a, c = self._slabs
-        ox, oy, oz = O[:, 0:1], O[:, 1:2], O[:, 2:3]
-        dx, dy, dz = D[:, 0:1], D[:, 1:2], D[:, 2:3]
+            return np.full(N, np.inf), np.zeros(N, dtype=np.intp), np.zeros(N, dtype=np.intp)
+        u_lo, u_hi, v_lo, v_hi, a, c = (x[:, None] for x in self._slabs)
+        ox, oy, oz = O[:, 0], O[:, 1], O[:, 2]
+        dx, dy, dz = D[:, 0], D[:, 1], D[:, 2]
         # a ray parallel to a pair of planes: a tiny denominator gives +-huge t, i.e. no
         # constraint when between them, no hit when outside (as the general form below)
         ix = 1.0 / np.where(dx == 0.0, 1e-300, dx)
         iy = 1.0 / np.where(dy == 0.0, 1e-300, dy)
-        t1, t2 = (u_lo - ox) * ix, (u_hi - ox) * ix
-        tu_in, tu_out = np.minimum(t1, t2), np.maximum(t1, t2)
-        t1, t2 = (v_lo - oy) * iy, (v_hi - oy) * iy
-        tv_in, tv_out = np.minimum(t1, t2), np.maximum(t1, t2)
+        t1 = (u_lo - ox) * ix
+        t2 = (u_hi - ox) * ix
+        tu_in = np.minimum(t1, t2)
+        t_out = np.maximum(t1, t2, out=t2)
+        t1 = (v_lo - oy) * iy
+        t2 = (v_hi - oy) * iy
+        tv_in = np.minimum(t1, t2)
+        np.minimum(t_out, np.maximum(t1, t2, out=t2), out=t_out)
         den = a * dx + dz
-        den = np.where(den == 0.0, -1e-300, den)
+        den[den == 0.0] = -1e-300
         tt = (c - (a * ox + oz)) / den
-        tt_in = np.where(den < 0, tt, -np.inf)
-        tt_out = np.where(den > 0, tt, np.inf)
-        t_in = np.maximum(np.maximum(tu_in, tv_in), tt_in)
-        t_out = np.minimum(np.minimum(tu_out, tv_out), tt_out)
-        th = np.where((t_in <= t_out) & (t_out >= 0), np.maximum(t_in, 0.0), np.inf)
-        b = th.argmin(axis=1)
-        rows = np.arange(len(O))
-        tb, tin = th[rows, b], t_in[rows, b]
-        face = np.where(tin == tu_in[rows, b], 0, np.where(tin == tv_in[rows, b], 1, 2))
-        nrm = np.zeros((len(O), 3))
+        up = den > 0
+        t_in = np.maximum(tu_in, tv_in)
+        np.maximum(t_in, np.where(up, -np.inf, tt), out=t_in)
+        np.minimum(t_out, np.where(up, tt, np.inf), out=t_out)
+        th = np.maximum(t_in, 0.0)
+        th[(t_in > t_out) | (t_out < 0)] = np.inf
+        b = th.argmin(axis=0)
+        cols = np.arange(N)
+        tin = t_in[b, cols]
+        face = np.where(tin == tu_in[b, cols], 0, np.where(tin == tv_in[b, cols], 1, 2))
+        return th[b, cols], b, face
+
+    def _wall_normals(self, b: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """(M, 3) unit normals (sign not fixed) of faces ``face`` of wall boxes ``b``."""
+        nrm = np.zeros((len(b), 3))
         nrm[face == 0, 0] = 1.0
         nrm[face == 1, 1] = 1.0
         top = face == 2
-        at = a[b[top]]
+        at = self._slabs[4][b[top]]
         k = 1.0 / np.sqrt(1.0 + at * at)
         nrm[top, 0] = at * k
         nrm[top, 2] = k
-        return tb, nrm
+        return nrm
 
     def _cast_walls_planes(self, O: np.ndarray, D: np.ndarray) -> np.ndarray:
         """:meth:`_cast_walls` in the general half-space form (reference for the tests)."""
@@ -550,15 +563,52 @@ class SiloWorld:
         return z - self._bilinear(self._zs, u, v)
 
     def terrain_normal(self, u, v) -> np.ndarray:
-        """(N, 3) unit upward normal of floor + heap from central differences of the bilinear
-        surface over one node spacing."""
-        u = np.asarray(u, dtype=float)
-        v = np.asarray(v, dtype=float)
-        hu, hv = 0.5 * self.hu, 0.5 * self.hv
-        gu = (self._bilinear(self._zs, u + hu, v) - self._bilinear(self._zs, u - hu, v)) / (2 * hu)
-        gv = (self._bilinear(self._zs, u, v + hv) - self._bilinear(self._zs, u, v - hv)) / (2 * hv)
+        """(N, 3) unit upward normal of floor + heap: the exact normal of the bilinear cell
+        at (u, v) (its analytic gradient; the normal the ray casts use)."""
+        u = np.atleast_1d(np.asarray(u, dtype=float))
+        v = np.atleast_1d(np.asarray(v, dtype=float))
+        _, gu, gv = self._grid_lookup((u - self.u_start) * (1.0 / self.hu), (v - self.v_start) * (1.0 / self.hv), grad=True)
         nrm = np.column_stack([-gu, -gv, np.ones_like(gu)])
         return nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+
+    def _grid_lookup(self, fi: np.ndarray, fj: np.ndarray, grad: bool = False):
+        """Floor + heap at fractional node coordinates ``fi, fj`` (overwritten), clamped onto
+        the pad ring; with ``grad`` also its u and v derivatives (per metre) in the cell
+        (zero along a clamped axis: the surface is constant beyond the grid)."""
+        if grad:
+            out_i = (fi < 0.0) | (fi > self.NU - 1.000001)
+            out_j = (fj < 0.0) | (fj > self.NV - 1.000001)
+        np.minimum(np.maximum(fi, 0.0, out=fi), self.NU - 1.000001, out=fi)
+        np.minimum(np.maximum(fj, 0.0, out=fj), self.NV - 1.000001, out=fj)
+        i0 = fi.astype(np.intp)
+        j0 = fj.astype(np.intp)
+        fi -= i0
+        fj -= j0
+        flat = self._zs.reshape(-1)
+        k = i0 * self.NV
+        k += j0
+        f00 = flat[k]
+        f01 = flat[k + 1]
+        k += self.NV
+        f10 = flat[k]
+        f11 = flat[k + 1]
+        if grad:
+            a = f10 - f00  # u differences on the two cell edges
+            b = f11 - f01
+            gu = (a + (b - a) * fj) * (1.0 / self.hu)
+            gv = ((f01 - f00) + (b - a) * fi) * (1.0 / self.hv)
+            gu[out_i] = 0.0
+            gv[out_j] = 0.0
+        f10 -= f00
+        f10 *= fi
+        f00 += f10  # top edge
+        f11 -= f01
+        f11 *= fi
+        f01 += f11  # bottom edge
+        f01 -= f00
+        f01 *= fj
+        f00 += f01
+        return (f00, gu, gv) if grad else f00
 
     def cast_rays(self, origins, dirs, max_range_m: float = 30.0, step_m: float = 0.25, n_bisect: int = 6,
                   return_cos: bool = False):
@@ -571,19 +621,20 @@ class SiloWorld:
         the maximum range. That interval is sampled every ``step_m`` for all rays at once
         (one flat array), the first sample below the surface brackets the crossing, then
         ``n_bisect`` bisections and a final secant step locate it (error << 1 mm on the
-        smooth heap). Walls: exact convex-box clipping. Features thinner than ``step_m``
+        smooth heap; fewer bisections with false-position steps were measured to leave
+        errors of several mm at kinks and faces). Walls: exact convex-box clipping. Features thinner than ``step_m``
         seen at grazing incidence can be stepped over: the same limitation as a real
         sensor's footprint, far below the lidar's noise for this scene.
 
         ``return_cos=True`` also returns ``|cos|`` of the incidence angle between the ray and
-        the surface normal at the hit (NaN where nothing is hit): terrain normal from
-        :meth:`terrain_normal`, wall normal of the face hit.
+        the surface normal at the hit (NaN where nothing is hit): the exact normal of the
+        bilinear terrain cell hit, or the wall normal of the face hit.
         """
         O = np.ascontiguousarray(origins, dtype=float).reshape(-1, 3)
         D = np.asarray(dirs, dtype=float).reshape(-1, 3)
-        D = D / np.linalg.norm(D, axis=1, keepdims=True)
+        D = D / np.sqrt(np.einsum("ij,ij->i", D, D))[:, None]
         N = len(O)
-        t_wall, n_wall = self._cast_walls(O, D)
+        t_wall, b_wall, face_wall = self._cast_walls(O, D)
         t_lim = np.minimum(t_wall, max_range_m)
         oz, dz = O[:, 2], D[:, 2]
         # the slab is padded by 1 mm so that even a flat floor (zmin = zmax) brackets its hit
@@ -595,55 +646,80 @@ class SiloWorld:
         t_b = np.minimum(t_b, t_lim)
         rays = np.flatnonzero(t_a < t_b)
         t_hit = np.full(N, np.inf)
+        gu_hit = gv_hit = None
         if len(rays):
             ta, tb = t_a[rays], t_b[rays]
-            ns = np.ceil((tb - ta) / step_m).astype(np.int64) + 1  # samples incl. both ends
-            ns = np.maximum(ns, 2)
+            ns = np.ceil((tb - ta) * (1.0 / step_m)).astype(np.int64) + 1  # samples incl. both ends
+            np.maximum(ns, 2, out=ns)
             dt = (tb - ta) / (ns - 1)
             total = int(ns.sum())
             start = np.cumsum(ns) - ns
-            r_of = np.repeat(np.arange(len(rays)), ns)
-            k = np.arange(total) - np.repeat(start, ns)
-            t = ta[r_of] + k * dt[r_of]
+            # the ray in node units: i(t) = ai + bi t, j(t) = aj + bj t
+            ih, jh = 1.0 / self.hu, 1.0 / self.hv
             Or, Dr = O[rays], D[rays]
-            gap = self._terrain_gap(
-                Or[r_of, 0] + t * Dr[r_of, 0], Or[r_of, 1] + t * Dr[r_of, 1], Or[r_of, 2] + t * Dr[r_of, 2]
-            )
+            ai = (Or[:, 0] - self.u_start) * ih
+            aj = (Or[:, 1] - self.v_start) * jh
+            bi, bj = Dr[:, 0] * ih, Dr[:, 1] * jh
+            az, bz = Or[:, 2], Dr[:, 2]
+            # sample k of a ray is at t = ta + k dt
+            kf = np.arange(total, dtype=float)
+            kf -= np.repeat(start.astype(float), ns)
+            fi = np.repeat(ai + ta * bi, ns)
+            fi += kf * np.repeat(bi * dt, ns)
+            fj = np.repeat(aj + ta * bj, ns)
+            fj += kf * np.repeat(bj * dt, ns)
+            gap = np.repeat(az + ta * bz, ns)
+            gap += kf * np.repeat(bz * dt, ns)
+            gap -= self._grid_lookup(fi, fj)
             below = np.flatnonzero(gap <= 0)
             if len(below):
-                rb = r_of[below]
-                first = np.ones(len(below), dtype=bool)
-                first[1:] = rb[1:] != rb[:-1]
-                s = below[first]  # first sample under the surface, per ray that has one
-                rr = rb[first]
-                at_start = k[s] == 0
-                hi = t[s]
-                lo = np.where(at_start, hi, t[np.maximum(s - 1, 0)])
-                g_lo = np.where(at_start, 0.0, gap[np.maximum(s - 1, 0)])
+                # first sample under the surface of each ray (below is sorted)
+                pos = np.searchsorted(below, start)
+                s = below[np.minimum(pos, len(below) - 1)]
+                has = (pos < len(below)) & (s < start + ns)
+                rr = np.flatnonzero(has)
+                s = s[rr]
+                ks = s - start[rr]
+                at_start = ks == 0
+                dtr = dt[rr]
+                hi = ta[rr] + ks * dtr
+                lo = np.where(at_start, hi, hi - dtr)
                 g_hi = gap[s]
-                o, d = Or[rr], Dr[rr]
+                g_lo = np.where(at_start, 0.0, gap[np.maximum(s - 1, 0)])
+                ai, aj, az, bi, bj, bz = ai[rr], aj[rr], az[rr], bi[rr], bj[rr], bz[rr]
+
+                def gap_at(t):
+                    return az + t * bz - self._grid_lookup(ai + t * bi, aj + t * bj)
+
                 for _ in range(n_bisect):
                     mid = 0.5 * (lo + hi)
-                    g = self._terrain_gap(o[:, 0] + mid * d[:, 0], o[:, 1] + mid * d[:, 1], o[:, 2] + mid * d[:, 2])
+                    g = gap_at(mid)
                     above = g > 0
                     lo = np.where(above, mid, lo)
                     g_lo = np.where(above, g, g_lo)
                     hi = np.where(above, hi, mid)
                     g_hi = np.where(above, g_hi, g)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    f = np.where(g_lo - g_hi > 0, g_lo / (g_lo - g_hi), 0.0)
-                t_hit[rays[rr]] = lo + f * (hi - lo)
+                den = g_lo - g_hi
+                f = np.divide(g_lo, den, out=np.zeros_like(den), where=den > 0)
+                th = lo + f * (hi - lo)
+                t_hit[rays[rr]] = th
+                if return_cos:
+                    _, gu_hit, gv_hit = self._grid_lookup(ai + th * bi, aj + th * bj, grad=True)
+                    hit_rays = rays[rr]
         r = np.minimum(t_hit, t_wall)
         r = np.where(r <= max_range_m, r, np.nan)
         if not return_cos:
             return r
         cos = np.full(N, np.nan)
         wall = np.isfinite(r) & (t_wall <= t_hit)
-        cos[wall] = np.abs((D[wall] * n_wall[wall]).sum(axis=1))
-        ter = np.isfinite(r) & ~wall
-        if ter.any():
-            P = O[ter] + r[ter, None] * D[ter]
-            cos[ter] = np.abs((D[ter] * self.terrain_normal(P[:, 0], P[:, 1])).sum(axis=1))
+        cos[wall] = np.abs((D[wall] * self._wall_normals(b_wall[wall], face_wall[wall])).sum(axis=1))
+        if gu_hit is not None:
+            ter = np.isfinite(r[hit_rays]) & ~wall[hit_rays]
+            hr = hit_rays[ter]
+            gu, gv = gu_hit[ter], gv_hit[ter]
+            Dh = D[hr]
+            # normal (-gu, -gv, 1) / |.|
+            cos[hr] = np.abs(-gu * Dh[:, 0] - gv * Dh[:, 1] + Dh[:, 2]) / np.sqrt(1.0 + gu * gu + gv * gv)
         return r, cos
 
     def silo_from_site(self, xyz) -> np.ndarray:

@@ -167,7 +167,8 @@ def test_wall_slabs_equal_the_general_half_space_clipping():
         D[:500, 0] = 0.0
         D[500:1000, 1] = 0.0
         D /= np.linalg.norm(D, axis=1, keepdims=True)
-        t1, n1 = w._cast_walls(O, D)
+        t1, b1, f1 = w._cast_walls(O, D)
+        n1 = w._wall_normals(b1, f1)
         t0, n0 = w._cast_walls_planes(O, D)
         hit = np.isfinite(t0)
         assert np.array_equal(np.isfinite(t1), hit) and hit.sum() > 1000
