@@ -253,7 +253,7 @@ class Simulation:
         for a, b in spec.outages:
             self.truth.event(self.t0_ns + int(a * 1e9), "corrections", "outage_start", until_s=b)
             self.truth.event(self.t0_ns + int(b * 1e9), "corrections", "outage_end")
-        self._world_traversal = TyreTraversal(4)  # tyre passes on the world's node grid -> compaction
+        self._world_traversal = TyreTraversal(4, self.world.NU * self.world.NV)  # tyre passages on the world's nodes -> compaction
         self._tick = 0
         self._lidar_j = [0] * len(self.lidars)
         self._imu_j = 0
@@ -355,11 +355,15 @@ class Simulation:
     def _update_world(self, tau: float, t_ns: int) -> None:
         self._update_layers(tau, t_ns)
         u, v, psi, steer, speed = self.tractor.pose_silo_at(tau)
-        patches = self.tractor.patches_from(u, v, psi, steer)
-        self.truth.count_passes(patches, u, v, psi, speed)
-        covered = [self.world.nodes_in_rect(p.centre_uv, p.yaw_silo_rad, p.length_m, p.width_m) for p in patches]
-        for new in self._world_traversal.update(covered):
-            self.world.compact_nodes(new)
+        rects = self.tractor.patch_rects(u, v, psi, steer)
+        self.truth.count_passes_rects(rects, u, v, psi, speed)
+        entered = self._world_traversal.update(self.world.nodes_in_rects(*rects))
+        idx = np.sort(np.concatenate(entered))
+        if len(idx) > 1 and np.any(idx[1:] == idx[:-1]):  # entered by two tyres at once: two passages
+            idx, n = np.unique(idx, return_counts=True)
+            self.world.compact_nodes(idx, n)
+        else:
+            self.world.compact_nodes(idx)
         self.truth.tick(t_ns)
 
     def _pose_times_ns(self, T1: int) -> np.ndarray:

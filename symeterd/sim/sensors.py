@@ -254,6 +254,10 @@ class ImuModel:
         self.mag_dist_range_m = float(cfg.sim.imu_mag_disturbance_range_m)
         self.tilt_gain = float(cfg.sim.imu_dynamic_tilt_gain)
         self._acc_lp = np.zeros(2)  # (forward, left) low-passed horizontal acceleration
+        x, y, z = self.r_m
+        self._skew_r = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])  # a @ skew = a x r_m
+        self._att_sigmas = np.array([self.sigma_att, self.sigma_att, self.sigma_head])
+        self._R_G_from_ENU = quat_to_matrix(self.q_G_from_ENU)
 
     def period_ns(self) -> float:
         return 1e9 / self.rate_hz
@@ -273,23 +277,25 @@ class ImuModel:
         d = np.where(left, d_left, d_r)
         return np.where(left, 1.0, -1.0) * self.mag_dist_rad * np.exp(-d / self.mag_dist_range_m)
 
-    def measure_truth(self, t_ns, quat_vs, acc_enu, omega_body, alpha_body, mag_dist_rad=None) -> list[SimImuSample]:
-        """Samples at ``t_ns`` (N,) from vehicle truth: attitude quaternions vehicle -> site (N, 4),
-        origin acceleration (N, 3), body rate and angular acceleration (N, 3)."""
+    def measure_truth(self, t_ns, quat_vs, acc_enu, omega_body, alpha_body, mag_dist_rad=None, *,
+                      rot_vs=None) -> list[SimImuSample]:
+        """Samples at ``t_ns`` (N,) from vehicle truth: attitude quaternions vehicle -> site (N, 4)
+        (``rot_vs``: the same as matrices (N, 3, 3), if known), origin acceleration (N, 3),
+        body rate and angular acceleration (N, 3)."""
         t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
         n = len(t_ns)
         q_vs = np.asarray(quat_vs, dtype=float).reshape(n, 4)
-        R_v = quat_to_matrix(q_vs)
+        R_v = quat_to_matrix(q_vs) if rot_vs is None else np.asarray(rot_vs, dtype=float).reshape(n, 3, 3)
         w = np.asarray(omega_body, dtype=float).reshape(n, 3)
         al = np.asarray(alpha_body, dtype=float).reshape(n, 3)
         r = self.r_m
-        lever = np.cross(al, r) + np.cross(w, np.cross(w, r))
-        f_enu = np.asarray(acc_enu, dtype=float).reshape(n, 3) + np.einsum("nij,nj->ni", R_v, lever)
+        # lever-arm acceleration al x r + w x (w x r) = al x r + w (w.r) - r |w|^2
+        lever = al @ self._skew_r + w * (w @ r)[:, None] - np.multiply.outer((w * w).sum(axis=1), r)
+        f_enu = np.asarray(acc_enu, dtype=float).reshape(n, 3) + (R_v @ lever[:, :, None])[:, :, 0]
         f_enu[:, 2] += GRAVITY_MPS2
-        f_v = np.einsum("nji,nj->ni", R_v, f_enu)  # R_v^T f
-        f_s = f_v @ self.R_m  # R_m^T f_v (row-vector form)
-        w_v = w + np.einsum("nji,j->ni", R_v, self.w_ie_enu)
-        w_s = w_v @ self.R_m
+        # R_m^T R_v^T f (row-vector form); the Earth rate likewise
+        f_s = (f_enu[:, None, :] @ R_v)[:, 0, :] @ self.R_m
+        w_s = (w + self.w_ie_enu @ R_v) @ self.R_m
         rng = self.rng
         dt = self.dt_s
         gb = self.gyro_bias + np.cumsum(rng.standard_normal((n, 3)) * (self.rw_gyro * math.sqrt(dt)), axis=0)
@@ -300,52 +306,64 @@ class ImuModel:
         # orientation output
         q_es = quat_mul(q_vs, self.q_m)
         q_gs = quat_mul(self.q_G_from_ENU, q_es)
-        err = rng.standard_normal((n, 3)) * np.array([self.sigma_att, self.sigma_att, self.sigma_head])
+        err = rng.standard_normal((n, 3)) * self._att_sigmas
         dmag = np.zeros(n) if mag_dist_rad is None else np.asarray(mag_dist_rad, dtype=float).reshape(n)
         # dynamic tilt error: low-passed horizontal acceleration in the heading frame
         yaw = np.arctan2(R_v[:, 1, 0], R_v[:, 0, 0])
         cy, sy = np.cos(yaw), np.sin(yaw)
-        a_h = f_enu[:, :2]
-        a_fl = np.column_stack([a_h[:, 0] * cy + a_h[:, 1] * sy, -a_h[:, 0] * sy + a_h[:, 1] * cy])
+        ax, ay = f_enu[:, 0], f_enu[:, 1]
+        a_f = (ax * cy + ay * sy).tolist()
+        a_l = (-ax * sy + ay * cy).tolist()
         alpha = 1.0 - math.exp(-dt / self.TILT_TAU_S)
-        lp = np.empty((n, 2))
-        acc_lp = self._acc_lp
-        for i in range(n):
-            acc_lp = acc_lp + alpha * (a_fl[i] - acc_lp)
-            lp[i] = acc_lp
-        self._acc_lp = acc_lp
-        e_roll = self.tilt_gain * lp[:, 1] / GRAVITY_MPS2
-        e_pitch = -self.tilt_gain * lp[:, 0] / GRAVITY_MPS2
+        lp_f, lp_l = float(self._acc_lp[0]), float(self._acc_lp[1])
+        e_roll = np.empty(n)
+        e_pitch = np.empty(n)
+        k_t = self.tilt_gain / GRAVITY_MPS2
+        for i in range(n):  # first-order low pass, sample by sample
+            lp_f = lp_f + alpha * (a_f[i] - lp_f)
+            lp_l = lp_l + alpha * (a_l[i] - lp_l)
+            e_roll[i] = k_t * lp_l
+            e_pitch[i] = -k_t * lp_f
+        self._acc_lp = np.array([lp_f, lp_l])
         # rotation vector in ENU (about the heading-frame forward and left axes), then in G
-        rv_enu = np.column_stack([e_roll * cy - e_pitch * sy, e_roll * sy + e_pitch * cy, dmag])
-        rv_g = rv_enu @ quat_to_matrix(self.q_G_from_ENU).T
-        ang = np.linalg.norm(rv_g, axis=1)
+        rv_enu = np.empty((n, 3))
+        rv_enu[:, 0] = e_roll * cy - e_pitch * sy
+        rv_enu[:, 1] = e_roll * sy + e_pitch * cy
+        rv_enu[:, 2] = dmag
+        rv_g = rv_enu @ self._R_G_from_ENU.T
+        ang = np.sqrt((rv_g * rv_g).sum(axis=1))
         half = 0.5 * ang
         with np.errstate(divide="ignore", invalid="ignore"):
             k = np.where(ang > 0, np.sin(half) / ang, 0.5)
-        q_dyn = np.column_stack([np.cos(half), rv_g * k[:, None]])
+        q_dyn = np.empty((n, 4))
+        q_dyn[:, 0] = np.cos(half)
+        q_dyn[:, 1:] = rv_g * k[:, None]
         q_out = quat_mul(q_dyn, quat_mul(euler_to_quat(err[:, 0], err[:, 1], err[:, 2]), q_gs))
-        q_out = q_out / np.linalg.norm(q_out, axis=1, keepdims=True)
-        q_out = np.where(q_out[:, :1] < 0, -q_out, q_out)
-        R_es = quat_to_matrix(q_es)
+        q_out /= np.sqrt((q_out * q_out).sum(axis=1))[:, None]
+        q_out[q_out[:, 0] < 0] *= -1.0
+        R_es = R_v @ self.R_m
         cd, sd = np.cos(-dmag), np.sin(-dmag)
-        m_e = np.column_stack([cd * self.mag_enu[0] - sd * self.mag_enu[1], sd * self.mag_enu[0] + cd * self.mag_enu[1],
-                               np.full(n, self.mag_enu[2])])
-        mag = np.einsum("nji,nj->ni", R_es, m_e) + rng.standard_normal((n, 3)) * self.sigma_mag
-        temp = 25.0 + 3.0 * (1.0 - np.exp(-(t_ns - self.t0_ns) * 1e-9 / 600.0))  # warming up in the cab
+        me = self.mag_enu
+        m_e = np.empty((n, 3))
+        m_e[:, 0] = cd * me[0] - sd * me[1]
+        m_e[:, 1] = sd * me[0] + cd * me[1]
+        m_e[:, 2] = me[2]
+        mag = (m_e[:, None, :] @ R_es)[:, 0, :] + rng.standard_normal((n, 3)) * self.sigma_mag
+        temp = (25.0 + 3.0 * (1.0 - np.exp(-(t_ns - self.t0_ns) * 1e-9 / 600.0))).tolist()  # warming up in the cab
+        t_list = t_ns.tolist()
         return [
-            SimImuSample(t_ns=int(t_ns[i]), acc_mps2=acc[i], gyro_radps=gyro[i], mag=mag[i], quat_nwu_wxyz=q_out[i],
-                         temperature_c=float(temp[i]), status=0)
+            SimImuSample(t_ns=t_list[i], acc_mps2=acc[i], gyro_radps=gyro[i], mag=mag[i], quat_nwu_wxyz=q_out[i],
+                         temperature_c=temp[i], status=0)
             for i in range(n)
         ]
 
     def measure(self, t_ns, t_s, tractor, kin: dict | None = None) -> list[SimImuSample]:
         """Samples at ``t_ns`` (= ``t_s``); ``kin``: the tractor's kinematics there, if known."""
         k = kin if kin is not None else tractor.kinematics(t_s, quat=True)
-        q_vs = k["quat_wxyz"]
-        pos = k["pos_enu"] + np.einsum("nij,j->ni", k["rot"], self.r_m)
+        pos = k["pos_enu"] + k["rot"] @ self.r_m
         dmag = self.mag_disturbance_rad(getattr(tractor, "world", None), pos)
-        return self.measure_truth(t_ns, q_vs, k["acc_enu"], k["omega_body"], k["alpha_body"], mag_dist_rad=dmag)
+        return self.measure_truth(t_ns, k["quat_wxyz"], k["acc_enu"], k["omega_body"], k["alpha_body"], mag_dist_rad=dmag,
+                                  rot_vs=k["rot"])
 
 
 # ---------------------------------------------------------------------- RTK GNSS

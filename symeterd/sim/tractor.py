@@ -630,6 +630,18 @@ class Tractor:
         C = _C
         return float(h[C["u"]]), float(h[C["v"]]), float(h[C["psi"]]), float(h[C["steer"]]), float(h[C["s"]])
 
+    def patch_rects(self, u: float, v: float, psi_silo: float, steer: float):
+        """The four tyre contact rectangles for a rear-axle pose in the silo frame, as arrays:
+        (centres (4, 2), yaws from +u (4,), lengths (4,), widths (4,)); the order of
+        :meth:`patches_from`."""
+        if getattr(self, "_patch_dims", None) is None:
+            tc = self.tc
+            self._patch_dims = (np.array([FRONT_PATCH_LENGTH_M, FRONT_PATCH_LENGTH_M, REAR_PATCH_LENGTH_M, REAR_PATCH_LENGTH_M]),
+                                np.array([tc.front_tyre_width_m, tc.front_tyre_width_m, tc.rear_tyre_width_m, tc.rear_tyre_width_m]))
+        left, right = ackermann_wheel_angles(self.L, self.tc.front_track_m, steer)
+        yaws = np.array([psi_silo + left, psi_silo + right, psi_silo, psi_silo])
+        return self._contacts_uv(u, v, psi_silo), yaws, self._patch_dims[0], self._patch_dims[1]
+
     def patches_from(self, u: float, v: float, psi_silo: float, steer: float, z_ref: float | None = None) -> tuple[TyrePatch, ...]:
         """The four tyre contact patches for a rear-axle pose in the silo frame."""
         tc = self.tc

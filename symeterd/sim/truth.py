@@ -36,25 +36,33 @@ from pathlib import Path
 import numpy as np
 
 from ..geo import SiloGrid
-from .world import SiloWorld, points_in_rect
+from .world import SiloWorld, points_in_rects
 
 #: a layer counts for a cell when it adds at least this much thickness there
 LAYER_MIN_M = 0.01
 
 
 class TyreTraversal:
-    """Rising-edge detector of tyre coverage over a set of grid points (one set per tyre)."""
+    """Rising-edge detector of tyre coverage over a set of grid points (one set per tyre):
+    each point remembers the update in which each tyre last covered it."""
 
-    def __init__(self, n_tyres: int = 4):
-        self._prev = [np.empty(0, dtype=np.int64) for _ in range(n_tyres)]
+    def __init__(self, n_tyres: int = 4, n_points: int = 0):
+        self._seen = [np.full(n_points, -2, dtype=np.int64) for _ in range(n_tyres)]
+        self._k = 0
 
     def update(self, covered: list[np.ndarray]) -> list[np.ndarray]:
-        """``covered[i]``: flat indices under tyre i now -> those that tyre i just entered."""
+        """``covered[i]``: flat indices under tyre i now (no repeats) -> those that tyre i
+        just entered (not covered by it in the previous update)."""
         out = []
+        k = self._k
         for i, cov in enumerate(covered):
-            cov = np.unique(cov)
-            out.append(np.setdiff1d(cov, self._prev[i], assume_unique=True))
-            self._prev[i] = cov
+            cov = np.asarray(cov, dtype=np.int64)
+            seen = self._seen[i]
+            if len(cov) and int(cov.max()) >= len(seen):
+                seen = self._seen[i] = np.concatenate([seen, np.full(int(cov.max()) + 1 - len(seen), -2, dtype=np.int64)])
+            out.append(cov[seen[cov] != k - 1])
+            seen[cov] = k
+        self._k = k + 1
         return out
 
 
@@ -156,16 +164,27 @@ class Truth(_Queries):
     # ------------------------------------------------------------------ updates (simulator)
 
     def covered_cells(self, patches) -> np.ndarray:
+        return self.covered_cells_rects(np.array([p.centre_uv for p in patches]), [p.yaw_silo_rad for p in patches],
+                                        [p.length_m for p in patches], [p.width_m for p in patches])
+
+    def covered_cells_rects(self, centres_uv, yaws_rad, lengths_m, widths_m) -> np.ndarray:
+        """Cells under the tyre rectangles (silo frame). A cell under two tyres appears twice,
+        which the pass counter takes as one (its updates are per-index assignments)."""
         g = self.grid
-        parts = [
-            points_in_rect(p.centre_uv, p.yaw_silo_rad, p.length_m, p.width_m,
-                           g.u0_m + 0.5 * g.cell_m, g.cell_m, g.nu, g.v0_m + 0.5 * g.cell_m, g.cell_m, g.nv)
-            for p in patches
-        ]
-        return np.unique(np.concatenate(parts)) if parts else np.empty(0, dtype=np.int64)
+        if len(centres_uv) == 0:
+            return np.empty(0, dtype=np.int64)
+        return np.concatenate(points_in_rects(centres_uv, yaws_rad, lengths_m, widths_m,
+                                              g.u0_m + 0.5 * g.cell_m, g.cell_m, g.nu, g.v0_m + 0.5 * g.cell_m, g.cell_m, g.nv))
 
     def count_passes(self, patches, u: float, v: float, psi_silo: float, speed_mps: float) -> None:
-        new = self._pc.update(u, v, psi_silo, speed_mps, self.covered_cells(patches))
+        self._count(self.covered_cells(patches), u, v, psi_silo, speed_mps)
+
+    def count_passes_rects(self, rects, u: float, v: float, psi_silo: float, speed_mps: float) -> None:
+        """:meth:`count_passes` from (centres, yaws, lengths, widths) of the tyre patches."""
+        self._count(self.covered_cells_rects(*rects), u, v, psi_silo, speed_mps)
+
+    def _count(self, cells, u, v, psi_silo, speed_mps) -> None:
+        new = self._pc.update(u, v, psi_silo, speed_mps, cells)
         self.passes_since_layer.reshape(-1)[new] += 1
 
     def record_poses(self, t_ns, pos_enu, quat_wxyz, vel_enu, speed_mps, steer_rad) -> None:

@@ -72,26 +72,46 @@ def points_in_rect(
 ) -> np.ndarray:
     """Flat indices ``ix * ny + iy`` of the grid points ``(x0 + ix dx, y0 + iy dy)`` inside a
     rectangle (centre, long axis at ``yaw_rad``, length along it, width across it)."""
-    cx, cy = float(centre_xy[0]), float(centre_xy[1])
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    hl, hw = 0.5 * length_m, 0.5 * width_m
-    ex = abs(c) * hl + abs(s) * hw  # half extents of the bounding box
-    ey = abs(s) * hl + abs(c) * hw
-    i0 = max(0, int(math.ceil((cx - ex - x0) / dx)))
-    i1 = min(nx - 1, int(math.floor((cx + ex - x0) / dx)))
-    j0 = max(0, int(math.ceil((cy - ey - y0) / dy)))
-    j1 = min(ny - 1, int(math.floor((cy + ey - y0) / dy)))
-    if i1 < i0 or j1 < j0:
-        return np.empty(0, dtype=np.int64)
-    ix = np.arange(i0, i1 + 1)
-    iy = np.arange(j0, j1 + 1)
-    px = (x0 + ix * dx - cx)[:, None]
-    py = (y0 + iy * dy - cy)[None, :]
-    along = px * c + py * s
-    across = -px * s + py * c
-    inside = (np.abs(along) <= hl) & (np.abs(across) <= hw)
-    ii, jj = np.nonzero(inside)
-    return (ix[ii] * ny + iy[jj]).astype(np.int64)
+    return points_in_rects(np.reshape(centre_xy, (1, 2)), [yaw_rad], [length_m], [width_m], x0, dx, nx, y0, dy, ny)[0]
+
+
+def points_in_rects(
+    centres_xy, yaws_rad, lengths_m, widths_m,
+    x0: float, dx: float, nx: int, y0: float, dy: float, ny: int,
+    *, i_range: tuple[int, int] | None = None, j_range: tuple[int, int] | None = None,
+) -> list[np.ndarray]:
+    """:func:`points_in_rect` for P rectangles at once (one window per rectangle, all the
+    size of the largest); ``i_range``/``j_range`` (first, last) restrict the grid indices."""
+    cx = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
+    P = len(cx)
+    yaw = np.asarray(yaws_rad, dtype=float)
+    hl = 0.5 * np.asarray(lengths_m, dtype=float)
+    hw = 0.5 * np.asarray(widths_m, dtype=float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    ex = np.abs(c) * hl + np.abs(s) * hw  # half extents of the bounding boxes
+    ey = np.abs(s) * hl + np.abs(c) * hw
+    ilo, ihi = i_range if i_range is not None else (0, nx - 1)
+    jlo, jhi = j_range if j_range is not None else (0, ny - 1)
+    i0 = np.maximum(ilo, np.ceil((cx[:, 0] - ex - x0) / dx).astype(np.int64))
+    i1 = np.minimum(ihi, np.floor((cx[:, 0] + ex - x0) / dx).astype(np.int64))
+    j0 = np.maximum(jlo, np.ceil((cx[:, 1] - ey - y0) / dy).astype(np.int64))
+    j1 = np.minimum(jhi, np.floor((cx[:, 1] + ey - y0) / dy).astype(np.int64))
+    ni = int((i1 - i0).max()) + 1
+    nj = int((j1 - j0).max()) + 1
+    if ni <= 0 or nj <= 0:
+        return [np.empty(0, dtype=np.int64) for _ in range(P)]
+    ix = i0[:, None] + np.arange(ni)  # (P, ni)
+    iy = j0[:, None] + np.arange(nj)  # (P, nj)
+    px = (x0 + ix * dx - cx[:, :1])[:, :, None]
+    py = (y0 + iy * dy - cx[:, 1:])[:, None, :]
+    cc, ss = c[:, None, None], s[:, None, None]
+    inside = np.abs(px * cc + py * ss) <= hl[:, None, None]
+    inside &= np.abs(-px * ss + py * cc) <= hw[:, None, None]
+    inside &= (ix <= i1[:, None])[:, :, None]
+    inside &= (iy <= j1[:, None])[:, None, :]
+    pp, a, b = np.nonzero(inside)
+    flat = ix[pp, a] * ny + iy[pp, b]
+    return np.split(flat, np.cumsum(np.bincount(pp, minlength=P))[:-1])
 
 
 @dataclass(frozen=True)
@@ -341,13 +361,14 @@ class SiloWorld:
         return removed
 
     def compact_nodes(self, flat_idx: np.ndarray, passes: int = 1) -> None:
-        """Apply ``passes`` tyre passes to the nodes ``flat_idx`` (flat indices into (NU, NV))."""
+        """Apply ``passes`` tyre passes (a number, or one per node) to the nodes ``flat_idx``
+        (flat indices into (NU, NV), no repeats)."""
         if len(flat_idx) == 0:
             return
         th = self.thick.reshape(-1)
         m = self.mass.reshape(-1)
         hf = m[flat_idx] / self.rho_f
-        th[flat_idx] = hf + (1.0 - self.k_pass) ** passes * (th[flat_idx] - hf)
+        th[flat_idx] = hf + (1.0 - self.k_pass) ** np.asarray(passes) * (th[flat_idx] - hf)
         self._zs.reshape(-1)[flat_idx] = th[flat_idx] + self._floor_nodes[flat_idx // self.NV]
         self.revision += 1
         # zmax stays a valid upper bound: compaction only lowers the surface
@@ -360,10 +381,12 @@ class SiloWorld:
 
     def nodes_in_rect(self, centre_uv, yaw_rad: float, length_m: float, width_m: float) -> np.ndarray:
         """Flat indices of interior heap nodes inside a rectangle (silo frame, yaw from +u)."""
-        idx = points_in_rect(centre_uv, yaw_rad, length_m, width_m, self.u_start, self.hu, self.NU, self.v_start, self.hv, self.NV)
-        iu, iv = idx // self.NV, idx % self.NV
-        keep = (iu > 0) & (iu < self.NU - 1) & (iv > 0) & (iv < self.NV - 1)
-        return idx[keep]
+        return self.nodes_in_rects(np.reshape(centre_uv, (1, 2)), [yaw_rad], [length_m], [width_m])[0]
+
+    def nodes_in_rects(self, centres_uv, yaws_rad, lengths_m, widths_m) -> list[np.ndarray]:
+        """:meth:`nodes_in_rect` for several rectangles (the tyre patches) at once."""
+        return points_in_rects(centres_uv, yaws_rad, lengths_m, widths_m, self.u_start, self.hu, self.NU,
+                               self.v_start, self.hv, self.NV, i_range=(1, self.NU - 2), j_range=(1, self.NV - 2))
 
     def _update_bounds(self) -> None:
         # floor + heap on the nodes: the floor is linear in u between nodes (its kinks at 0 and
