@@ -2,7 +2,10 @@
 them through the drivers' codecs (SCIP scan blocks, Xsens MTData frames, NMEA sentences),
 no pacing and no I/O; lidar rays cast per second; peak RSS. Last line: one JSON object.
 
-``--seconds 3600 --scenario filling-day`` is the one-hour filling day (target: < 6 min).
+``--seconds 3600 --scenario filling-day`` is the one-hour filling day (target: < 6 min): runs
+of 3600 s or more report the measured ``one_hour_minutes`` (wall) and ``one_hour_minutes_cpu``,
+shorter ones the extrapolations ``one_hour_minutes_est`` / ``_est_cpu``. Pin it to one core
+for the one-core figure: ``taskset -c 0 python bench/sim.py``.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import time
 
@@ -71,28 +75,34 @@ def main() -> None:
     sim = Simulation(cfg, args.seed, scenario=args.scenario)
     enc = Encoder(sim.cfg)
     n = {"lidar": 0, "imu": 0, "gnss": 0}
+    load_start = os.getloadavg()
     t_wall = time.perf_counter()
     cpu0 = time.process_time()
     step_ns = 100_000_000
     t = sim.t0_ns
     end = sim.t0_ns + int(args.seconds * 1e9)
+    hour_ns = sim.t0_ns + 3600 * 1_000_000_000
+    hour = None  # (wall, cpu) seconds when the first simulated hour was done
     while t < end:
         t = min(t + step_ns, end)
         for m in sim.step_until(t):
             key = "lidar" if isinstance(m, SimLidarScan) else ("imu" if isinstance(m, SimImuSample) else "gnss")
             n[key] += 1
             enc.encode(m)
+        if hour is None and t >= hour_ns:
+            hour = (time.perf_counter() - t_wall, time.process_time() - cpu0)
     wall = time.perf_counter() - t_wall
     cpu = time.process_time() - cpu0
 
-    # ray casting alone: the beams of one scan from the current pose, repeated
+    # ray casting alone: the beams of one scan from the current pose, repeated (CPU time;
+    # without the previous scan's ranges as a guess, i.e. the full march)
     k = sim.tractor.kinematics(sim.lidar.beam_times_s(sim.sim_s(end) - 0.03))
     o, d = sim.lidar.rays_site(k["pos_enu"], k["rot"])
     reps = 200
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(reps):
         sim.world.cast_rays_site(o, d, 30.0, return_cos=True)
-    cast_s = (time.perf_counter() - t0) / reps
+    cast_s = (time.process_time() - t0) / reps
 
     out = {
         "bench": "sim",
@@ -110,9 +120,17 @@ def main() -> None:
         "true_mass_t": round(sim.truth.mass_kg() / 1000, 3),
         "max_passes": int(np.max(sim.truth.passes)),
         "truth_poses": int(len(sim.truth.pose_history()["t_ns"])),
-        "one_hour_minutes_est": round(3600.0 / (args.seconds / wall) / 60.0, 2) if wall > 0 else math.nan,
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+        "loadavg_start": round(load_start[0], 2),
+        "loadavg_end": round(os.getloadavg()[0], 2),
+        "cpu_affinity": sorted(os.sched_getaffinity(0)),
     }
+    if hour is not None:  # measured: the first simulated hour
+        out["one_hour_minutes"] = round(hour[0] / 60.0, 2)
+        out["one_hour_minutes_cpu"] = round(hour[1] / 60.0, 2)
+    else:  # extrapolated from a shorter run
+        out["one_hour_minutes_est"] = round(3600.0 * wall / args.seconds / 60.0, 2) if wall > 0 else math.nan
+        out["one_hour_minutes_est_cpu"] = round(3600.0 * cpu / args.seconds / 60.0, 2) if cpu > 0 else math.nan
     print(json.dumps(out))
 
 

@@ -35,6 +35,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from ..config import Config
 from ..drivers import mt, xsens
 from ..messages import Severity
@@ -249,6 +251,7 @@ async def run_demo(cfg: Config, *, headless: bool, duration_s: float | None = No
             summary = await _summary(daemon, sim, runner, duration_s, time.monotonic() - wall0)
             data.mkdir(parents=True, exist_ok=True)
             summary["truth"] = str(sim.save_truth(data / "truth.npz", session_id=summary["session_id"]))
+            summary["map"] = _save_map(daemon.map_snapshot(), data / "map.npz")
             return summary
         run_task = asyncio.create_task(runner.run(duration_s))
         stop_task = asyncio.create_task(daemon._stop.wait())
@@ -259,6 +262,16 @@ async def run_demo(cfg: Config, *, headless: bool, duration_s: float | None = No
     finally:
         await daemon.shutdown()
         await devices.stop()
+
+
+def _save_map(snap, path: Path) -> str | None:
+    """The daemon's final map (heights, points and passes per cell, on the truth's grid) next
+    to ``truth.npz``, so a run can be scored cell by cell."""
+    if snap is None:
+        return None
+    np.savez_compressed(path, t_ns=np.int64(snap.t_ns), height_m=snap.height_m, variance_m2=snap.variance_m2,
+                        count=snap.count, passes=snap.passes, last_seen_ns=snap.last_seen_ns)
+    return str(path)
 
 
 async def _summary(daemon, sim: Simulation, runner: SimRunner, duration_s: float, wall_s: float) -> dict:
@@ -298,6 +311,9 @@ async def _summary(daemon, sim: Simulation, runner: SimRunner, duration_s: float
         "scans_by_lidar": {n: d.status()["counters"].get("scans", 0) for n, d in daemon.lidars.items()},
         "gnss_quality_counts": {str(q): n for q, n in sorted(runner.devices.gnss_qualities.items())},
         "rtcm_frames": daemon.counts.get("rtcm_frames", 0),
+        # where IMU samples went (fake -> pty -> driver), to tell a lost frame from a reopen
+        "imu_link": {"sent": runner.devices.imu.stats["samples_sent"], "dropped": runner.devices.imu.stats["frames_dropped"],
+                     **{k: daemon.imu.status()["counters"].get(k, 0) for k in ("samples", "gaps", "stalls", "reconnects", "resyncs")}},
         "truth_mass_kg": round(float(sim.truth.mass_kg()), 1),
         "truth_max_passes": int(sim.truth.passes.max()),
         "events": len(daemon.events),

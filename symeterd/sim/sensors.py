@@ -81,6 +81,7 @@ class LidarModel:
         self.angles_rad = (np.arange(self.N_STEPS) - self.FRONT_STEP) * (2 * math.pi / self.STEPS_PER_REV)
         d_s = np.column_stack([np.cos(self.angles_rad), np.sin(self.angles_rad), np.zeros(self.N_STEPS)])
         self.dirs_vehicle = d_s @ self.R_m.T
+        self._beam_cos_sin = (np.cos(self.angles_rad)[:, None], np.sin(self.angles_rad)[:, None])
 
     @property
     def sweep_ns(self) -> int:
@@ -106,25 +107,31 @@ class LidarModel:
         return self._scan_from_ranges(t_ns, r, cos)
 
     def _scan_from_ranges(self, t_ns: int, r: np.ndarray, cos: np.ndarray) -> SimLidarScan:
-        """True ranges and incidence cosines of one scan -> the measured scan (the random
-        draws of one scan, always in the same order and number)."""
+        """True ranges and incidence cosines of one scan -> the measured scan."""
+        return self._scans_from_ranges([t_ns], r.reshape(1, -1), cos.reshape(1, -1))[0]
+
+    def _scans_from_ranges(self, t_ns, r: np.ndarray, cos: np.ndarray) -> list[SimLidarScan]:
+        """True ranges and incidence cosines (n, N_STEPS) of n scans -> the measured scans. The
+        random draws of each scan are always the same in order and number (noise, dust
+        chance, dust range, intensity noise), scan after scan."""
         rng = self.rng
-        noise = rng.standard_normal(self.N_STEPS) * np.where(r > self.NEAR_LIMIT_M, self.sigma_far_m, self.sigma_m)
-        dust_u = rng.random(self.N_STEPS)
-        dust_r = rng.uniform(0.3, 5.0, self.N_STEPS)
-        hit = ~np.isnan(r)
+        n, N = r.shape
+        draws = [(rng.standard_normal(N), rng.random(N), rng.uniform(0.3, 5.0, N), rng.standard_normal(N)) for _ in range(n)]
+        z, dust_u, dust_r, z_int = (np.array(x) for x in zip(*draws))
+        hit = r == r  # not NaN
         grazing = hit & (cos < self.cos_grazing)
-        self.grazing_rejected += int(grazing.sum())
+        self.grazing_rejected += int(np.count_nonzero(grazing))
         hit &= ~grazing
-        meas = np.where(hit, r + noise, np.inf)
-        dust = dust_u < self.dust_prob
-        self.dust_returns += int((dust & (dust_r < meas)).sum())
-        meas = np.where(dust & (dust_r < meas), dust_r, meas)
-        valid = np.isfinite(meas) & (meas <= self.MAX_RANGE_M)
-        mm = np.where(valid, np.maximum(np.rint(np.where(valid, meas, 0.0) * 1000.0), self.DMIN_MM), self.NO_OBJECT)
-        inten = np.where(valid, 1500.0 + 6000.0 * np.exp(-np.where(valid, meas, 0.0) / 10.0) + 80.0 * rng.standard_normal(self.N_STEPS), 0.0)
-        return SimLidarScan(t_ns=int(t_ns), range_mm=mm.astype(np.int32), intensity=np.maximum(inten, 0).astype(np.int32),
-                            lidar=self.name)
+        meas = np.where(hit, r + z * np.where(r > self.NEAR_LIMIT_M, self.sigma_far_m, self.sigma_m), np.inf)
+        dust = (dust_u < self.dust_prob) & (dust_r < meas)
+        self.dust_returns += int(np.count_nonzero(dust))
+        meas[dust] = dust_r[dust]
+        valid = meas <= self.MAX_RANGE_M  # inf (no return) is not
+        m0 = np.where(valid, meas, 0.0)
+        mm = np.where(valid, np.maximum(np.rint(m0 * 1000.0), self.DMIN_MM), self.NO_OBJECT).astype(np.int32)
+        inten = np.where(valid, 1500.0 + 6000.0 * np.exp(-m0 / 10.0) + 80.0 * z_int, 0.0)
+        inten = np.maximum(inten, 0).astype(np.int32)
+        return [SimLidarScan(t_ns=int(t_ns[i]), range_mm=mm[i], intensity=inten[i], lidar=self.name) for i in range(n)]
 
     def beam_poses(self, t_s: float, tractor, n_knots: int = 12) -> tuple[np.ndarray, np.ndarray]:
         """Vehicle pose at every beam's time: the truth at ``n_knots`` instants across the
@@ -143,8 +150,7 @@ class LidarModel:
 
     def measure(self, t_ns: int, t_s: float, tractor, world) -> SimLidarScan:
         """Scan whose step 0 is at ``t_ns`` (= simulation time ``t_s``)."""
-        pos, rot = self.beam_poses(t_s, tractor)
-        return self.measure_poses(t_ns, pos, rot, world)
+        return self.measure_many([t_ns], [t_s], tractor, world)[0]
 
     def knot_times_s(self, t_s, n_knots: int = 12) -> np.ndarray:
         """The pose knots of :meth:`measure_many` for the scans whose step 0 is at ``t_s``."""
@@ -152,29 +158,56 @@ class LidarModel:
         span = (self.N_STEPS - 1) * self.step_s
         return (t_s[:, None] + np.linspace(0.0, span, n_knots)[None, :]).reshape(-1)
 
+    def _knot_weights(self, n_knots: int) -> np.ndarray:
+        """(N_STEPS, n_knots): linear interpolation weights of each beam's time between the
+        sweep's knots."""
+        cache = self.__dict__.setdefault("_weights", {})
+        if n_knots not in cache:
+            span = (self.N_STEPS - 1) * self.step_s
+            x = np.arange(self.N_STEPS) * self.step_s * ((n_knots - 1) / span)
+            i0 = np.minimum(x.astype(np.intp), n_knots - 2)
+            f = x - i0
+            W = np.zeros((self.N_STEPS, n_knots))
+            rows = np.arange(self.N_STEPS)
+            W[rows, i0] = 1.0 - f
+            W[rows, i0 + 1] += f
+            cache[n_knots] = W
+        return cache[n_knots]
+
     def measure_many(self, t_ns, t_s, tractor, world, n_knots: int = 12, kin: dict | None = None) -> list[SimLidarScan]:
         """The scans whose step 0 is at ``t_ns[i]`` (= ``t_s[i]``), all against the same world:
         one pose query and one ray cast for all their beams (the per-call overhead dominates
-        at 1081 rays). Each scan equals :meth:`measure`'s, random draws in scan order.
-        ``kin``: the tractor's kinematics at :meth:`knot_times_s` (``t_s`` then unused)."""
+        at 1081 rays). ``kin``: the tractor's kinematics at :meth:`knot_times_s` (``t_s``
+        then unused).
+
+        Each beam is cast from the pose at its own time: the truth at ``n_knots`` instants
+        across the sweep (1.7 ms apart), linearly interpolated (error far below a micrometre
+        / microradian: the fastest motion, the 27 Hz engine vibration of a few um, is sampled
+        20 times per period). The interpolation is linear in the rotation, so it is applied
+        to the lidar origin and its x and y axes at the knots (in the silo frame), and a
+        beam's direction is ``cos a_i x(t_i) + sin a_i y(t_i)``."""
         n = len(t_ns)
         if n == 0:
             return []
-        span = (self.N_STEPS - 1) * self.step_s
         k = kin if kin is not None else tractor.kinematics(self.knot_times_s(t_s, n_knots))
-        x = np.arange(self.N_STEPS) * self.step_s * ((n_knots - 1) / span)
-        i0 = np.minimum(x.astype(np.intp), n_knots - 2)
-        f = (x - i0)[None, :]
-        base = (np.arange(n) * n_knots)[:, None]
-        ia, ib = (base + i0[None, :]).reshape(-1), (base + i0[None, :] + 1).reshape(-1)
-        fw = np.broadcast_to(f, (n, self.N_STEPS)).reshape(-1)
-        pos = k["pos_enu"][ia] * (1 - fw)[:, None] + k["pos_enu"][ib] * fw[:, None]
-        rot = k["rot"][ia] * (1 - fw)[:, None, None] + k["rot"][ib] * fw[:, None, None]
-        origins = pos + rot @ self.r_m
-        dirs = np.einsum("nij,nj->ni", rot, np.tile(self.dirs_vehicle, (n, 1)))
-        r, cos = world.cast_rays_site(origins, dirs, self.MAX_RANGE_M, return_cos=True)
+        R = k["rot"]
+        G = np.empty((len(R), 3, 3))  # per knot: lidar origin, x axis, y axis (site frame)
+        G[:, 0] = k["pos_enu"] + R @ self.r_m
+        G[:, 1] = R @ self.R_m[:, 0]
+        G[:, 2] = R @ self.R_m[:, 1]
+        G = world.silo_from_site(G).reshape(n, n_knots, 9)
+        B = self._knot_weights(n_knots) @ G  # (n, N_STEPS, 9)
+        origins = B[:, :, 0:3].reshape(-1, 3)
+        ca, sa = self._beam_cos_sin
+        dirs = (B[:, :, 3:6] * ca + B[:, :, 6:9] * sa).reshape(-1, 3)
+        # the previous scan's true ranges tell the march where to look first (speed only:
+        # the ranges do not depend on it)
+        last = getattr(self, "_last_true_m", None)
+        guess = np.tile(last, n) if last is not None else None
+        r, cos = world.cast_rays(origins, dirs, self.MAX_RANGE_M, return_cos=True, t_guess=guess)
         r, cos = r.reshape(n, -1), cos.reshape(n, -1)
-        return [self._scan_from_ranges(int(t_ns[i]), r[i], cos[i]) for i in range(n)]
+        self._last_true_m = r[-1]
+        return self._scans_from_ranges(t_ns, r, cos)
 
 
 # ---------------------------------------------------------------------- Xsens MTi-28A

@@ -626,7 +626,14 @@ class Tractor:
     def pose_silo_at(self, t_s: float) -> tuple[float, float, float, float, float]:
         """(u, v, psi_silo, steer, signed speed) of the rear axle at ``t_s`` from the history
         (no vibration: what the tyres do)."""
-        h = self._interp([t_s])[0]
+        h = self._hist
+        x = (t_s - h[0, 0]) / DT_S
+        if not 0.0 <= x <= self._n - 1 or t_s > self.t + 1e-9:
+            h = self._interp([t_s])[0]
+        else:
+            i = min(int(x), self._n - 2)
+            f = x - i
+            h = h[i] if f == 0.0 else h[i] * (1.0 - f) + h[i + 1] * f
         C = _C
         return float(h[C["u"]]), float(h[C["v"]]), float(h[C["psi"]]), float(h[C["steer"]]), float(h[C["s"]])
 

@@ -62,6 +62,8 @@ HEAP_TOE_U_M = 1.0
 #: Loose (freshly laid) density as a fraction of the packed density rho_f.
 LOOSE_DENSITY_FRACTION = 0.5
 _PLANES_PER_BOX = 5
+#: Node rows per band of the ray casts' height bound along u (0.5 m at 5 cm).
+U_BAND_NODES = 10
 #: Fraction k of the loose excess removed by one tyre pass.
 COMPACTION_PER_PASS = 0.35
 
@@ -394,6 +396,19 @@ class SiloWorld:
         # clamped at its edges, is exactly floor + heap everywhere
         self._zs = self.thick + self._floor_nodes[:, None]
         self.zmax = max(float(self._zs.max()), self._floor_max)
+        # the highest surface in each band of U_BAND_NODES rows (all v), as a sparse table
+        # for range maxima: row l holds the max over 2^l bands from each band. Compaction only
+        # lowers the surface, so the table stays an upper bound until the next rebuild.
+        nb = -(-self.NU // U_BAND_NODES)
+        zb = np.full(nb * U_BAND_NODES, -np.inf)
+        zb[:self.NU] = self._zs.max(axis=1)
+        table = [zb.reshape(nb, U_BAND_NODES).max(axis=1)]
+        while (1 << len(table)) <= nb:
+            prev, h = table[-1], 1 << (len(table) - 1)
+            nxt = prev.copy()
+            nxt[:nb - h] = np.maximum(prev[:nb - h], prev[h:])
+            table.append(nxt)
+        self._band_max = np.array(table)
         self.revision = getattr(self, "revision", 0) + 1  # bumped on every change of the surface
 
     # ------------------------------------------------------------------ queries
@@ -633,8 +648,48 @@ class SiloWorld:
         f00 += f01
         return (f00, gu, gv) if grad else f00
 
+    def _u_range_top(self, i0, i1) -> np.ndarray:
+        """Upper bound of floor + heap over all v between the fractional node rows ``i0`` and
+        ``i1`` (per ray; rows beyond the grid clamp to its edge rows, as the lookups do)."""
+        nb = self._band_max.shape[1]
+        f = 1.0 / U_BAND_NODES
+        a = np.clip((np.minimum(i0, i1) * f).astype(np.int64), 0, nb - 1)
+        b = np.clip((np.maximum(i0, i1) * f).astype(np.int64), 0, nb - 1)
+        lev = np.frexp((b - a + 1).astype(float))[1] - 1  # floor(log2(number of bands))
+        return np.maximum(self._band_max[lev, a], self._band_max[lev, b - (1 << lev) + 1])
+
+    def _march(self, ray, ta, dt, k0, k1):
+        """Samples ``k0 <= k < k1`` (t = ta + k dt) of each ray, all in one flat array; for each
+        ray with a sample under the surface, the first: (ray index, k, gap there, gap at
+        k - 1 or NaN when that sample is not in this march)."""
+        (ai, aj, az), (bi, bj, bz) = ray
+        n = k1 - k0
+        total = int(n.sum())
+        start = np.cumsum(n) - n
+        kf = np.arange(total, dtype=float)
+        kf -= np.repeat((start - k0).astype(float), n)  # the sample's k along its ray
+        fi = np.repeat(ai + ta * bi, n)
+        fi += kf * np.repeat(bi * dt, n)
+        fj = np.repeat(aj + ta * bj, n)
+        fj += kf * np.repeat(bj * dt, n)
+        gap = np.repeat(az + ta * bz, n)
+        gap += kf * np.repeat(bz * dt, n)
+        gap -= self._grid_lookup(fi, fj)
+        below = np.flatnonzero(gap <= 0)
+        if not len(below):
+            e = np.empty(0)
+            return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.int64), e, e
+        # first sample under the surface of each ray (below is sorted)
+        pos = np.searchsorted(below, start)
+        s = below[np.minimum(pos, len(below) - 1)]
+        rr = np.flatnonzero((pos < len(below)) & (s < start + n))
+        s = s[rr]
+        first = s == start[rr]
+        g_lo = np.where(first, np.nan, gap[np.maximum(s - 1, 0)])
+        return rr, s - start[rr] + k0[rr], gap[s], g_lo
+
     def cast_rays(self, origins, dirs, max_range_m: float = 30.0, step_m: float = 0.25, n_bisect: int = 6,
-                  return_cos: bool = False):
+                  return_cos: bool = False, t_guess=None):
         """Ranges (m) from ``origins`` (N, 3) along ``dirs`` (N, 3) in the silo frame to the
         first surface (floor, heap, walls); NaN where nothing is hit within ``max_range_m``.
 
@@ -648,6 +703,12 @@ class SiloWorld:
         errors of several mm at kinks and faces). Walls: exact convex-box clipping. Features thinner than ``step_m``
         seen at grazing incidence can be stepped over: the same limitation as a real
         sensor's footprint, far below the lidar's noise for this scene.
+
+        ``t_guess`` (N,), optional: where each ray is expected to hit (e.g. the same beam in
+        the previous scan; NaN: no idea). The march then first runs to a little beyond it and
+        continues only for the rays without a crossing there: the samples are the same, so
+        the result is too (any guess gives the same result), but the samples behind an
+        early hit are skipped.
 
         ``return_cos=True`` also returns ``|cos|`` of the incidence angle between the ray and
         the surface normal at the hit (NaN where nothing is hit): the exact normal of the
@@ -675,41 +736,43 @@ class SiloWorld:
             ns = np.ceil((tb - ta) * (1.0 / step_m)).astype(np.int64) + 1  # samples incl. both ends
             np.maximum(ns, 2, out=ns)
             dt = (tb - ta) / (ns - 1)
-            total = int(ns.sum())
-            start = np.cumsum(ns) - ns
             # the ray in node units: i(t) = ai + bi t, j(t) = aj + bj t
             ih, jh = 1.0 / self.hu, 1.0 / self.hv
             Or, Dr = O[rays], D[rays]
-            ai = (Or[:, 0] - self.u_start) * ih
-            aj = (Or[:, 1] - self.v_start) * jh
-            bi, bj = Dr[:, 0] * ih, Dr[:, 1] * jh
-            az, bz = Or[:, 2], Dr[:, 2]
-            # sample k of a ray is at t = ta + k dt
-            kf = np.arange(total, dtype=float)
-            kf -= np.repeat(start.astype(float), ns)
-            fi = np.repeat(ai + ta * bi, ns)
-            fi += kf * np.repeat(bi * dt, ns)
-            fj = np.repeat(aj + ta * bj, ns)
-            fj += kf * np.repeat(bj * dt, ns)
-            gap = np.repeat(az + ta * bz, ns)
-            gap += kf * np.repeat(bz * dt, ns)
-            gap -= self._grid_lookup(fi, fj)
-            below = np.flatnonzero(gap <= 0)
-            if len(below):
-                # first sample under the surface of each ray (below is sorted)
-                pos = np.searchsorted(below, start)
-                s = below[np.minimum(pos, len(below) - 1)]
-                has = (pos < len(below)) & (s < start + ns)
-                rr = np.flatnonzero(has)
-                s = s[rr]
-                ks = s - start[rr]
+            ray = (((Or[:, 0] - self.u_start) * ih, (Or[:, 1] - self.v_start) * jh, Or[:, 2]),
+                   (Dr[:, 0] * ih, Dr[:, 1] * jh, Dr[:, 2]))
+            k_end = ns
+            if t_guess is not None:
+                # march first to a little beyond the guess, the rest only for rays not hit yet
+                g = np.asarray(t_guess, dtype=float).reshape(-1)[rays]
+                with np.errstate(invalid="ignore"):
+                    kg = np.ceil((1.1 * g + 0.5 - ta) / dt) + 2
+                k_end = np.where(kg < ns, np.maximum(kg, 2), ns).astype(np.int64)
+            # skip the samples above the highest surface along the u range marched: they
+            # are above the surface (same samples, fewer evaluated)
+            (ai, _, az), (bi, _, bz) = ray
+            t_e = ta + (k_end - 1) * dt
+            top = self._u_range_top(ai + ta * bi, ai + t_e * bi) + 1e-3
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_top = np.where(az + ta * bz > top, np.where(bz < 0, (az - top) / -bz, np.inf), ta)
+            k0 = np.clip(np.floor((t_top - ta) / dt), 0, k_end - 1).astype(np.int64)
+            rr, ks, g_hi, g_lo = self._march(ray, ta, dt, k0, k_end)
+            if t_guess is not None:
+                hit = np.zeros(len(rays), dtype=bool)
+                hit[rr] = True
+                rest = np.flatnonzero(~hit & (k_end < ns))
+                if len(rest):
+                    sub = tuple(tuple(x[rest] for x in part) for part in ray)
+                    r2, k2, gh2, gl2 = self._march(sub, ta[rest], dt[rest], k_end[rest] - 1, ns[rest])
+                    rr = np.concatenate([rr, rest[r2]])
+                    ks, g_hi, g_lo = np.concatenate([ks, k2]), np.concatenate([g_hi, gh2]), np.concatenate([g_lo, gl2])
+            if len(rr):
                 at_start = ks == 0
                 dtr = dt[rr]
                 hi = ta[rr] + ks * dtr
                 lo = np.where(at_start, hi, hi - dtr)
-                g_hi = gap[s]
-                g_lo = np.where(at_start, 0.0, gap[np.maximum(s - 1, 0)])
-                ai, aj, az, bi, bj, bz = ai[rr], aj[rr], az[rr], bi[rr], bj[rr], bz[rr]
+                g_lo = np.where(at_start, 0.0, g_lo)
+                (ai, aj, az), (bi, bj, bz) = ((x[rr] for x in part) for part in ray)
 
                 def gap_at(t):
                     return az + t * bz - self._grid_lookup(ai + t * bi, aj + t * bj)
@@ -747,9 +810,10 @@ class SiloWorld:
 
     def silo_from_site(self, xyz) -> np.ndarray:
         """Site ENU points/vectors (..., 3) -> silo frame (u, v, z) (pure rotation about z)."""
-        xyz = np.asarray(xyz, dtype=float)
-        ua, va = self.grid.u_axis, self.grid.v_axis
-        return np.stack([xyz[..., 0] * ua[0] + xyz[..., 1] * ua[1], xyz[..., 0] * va[0] + xyz[..., 1] * va[1], xyz[..., 2]], axis=-1)
+        if getattr(self, "_M_site", None) is None:
+            ua, va = self.grid.u_axis, self.grid.v_axis
+            self._M_site = np.array([[ua[0], va[0], 0.0], [ua[1], va[1], 0.0], [0.0, 0.0, 1.0]])  # x_site @ M = x_silo
+        return np.asarray(xyz, dtype=float) @ self._M_site
 
     def cast_rays_site(self, origins_enu, dirs_enu, max_range_m: float = 30.0, **kw):
         """:meth:`cast_rays` for rays given in the site ENU frame (ranges are frame-free)."""
