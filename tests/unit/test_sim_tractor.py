@@ -105,3 +105,22 @@ def test_state_at_gives_tyre_patches():
     np.testing.assert_allclose(np.linalg.norm(fl.centre_enu[:2] - rl.centre_enu[:2]), cfg.tractor.wheelbase_m)
     assert fl.width_m == cfg.tractor.front_tyre_width_m and rl.width_m == cfg.tractor.rear_tyre_width_m
     np.testing.assert_allclose(np.linalg.norm(st.quat_wxyz), 1.0)
+
+
+def test_batched_steps_equal_single_steps_also_across_world_edits():
+    """advance_to integrates many steps with one terrain query; stepping one by one, with the
+    surface compacted between calls, gives the same history."""
+    runs = []
+    for batched in (True, False):
+        cfg, w, tr = make(heap=1.5)
+        for k in range(1, 41):
+            t = k * 0.5
+            if batched:
+                tr.advance_to(t)
+            else:
+                while tr.t < t - 1e-12:
+                    tr._step()
+            w.compact(np.array([4.0 + 0.1 * k, 0.0]), 0.0, 0.6, 0.6)  # the world changes between calls
+        runs.append(tr._hist[: tr._n].copy())
+    np.testing.assert_array_equal(runs[0][:, 0], runs[1][:, 0])
+    np.testing.assert_allclose(runs[0], runs[1], rtol=0, atol=1e-12)

@@ -174,3 +174,60 @@ def test_wall_slabs_equal_the_general_half_space_clipping():
         assert np.array_equal(np.isfinite(t1), hit) and hit.sum() > 1000
         np.testing.assert_allclose(t1[hit], t0[hit], atol=1e-9)
         np.testing.assert_allclose(np.abs((D * n1).sum(1))[hit], np.abs((D * n0).sum(1))[hit], atol=1e-12)
+
+
+def test_march_shortcuts_give_the_same_ranges_for_any_guess():
+    """The previous-scan guess and the band bound along u only skip samples: the ranges and
+    incidence cosines are identical to the full march, whatever the guess."""
+    cfg, w = make_world(heap=1.5, slope_pct=1.0)
+    w.dump_load(12.0, 1.0, 6000.0)  # a mound raises the band maxima locally
+    w.compact(np.array([8.0, 0.0]), 0.3, 0.6, 0.6)
+    rng = np.random.default_rng(11)
+    n = 3000
+    o = np.column_stack([rng.uniform(-3, 29, n), rng.uniform(-4.5, 4.5, n), rng.uniform(0.5, 5.0, n)])
+    d = rng.normal(size=(n, 3))
+    d[:, 2] = -np.abs(d[:, 2]) * rng.uniform(0.0, 1.0, n)
+    d[:100, 2] = np.abs(d[:100, 2])  # some rays climb
+    r0, c0 = w.cast_rays(o, d, return_cos=True)
+    band_max = w._band_max
+    w._band_max = np.full_like(band_max, np.inf)  # no bound: every sample of the slab
+    r_full, c_full = w.cast_rays(o, d, return_cos=True)
+    w._band_max = band_max
+    np.testing.assert_array_equal(r0, r_full)
+    np.testing.assert_array_equal(c0, c_full)
+    for guess in (r0, 0.5 * r0, np.full(n, 0.1), rng.uniform(0, 40, n), np.full(n, np.nan)):
+        r, c = w.cast_rays(o, d, return_cos=True, t_guess=guess)
+        np.testing.assert_array_equal(r, r0)
+        np.testing.assert_array_equal(c, c0)
+    assert np.isfinite(r0).sum() > 2000
+
+
+def test_terrain_normal_is_the_exact_normal_of_planes():
+    cfg, w = make_world(heap=1.5, slope_pct=1.0)
+    s = 0.01
+    u = HEAP_TOE_U_M + np.array([0.7, 2.33, 4.9])  # on the 1:4 ramp
+    n = w.terrain_normal(u, np.array([0.0, 1.3, -2.0]))
+    expect = np.array([-(RAMP_SLOPE + s), 0.0, 1.0]) / math.hypot(RAMP_SLOPE + s, 1.0)
+    np.testing.assert_allclose(n, np.tile(expect, (3, 1)), atol=1e-9)
+    # beyond the grid (outside the walls) the surface is flat in the clamped direction
+    np.testing.assert_allclose(w.terrain_normal([12.0], [20.0])[0], np.array([-s, 0, 1]) / math.hypot(s, 1), atol=1e-9)
+    # a vertical ray onto the ramp meets it at cos = 1 / |(slope, 0, 1)|
+    _, cos = w.cast_rays(np.array([[u[1], 0.0, 4.0]]), np.array([[0.0, 0.0, -1.0]]), return_cos=True)
+    assert cos[0] == pytest.approx(1.0 / math.hypot(RAMP_SLOPE + s, 1.0), abs=1e-9)
+
+
+def test_rectangles_in_one_query_equal_one_by_one():
+    from symeterd.sim.world import points_in_rect, points_in_rects
+
+    rng = np.random.default_rng(2)
+    c = rng.uniform(-1, 6, (6, 2))
+    yaw, ln, wd = rng.uniform(-3, 3, 6), rng.uniform(0.2, 0.9, 6), rng.uniform(0.2, 0.7, 6)
+    many = points_in_rects(c, yaw, ln, wd, 0.025, 0.05, 100, -0.5, 0.05, 80)
+    for i in range(6):
+        one = points_in_rect(c[i], yaw[i], ln[i], wd[i], 0.025, 0.05, 100, -0.5, 0.05, 80)
+        np.testing.assert_array_equal(np.sort(many[i]), np.sort(one))
+        # the brute force: every grid point tested
+        gx, gy = np.meshgrid(0.025 + 0.05 * np.arange(100), -0.5 + 0.05 * np.arange(80), indexing="ij")
+        px, py = gx - c[i, 0], gy - c[i, 1]
+        inside = (np.abs(px * np.cos(yaw[i]) + py * np.sin(yaw[i])) <= ln[i] / 2) & (np.abs(-px * np.sin(yaw[i]) + py * np.cos(yaw[i])) <= wd[i] / 2)
+        np.testing.assert_array_equal(np.sort(many[i]), np.flatnonzero(inside.reshape(-1)))
