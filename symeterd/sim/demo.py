@@ -25,11 +25,14 @@ the capture is not found the demo runs without corrections and records an event.
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import heapq
 import itertools
 import logging
 import os
+import struct
 import tempfile
+import termios
 import time
 from collections import Counter
 from pathlib import Path
@@ -52,6 +55,7 @@ log = logging.getLogger("symeterd.demo")
 
 HEADLESS_DEFAULT_S = 60.0
 MAX_BACKLOG = 32  # pipeline items the runner lets pile up before it waits (headless)
+MAX_WAIT_S = 2.0  # wall seconds the runner waits for the daemon to read before it goes on
 YIELDS_PER_MEASUREMENT = 3  # loop turns for the bytes to travel fake -> kernel -> driver -> queue
 
 
@@ -114,7 +118,42 @@ class FakeDevices:
             self.gnss_qualities[self.gnss.last_quality] += 1
 
     def pending_bytes(self) -> int:
-        return sum(d.pending_bytes() for d in self.lidars.values()) + self.imu.pending_bytes() + self.gnss.pending_bytes()
+        """Bytes the fakes still hold, plus those in the pty input queues that the drivers
+        have not read yet (a pty has no bit rate: under CPU load the reader can fall behind
+        the virtual clock by seconds, and the IMU driver then takes the backlog for a stall)."""
+        return (sum(d.pending_bytes() for d in self.lidars.values()) + self.imu.pending_bytes() + self.gnss.pending_bytes()
+                + _pty_unread(self.imu) + _pty_unread(self.gnss))
+
+
+class _Backlog:
+    """What the headless runner waits for: the pipeline's queues, plus the IMU samples the
+    fake has sent that the driver has not counted yet (read from the pty is not yet parsed;
+    a lag of a second of virtual time would be taken for a stall). A lag that does not
+    close (samples lost to a fault) is accepted when the runner gives up waiting."""
+
+    def __init__(self, daemon, devices: "FakeDevices"):
+        self.daemon, self.devices = daemon, devices
+        self._accepted = 0
+
+    def _imu_lag(self) -> int:
+        return self.devices.imu.stats["samples_sent"] - self.daemon.counts["imu_samples"] - self._accepted
+
+    def __call__(self) -> int:
+        return self.daemon.pipeline_backlog() + max(0, self._imu_lag())
+
+    def accept(self) -> None:
+        self._accepted += max(0, self._imu_lag())
+
+
+def _pty_unread(dev) -> int:
+    """Bytes waiting in the input queue of a fake's pty (the fake keeps the slave side open)."""
+    fd = getattr(dev, "_slave", None)
+    if fd is None:
+        return 0
+    try:
+        return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+    except OSError:
+        return 0
 
 
 class SimRunner:
@@ -181,9 +220,13 @@ class SimRunner:
             if virtual:
                 for _ in range(YIELDS_PER_MEASUREMENT):
                     await asyncio.sleep(0)
+                stuck = time.monotonic() + MAX_WAIT_S
                 while self.devices.pending_bytes() > 0 or self.backlog() > MAX_BACKLOG:
                     self.waits += 1
                     await asyncio.sleep(0.0005)
+                    if time.monotonic() > stuck:  # nobody reads (a port closed by a fault test): go on
+                        getattr(self.backlog, "accept", lambda: None)()
+                        break
         if virtual and end_ns is not None:
             self.clock.advance_to(end_ns)
 
@@ -243,7 +286,7 @@ async def run_demo(cfg: Config, *, headless: bool, duration_s: float | None = No
         if headless or start_session:
             await daemon.start_session()
         sim = Simulation(dcfg, seed=dcfg.sim.seed, t0_ns=clock.now_ns())
-        runner = SimRunner(sim, devices, clock, backlog=daemon.pipeline_backlog if headless else None)
+        runner = SimRunner(sim, devices, clock, backlog=_Backlog(daemon, devices) if headless else None)
         if headless:
             await runner.run(duration_s)
             await asyncio.sleep(0.05)  # the last bytes reach the drivers
