@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geo import SiloGrid, euler_to_quat
+from ..geo import SiloGrid
 from .measurements import SimGnssEpoch, SimImuSample, SimLidarScan
 from .sensors import GnssModel, ImuModel, LidarModel
 from .tractor import Tractor, WaypointPlan, named_plan
