@@ -38,6 +38,8 @@ import numpy as np
 from ..geo import SiloGrid
 from .world import SiloWorld, points_in_rects
 
+#: truth pose columns: (shape per pose, dtype) of t_ns, pos_enu, quat_wxyz, vel_enu, speed, steer
+_POSE_COLUMNS = (((), np.int64), ((3,), np.float64), ((4,), np.float32), ((3,), np.float32), ((), np.float32), ((), np.float32))
 #: a layer counts for a cell when it adds at least this much thickness there
 LAYER_MIN_M = 0.01
 
@@ -148,7 +150,9 @@ class Truth(_Queries):
         self.layers = np.zeros((grid.nu, grid.nv), dtype=np.int16)
         self.passes_since_layer = np.zeros((grid.nu, grid.nv), dtype=np.int32)
         self._cu, self._cv = grid.cell_centres()
-        self._pose_chunks: list[tuple] = []
+        # poses in growing buffers (one small array per tick would cost more than the data)
+        self._pose_buf = [np.zeros((0,) + shape, dtype=dt) for shape, dt in _POSE_COLUMNS]
+        self._pose_n = 0
         self._surf_t: list[int] = []
         self._surf: list[np.ndarray] = []
         self._next_surface_ns = self.t0_ns
@@ -188,11 +192,20 @@ class Truth(_Queries):
         self.passes_since_layer.reshape(-1)[new] += 1
 
     def record_poses(self, t_ns, pos_enu, quat_wxyz, vel_enu, speed_mps, steer_rad) -> None:
-        self._pose_chunks.append((
-            np.asarray(t_ns, dtype=np.int64), np.asarray(pos_enu, dtype=np.float64).reshape(-1, 3),
-            np.asarray(quat_wxyz, dtype=np.float32).reshape(-1, 4), np.asarray(vel_enu, dtype=np.float32).reshape(-1, 3),
-            np.asarray(speed_mps, dtype=np.float32).reshape(-1), np.asarray(steer_rad, dtype=np.float32).reshape(-1),
-        ))
+        cols = (t_ns, pos_enu, quat_wxyz, vel_enu, speed_mps, steer_rad)
+        m = len(np.atleast_1d(t_ns))
+        n = self._pose_n
+        if n + m > len(self._pose_buf[0]):
+            cap = max(1024, 2 * (n + m))
+            grown = []
+            for buf, (shape, dt) in zip(self._pose_buf, _POSE_COLUMNS):
+                g = np.zeros((cap,) + shape, dtype=dt)
+                g[:n] = buf[:n]
+                grown.append(g)
+            self._pose_buf = grown
+        for buf, col, (shape, _) in zip(self._pose_buf, cols, _POSE_COLUMNS):
+            buf[n:n + m] = np.asarray(col).reshape((m,) + shape)
+        self._pose_n = n + m
 
     def record_pose(self, t_ns: int, pos_enu, quat_wxyz, vel_enu, speed_mps: float, steer_rad: float) -> None:
         self.record_poses([t_ns], pos_enu, quat_wxyz, vel_enu, [speed_mps], [steer_rad])
@@ -231,11 +244,11 @@ class Truth(_Queries):
     def pose_history(self) -> dict[str, np.ndarray]:
         """Vehicle truth at ``pose_hz``: t_ns (int64), pos_enu (N,3), quat_wxyz (N,4) vehicle ->
         site, vel_enu (N,3), speed_mps (N,) signed, steer_rad (N,)."""
-        if not self._pose_chunks:
+        if not self._pose_n:
             z = np.zeros((0, 3))
             return {"t_ns": np.zeros(0, dtype=np.int64), "pos_enu": z, "quat_wxyz": np.zeros((0, 4)), "vel_enu": z,
                     "speed_mps": np.zeros(0), "steer_rad": np.zeros(0)}
-        cols = [np.concatenate([c[i] for c in self._pose_chunks]) for i in range(6)]
+        cols = [buf[:self._pose_n].copy() for buf in self._pose_buf]
         return dict(zip(("t_ns", "pos_enu", "quat_wxyz", "vel_enu", "speed_mps", "steer_rad"), cols))
 
     def surfaces(self) -> dict[str, np.ndarray]:
