@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geo import SiloGrid, euler_to_quat
+from ..geo import SiloGrid
 from .measurements import SimGnssEpoch, SimImuSample, SimLidarScan
 from .sensors import GnssModel, ImuModel, LidarModel
 from .tractor import Tractor, WaypointPlan, named_plan
@@ -275,7 +275,7 @@ class Simulation:
         for a, b in spec.outages:
             self.truth.event(self.t0_ns + int(a * 1e9), "corrections", "outage_start", until_s=b)
             self.truth.event(self.t0_ns + int(b * 1e9), "corrections", "outage_end")
-        self._world_traversal = TyreTraversal(4)  # tyre passes on the world's node grid -> compaction
+        self._world_traversal = TyreTraversal(4, self.world.NU * self.world.NV)  # tyre passages on the world's nodes -> compaction
         self._tick = 0
         self._lidar_j = [0] * len(self.lidars)
         self._imu_j = 0
@@ -376,26 +376,32 @@ class Simulation:
 
     def _update_world(self, tau: float, t_ns: int) -> None:
         self._update_layers(tau, t_ns)
-        k = self.tractor.kinematics([tau])
-        uv, psi, steer = k["uv"][0], float(k["psi_silo"][0]), float(k["steer"][0])
-        patches = self.tractor.patches_from(float(uv[0]), float(uv[1]), psi, steer)
-        self.truth.count_passes(patches, float(uv[0]), float(uv[1]), psi, float(k["speed"][0]))
-        covered = [self.world.nodes_in_rect(p.centre_uv, p.yaw_silo_rad, p.length_m, p.width_m) for p in patches]
-        for new in self._world_traversal.update(covered):
-            self.world.compact_nodes(new)
+        u, v, psi, steer, speed = self.tractor.pose_silo_at(tau)
+        rects = self.tractor.patch_rects(u, v, psi, steer)
+        self.truth.count_passes_rects(rects, u, v, psi, speed)
+        entered = self._world_traversal.update(self.world.nodes_in_rects(*rects))
+        idx = np.sort(np.concatenate(entered))
+        if len(idx) > 1 and np.any(idx[1:] == idx[:-1]):  # entered by two tyres at once: two passages
+            idx, n = np.unique(idx, return_counts=True)
+            self.world.compact_nodes(idx, n)
+        else:
+            self.world.compact_nodes(idx)
         self.truth.tick(t_ns)
 
-    def _record_poses(self, T1: int) -> None:
+    def _pose_times_ns(self, T1: int) -> np.ndarray:
+        """Truth pose times not yet recorded before ``T1``."""
         j1 = self._pose_j
         while self.t0_ns + round(j1 * self._pose_period_ns) < T1:
             j1 += 1
-        if j1 == self._pose_j:
-            return
         t = self.t0_ns + np.rint(np.arange(self._pose_j, j1) * self._pose_period_ns).astype(np.int64)
-        k = self.tractor.kinematics(self.sim_s(t))
-        q = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
-        self.truth.record_poses(t, k["pos_enu"], q, k["vel_enu"], k["speed"], k["steer"])
         self._pose_j = j1
+        return t
+
+    def _record_poses(self, T1: int) -> None:
+        t = self._pose_times_ns(T1)
+        if len(t):
+            k = self.tractor.kinematics(self.sim_s(t), quat=True)
+            self.truth.record_poses(t, k["pos_enu"], k["quat_wxyz"], k["vel_enu"], k["speed"], k["steer"])
 
     def _push(self, due_ns: int, m) -> None:
         heapq.heappush(self._pending, (int(due_ns), _KIND_RANK[type(m)], self._seq, m))
@@ -409,8 +415,10 @@ class Simulation:
         self.tractor.advance_to(tau0)
         self._update_world(tau0, T0)
         self.tractor.advance_to(self.sim_s(T1))
-        self._record_poses(T1)
-        # lidar scans completing in [T0, T1)
+        # what is due in [T0, T1): truth poses, lidar scans completing, IMU samples, GNSS
+        # epochs going on the wire; one kinematics query serves them all
+        t_pose = self._pose_times_ns(T1)
+        scans = []
         for li, lid in enumerate(self.lidars):
             sweep = lid.sweep_ns
             starts = []
@@ -419,27 +427,38 @@ class Simulation:
                 self._lidar_j[li] += 1
             if starts:
                 t_ns = np.array(starts, dtype=np.int64)
-                for t, scan in zip(starts, lid.measure_many(t_ns, self.sim_s(t_ns), self.tractor, self.world)):
-                    self._push(t + sweep, scan)
-        # IMU samples in [T0, T1)
+                scans.append((lid, t_ns, lid.knot_times_s(self.sim_s(t_ns))))
         j1 = self._imu_j
         while self._imu_t_ns(j1) < T1:
             j1 += 1
-        if j1 > self._imu_j:
-            t = self._imu_t_ns(np.arange(self._imu_j, j1))
-            for m in self.imu.measure(t, (t - self.t0_ns) * 1e-9, self.tractor):
-                self._push(m.t_ns, m)
-            self._imu_j = j1
-        # GNSS epochs due in [T0, T1)
+        t_imu = self._imu_t_ns(np.arange(self._imu_j, j1))
+        self._imu_j = j1
         lat = self.gnss.latency_ns
         j1 = self._gnss_j
         while self._gnss_t_ns(j1) + lat < T1:
             j1 += 1
-        if j1 > self._gnss_j:
-            t = self._gnss_t_ns(np.arange(self._gnss_j, j1))
-            for m in self.gnss.measure(t, (t - self.t0_ns) * 1e-9, self.tractor):
+        t_gnss = self._gnss_t_ns(np.arange(self._gnss_j, j1))
+        self._gnss_j = j1
+        parts = [self.sim_s(t_pose), *(kn for _, _, kn in scans), self.sim_s(t_imu), self.sim_s(t_gnss)]
+        bounds = np.cumsum([0] + [len(x) for x in parts])
+        kin = self.tractor.kinematics(np.concatenate(parts), quat=True)
+
+        def part(i):
+            a, b = bounds[i], bounds[i + 1]
+            return {key: val[a:b] for key, val in kin.items()}
+
+        if len(t_pose):
+            kp = part(0)
+            self.truth.record_poses(t_pose, kp["pos_enu"], kp["quat_wxyz"], kp["vel_enu"], kp["speed"], kp["steer"])
+        for i, (lid, t_ns, _) in enumerate(scans):
+            for t, scan in zip(t_ns.tolist(), lid.measure_many(t_ns, None, self.tractor, self.world, kin=part(1 + i))):
+                self._push(t + lid.sweep_ns, scan)
+        if len(t_imu):
+            for m in self.imu.measure(t_imu, self.sim_s(t_imu), self.tractor, kin=part(1 + len(scans))):
+                self._push(m.t_ns, m)
+        if len(t_gnss):
+            for m in self.gnss.measure(t_gnss, self.sim_s(t_gnss), self.tractor, kin=part(2 + len(scans))):
                 self._push(m.t_ns + lat, m)
-            self._gnss_j = j1
             for t_ev, kind, data in self.gnss.events[self._gnss_events_seen:]:
                 self.truth.event(t_ev, "gnss", kind, **data)
             self._gnss_events_seen = len(self.gnss.events)

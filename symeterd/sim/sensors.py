@@ -81,6 +81,7 @@ class LidarModel:
         self.angles_rad = (np.arange(self.N_STEPS) - self.FRONT_STEP) * (2 * math.pi / self.STEPS_PER_REV)
         d_s = np.column_stack([np.cos(self.angles_rad), np.sin(self.angles_rad), np.zeros(self.N_STEPS)])
         self.dirs_vehicle = d_s @ self.R_m.T
+        self._beam_cos_sin = (np.cos(self.angles_rad)[:, None], np.sin(self.angles_rad)[:, None])
 
     @property
     def sweep_ns(self) -> int:
@@ -106,25 +107,31 @@ class LidarModel:
         return self._scan_from_ranges(t_ns, r, cos)
 
     def _scan_from_ranges(self, t_ns: int, r: np.ndarray, cos: np.ndarray) -> SimLidarScan:
-        """True ranges and incidence cosines of one scan -> the measured scan (the random
-        draws of one scan, always in the same order and number)."""
+        """True ranges and incidence cosines of one scan -> the measured scan."""
+        return self._scans_from_ranges([t_ns], r.reshape(1, -1), cos.reshape(1, -1))[0]
+
+    def _scans_from_ranges(self, t_ns, r: np.ndarray, cos: np.ndarray) -> list[SimLidarScan]:
+        """True ranges and incidence cosines (n, N_STEPS) of n scans -> the measured scans. The
+        random draws of each scan are always the same in order and number (noise, dust
+        chance, dust range, intensity noise), scan after scan."""
         rng = self.rng
-        noise = rng.standard_normal(self.N_STEPS) * np.where(r > self.NEAR_LIMIT_M, self.sigma_far_m, self.sigma_m)
-        dust_u = rng.random(self.N_STEPS)
-        dust_r = rng.uniform(0.3, 5.0, self.N_STEPS)
-        hit = ~np.isnan(r)
+        n, N = r.shape
+        draws = [(rng.standard_normal(N), rng.random(N), rng.uniform(0.3, 5.0, N), rng.standard_normal(N)) for _ in range(n)]
+        z, dust_u, dust_r, z_int = (np.array(x) for x in zip(*draws))
+        hit = r == r  # not NaN
         grazing = hit & (cos < self.cos_grazing)
-        self.grazing_rejected += int(grazing.sum())
+        self.grazing_rejected += int(np.count_nonzero(grazing))
         hit &= ~grazing
-        meas = np.where(hit, r + noise, np.inf)
-        dust = dust_u < self.dust_prob
-        self.dust_returns += int((dust & (dust_r < meas)).sum())
-        meas = np.where(dust & (dust_r < meas), dust_r, meas)
-        valid = np.isfinite(meas) & (meas <= self.MAX_RANGE_M)
-        mm = np.where(valid, np.maximum(np.rint(np.where(valid, meas, 0.0) * 1000.0), self.DMIN_MM), self.NO_OBJECT)
-        inten = np.where(valid, 1500.0 + 6000.0 * np.exp(-np.where(valid, meas, 0.0) / 10.0) + 80.0 * rng.standard_normal(self.N_STEPS), 0.0)
-        return SimLidarScan(t_ns=int(t_ns), range_mm=mm.astype(np.int32), intensity=np.maximum(inten, 0).astype(np.int32),
-                            lidar=self.name)
+        meas = np.where(hit, r + z * np.where(r > self.NEAR_LIMIT_M, self.sigma_far_m, self.sigma_m), np.inf)
+        dust = (dust_u < self.dust_prob) & (dust_r < meas)
+        self.dust_returns += int(np.count_nonzero(dust))
+        meas[dust] = dust_r[dust]
+        valid = meas <= self.MAX_RANGE_M  # inf (no return) is not
+        m0 = np.where(valid, meas, 0.0)
+        mm = np.where(valid, np.maximum(np.rint(m0 * 1000.0), self.DMIN_MM), self.NO_OBJECT).astype(np.int32)
+        inten = np.where(valid, 1500.0 + 6000.0 * np.exp(-m0 / 10.0) + 80.0 * z_int, 0.0)
+        inten = np.maximum(inten, 0).astype(np.int32)
+        return [SimLidarScan(t_ns=int(t_ns[i]), range_mm=mm[i], intensity=inten[i], lidar=self.name) for i in range(n)]
 
     def beam_poses(self, t_s: float, tractor, n_knots: int = 12) -> tuple[np.ndarray, np.ndarray]:
         """Vehicle pose at every beam's time: the truth at ``n_knots`` instants across the
@@ -143,33 +150,64 @@ class LidarModel:
 
     def measure(self, t_ns: int, t_s: float, tractor, world) -> SimLidarScan:
         """Scan whose step 0 is at ``t_ns`` (= simulation time ``t_s``)."""
-        pos, rot = self.beam_poses(t_s, tractor)
-        return self.measure_poses(t_ns, pos, rot, world)
+        return self.measure_many([t_ns], [t_s], tractor, world)[0]
 
-    def measure_many(self, t_ns, t_s, tractor, world, n_knots: int = 12) -> list[SimLidarScan]:
+    def knot_times_s(self, t_s, n_knots: int = 12) -> np.ndarray:
+        """The pose knots of :meth:`measure_many` for the scans whose step 0 is at ``t_s``."""
+        t_s = np.asarray(t_s, dtype=float).reshape(-1)
+        span = (self.N_STEPS - 1) * self.step_s
+        return (t_s[:, None] + np.linspace(0.0, span, n_knots)[None, :]).reshape(-1)
+
+    def _knot_weights(self, n_knots: int) -> np.ndarray:
+        """(N_STEPS, n_knots): linear interpolation weights of each beam's time between the
+        sweep's knots."""
+        cache = self.__dict__.setdefault("_weights", {})
+        if n_knots not in cache:
+            span = (self.N_STEPS - 1) * self.step_s
+            x = np.arange(self.N_STEPS) * self.step_s * ((n_knots - 1) / span)
+            i0 = np.minimum(x.astype(np.intp), n_knots - 2)
+            f = x - i0
+            W = np.zeros((self.N_STEPS, n_knots))
+            rows = np.arange(self.N_STEPS)
+            W[rows, i0] = 1.0 - f
+            W[rows, i0 + 1] += f
+            cache[n_knots] = W
+        return cache[n_knots]
+
+    def measure_many(self, t_ns, t_s, tractor, world, n_knots: int = 12, kin: dict | None = None) -> list[SimLidarScan]:
         """The scans whose step 0 is at ``t_ns[i]`` (= ``t_s[i]``), all against the same world:
         one pose query and one ray cast for all their beams (the per-call overhead dominates
-        at 1081 rays). Each scan equals :meth:`measure`'s, random draws in scan order."""
-        t_s = np.asarray(t_s, dtype=float)
-        n = len(t_s)
+        at 1081 rays). ``kin``: the tractor's kinematics at :meth:`knot_times_s` (``t_s``
+        then unused).
+
+        Each beam is cast from the pose at its own time: the truth at ``n_knots`` instants
+        across the sweep (1.7 ms apart), linearly interpolated (error far below a micrometre
+        / microradian: the fastest motion, the 27 Hz engine vibration of a few um, is sampled
+        20 times per period). The interpolation is linear in the rotation, so it is applied
+        to the lidar origin and its x and y axes at the knots (in the silo frame), and a
+        beam's direction is ``cos a_i x(t_i) + sin a_i y(t_i)``."""
+        n = len(t_ns)
         if n == 0:
             return []
-        span = (self.N_STEPS - 1) * self.step_s
-        knots = (t_s[:, None] + np.linspace(0.0, span, n_knots)[None, :]).reshape(-1)
-        k = tractor.kinematics(knots)
-        x = np.arange(self.N_STEPS) * self.step_s * ((n_knots - 1) / span)
-        i0 = np.minimum(x.astype(np.intp), n_knots - 2)
-        f = (x - i0)[None, :]
-        base = (np.arange(n) * n_knots)[:, None]
-        ia, ib = (base + i0[None, :]).reshape(-1), (base + i0[None, :] + 1).reshape(-1)
-        fw = np.broadcast_to(f, (n, self.N_STEPS)).reshape(-1)
-        pos = k["pos_enu"][ia] * (1 - fw)[:, None] + k["pos_enu"][ib] * fw[:, None]
-        rot = k["rot"][ia] * (1 - fw)[:, None, None] + k["rot"][ib] * fw[:, None, None]
-        origins = pos + rot @ self.r_m
-        dirs = np.einsum("nij,nj->ni", rot, np.tile(self.dirs_vehicle, (n, 1)))
-        r, cos = world.cast_rays_site(origins, dirs, self.MAX_RANGE_M, return_cos=True)
+        k = kin if kin is not None else tractor.kinematics(self.knot_times_s(t_s, n_knots))
+        R = k["rot"]
+        G = np.empty((len(R), 3, 3))  # per knot: lidar origin, x axis, y axis (site frame)
+        G[:, 0] = k["pos_enu"] + R @ self.r_m
+        G[:, 1] = R @ self.R_m[:, 0]
+        G[:, 2] = R @ self.R_m[:, 1]
+        G = world.silo_from_site(G).reshape(n, n_knots, 9)
+        B = self._knot_weights(n_knots) @ G  # (n, N_STEPS, 9)
+        origins = B[:, :, 0:3].reshape(-1, 3)
+        ca, sa = self._beam_cos_sin
+        dirs = (B[:, :, 3:6] * ca + B[:, :, 6:9] * sa).reshape(-1, 3)
+        # the previous scan's true ranges tell the march where to look first (speed only:
+        # the ranges do not depend on it)
+        last = getattr(self, "_last_true_m", None)
+        guess = np.tile(last, n) if last is not None else None
+        r, cos = world.cast_rays(origins, dirs, self.MAX_RANGE_M, return_cos=True, t_guess=guess)
         r, cos = r.reshape(n, -1), cos.reshape(n, -1)
-        return [self._scan_from_ranges(int(t_ns[i]), r[i], cos[i]) for i in range(n)]
+        self._last_true_m = r[-1]
+        return self._scans_from_ranges(t_ns, r, cos)
 
 
 # ---------------------------------------------------------------------- Xsens MTi-28A
@@ -249,6 +287,10 @@ class ImuModel:
         self.mag_dist_range_m = float(cfg.sim.imu_mag_disturbance_range_m)
         self.tilt_gain = float(cfg.sim.imu_dynamic_tilt_gain)
         self._acc_lp = np.zeros(2)  # (forward, left) low-passed horizontal acceleration
+        x, y, z = self.r_m
+        self._skew_r = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])  # a @ skew = a x r_m
+        self._att_sigmas = np.array([self.sigma_att, self.sigma_att, self.sigma_head])
+        self._R_G_from_ENU = quat_to_matrix(self.q_G_from_ENU)
 
     def period_ns(self) -> float:
         return 1e9 / self.rate_hz
@@ -268,23 +310,25 @@ class ImuModel:
         d = np.where(left, d_left, d_r)
         return np.where(left, 1.0, -1.0) * self.mag_dist_rad * np.exp(-d / self.mag_dist_range_m)
 
-    def measure_truth(self, t_ns, quat_vs, acc_enu, omega_body, alpha_body, mag_dist_rad=None) -> list[SimImuSample]:
-        """Samples at ``t_ns`` (N,) from vehicle truth: attitude quaternions vehicle -> site (N, 4),
-        origin acceleration (N, 3), body rate and angular acceleration (N, 3)."""
+    def measure_truth(self, t_ns, quat_vs, acc_enu, omega_body, alpha_body, mag_dist_rad=None, *,
+                      rot_vs=None) -> list[SimImuSample]:
+        """Samples at ``t_ns`` (N,) from vehicle truth: attitude quaternions vehicle -> site (N, 4)
+        (``rot_vs``: the same as matrices (N, 3, 3), if known), origin acceleration (N, 3),
+        body rate and angular acceleration (N, 3)."""
         t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
         n = len(t_ns)
         q_vs = np.asarray(quat_vs, dtype=float).reshape(n, 4)
-        R_v = quat_to_matrix(q_vs)
+        R_v = quat_to_matrix(q_vs) if rot_vs is None else np.asarray(rot_vs, dtype=float).reshape(n, 3, 3)
         w = np.asarray(omega_body, dtype=float).reshape(n, 3)
         al = np.asarray(alpha_body, dtype=float).reshape(n, 3)
         r = self.r_m
-        lever = np.cross(al, r) + np.cross(w, np.cross(w, r))
-        f_enu = np.asarray(acc_enu, dtype=float).reshape(n, 3) + np.einsum("nij,nj->ni", R_v, lever)
+        # lever-arm acceleration al x r + w x (w x r) = al x r + w (w.r) - r |w|^2
+        lever = al @ self._skew_r + w * (w @ r)[:, None] - np.multiply.outer((w * w).sum(axis=1), r)
+        f_enu = np.asarray(acc_enu, dtype=float).reshape(n, 3) + (R_v @ lever[:, :, None])[:, :, 0]
         f_enu[:, 2] += GRAVITY_MPS2
-        f_v = np.einsum("nji,nj->ni", R_v, f_enu)  # R_v^T f
-        f_s = f_v @ self.R_m  # R_m^T f_v (row-vector form)
-        w_v = w + np.einsum("nji,j->ni", R_v, self.w_ie_enu)
-        w_s = w_v @ self.R_m
+        # R_m^T R_v^T f (row-vector form); the Earth rate likewise
+        f_s = (f_enu[:, None, :] @ R_v)[:, 0, :] @ self.R_m
+        w_s = (w + self.w_ie_enu @ R_v) @ self.R_m
         rng = self.rng
         dt = self.dt_s
         gb = self.gyro_bias + np.cumsum(rng.standard_normal((n, 3)) * (self.rw_gyro * math.sqrt(dt)), axis=0)
@@ -295,54 +339,66 @@ class ImuModel:
         # orientation output
         q_es = quat_mul(q_vs, self.q_m)
         q_gs = quat_mul(self.q_G_from_ENU, q_es)
-        err = rng.standard_normal((n, 3)) * np.array([self.sigma_att, self.sigma_att, self.sigma_head])
+        err = rng.standard_normal((n, 3)) * self._att_sigmas
         dmag = np.zeros(n) if mag_dist_rad is None else np.asarray(mag_dist_rad, dtype=float).reshape(n)
         # dynamic tilt error: low-passed horizontal acceleration in the heading frame
         yaw = np.arctan2(R_v[:, 1, 0], R_v[:, 0, 0])
         cy, sy = np.cos(yaw), np.sin(yaw)
-        a_h = f_enu[:, :2]
-        a_fl = np.column_stack([a_h[:, 0] * cy + a_h[:, 1] * sy, -a_h[:, 0] * sy + a_h[:, 1] * cy])
+        ax, ay = f_enu[:, 0], f_enu[:, 1]
+        a_f = (ax * cy + ay * sy).tolist()
+        a_l = (-ax * sy + ay * cy).tolist()
         alpha = 1.0 - math.exp(-dt / self.TILT_TAU_S)
-        lp = np.empty((n, 2))
-        acc_lp = self._acc_lp
-        for i in range(n):
-            acc_lp = acc_lp + alpha * (a_fl[i] - acc_lp)
-            lp[i] = acc_lp
-        self._acc_lp = acc_lp
-        e_roll = self.tilt_gain * lp[:, 1] / GRAVITY_MPS2
-        e_pitch = -self.tilt_gain * lp[:, 0] / GRAVITY_MPS2
+        lp_f, lp_l = float(self._acc_lp[0]), float(self._acc_lp[1])
+        e_roll = np.empty(n)
+        e_pitch = np.empty(n)
+        k_t = self.tilt_gain / GRAVITY_MPS2
+        for i in range(n):  # first-order low pass, sample by sample
+            lp_f = lp_f + alpha * (a_f[i] - lp_f)
+            lp_l = lp_l + alpha * (a_l[i] - lp_l)
+            e_roll[i] = k_t * lp_l
+            e_pitch[i] = -k_t * lp_f
+        self._acc_lp = np.array([lp_f, lp_l])
         # rotation vector in ENU (about the heading-frame forward and left axes), then in G
-        rv_enu = np.column_stack([e_roll * cy - e_pitch * sy, e_roll * sy + e_pitch * cy, dmag])
-        rv_g = rv_enu @ quat_to_matrix(self.q_G_from_ENU).T
-        ang = np.linalg.norm(rv_g, axis=1)
+        rv_enu = np.empty((n, 3))
+        rv_enu[:, 0] = e_roll * cy - e_pitch * sy
+        rv_enu[:, 1] = e_roll * sy + e_pitch * cy
+        rv_enu[:, 2] = dmag
+        rv_g = rv_enu @ self._R_G_from_ENU.T
+        ang = np.sqrt((rv_g * rv_g).sum(axis=1))
         half = 0.5 * ang
         with np.errstate(divide="ignore", invalid="ignore"):
             k = np.where(ang > 0, np.sin(half) / ang, 0.5)
-        q_dyn = np.column_stack([np.cos(half), rv_g * k[:, None]])
+        q_dyn = np.empty((n, 4))
+        q_dyn[:, 0] = np.cos(half)
+        q_dyn[:, 1:] = rv_g * k[:, None]
         q_out = quat_mul(q_dyn, quat_mul(euler_to_quat(err[:, 0], err[:, 1], err[:, 2]), q_gs))
-        q_out = q_out / np.linalg.norm(q_out, axis=1, keepdims=True)
-        q_out = np.where(q_out[:, :1] < 0, -q_out, q_out)
-        R_es = quat_to_matrix(q_es)
+        q_out /= np.sqrt((q_out * q_out).sum(axis=1))[:, None]
+        q_out[q_out[:, 0] < 0] *= -1.0
+        R_es = R_v @ self.R_m
         cd, sd = np.cos(-dmag), np.sin(-dmag)
-        m_e = np.column_stack([cd * self.mag_enu[0] - sd * self.mag_enu[1], sd * self.mag_enu[0] + cd * self.mag_enu[1],
-                               np.full(n, self.mag_enu[2])])
-        mag = np.einsum("nji,nj->ni", R_es, m_e) + rng.standard_normal((n, 3)) * self.sigma_mag
-        temp = 25.0 + 3.0 * (1.0 - np.exp(-(t_ns - self.t0_ns) * 1e-9 / 600.0))  # warming up in the cab
+        me = self.mag_enu
+        m_e = np.empty((n, 3))
+        m_e[:, 0] = cd * me[0] - sd * me[1]
+        m_e[:, 1] = sd * me[0] + cd * me[1]
+        m_e[:, 2] = me[2]
+        mag = (m_e[:, None, :] @ R_es)[:, 0, :] + rng.standard_normal((n, 3)) * self.sigma_mag
+        temp = (25.0 + 3.0 * (1.0 - np.exp(-(t_ns - self.t0_ns) * 1e-9 / 600.0))).tolist()  # warming up in the cab
+        t_list = t_ns.tolist()
         return [
-            SimImuSample(t_ns=int(t_ns[i]), acc_mps2=acc[i], gyro_radps=gyro[i], mag=mag[i], quat_nwu_wxyz=q_out[i],
-                         temperature_c=float(temp[i]), status=0)
+            SimImuSample(t_ns=t_list[i], acc_mps2=acc[i], gyro_radps=gyro[i], mag=mag[i], quat_nwu_wxyz=q_out[i],
+                         temperature_c=temp[i], status=0)
             for i in range(n)
         ]
 
-    def measure(self, t_ns, t_s, tractor) -> list[SimImuSample]:
+    def measure(self, t_ns, t_s, tractor, kin: dict | None = None) -> list[SimImuSample]:
+        """Samples at ``t_ns`` (= ``t_s``); ``kin``: the tractor's kinematics there, if known."""
         t_s = np.atleast_1d(np.asarray(t_s, dtype=float))
-        k = tractor.kinematics(t_s)
-        q_vs = euler_to_quat(k["roll"], k["pitch"], k["yaw"])
-        pos = k["pos_enu"] + np.einsum("nij,j->ni", k["rot"], self.r_m)
+        k = kin if kin is not None else tractor.kinematics(t_s, quat=True)
+        pos = k["pos_enu"] + k["rot"] @ self.r_m
         dmag = self.mag_disturbance_rad(getattr(tractor, "world", None), pos)
         # The accelerometer reads the mean over its sample interval (delta-v / dt), not a point
         # sample: the tractor's followers change their acceleration every integration step
-        # (5 ms), and a 100 Hz point sample of that aliases into a velocity bias (≈2 m/s
+        # (5 ms), and a 100 Hz point sample of that aliases into a velocity bias (about 2 m/s
         # vertically over 6 s on the filling-day ramp). Passed as the origin acceleration that
         # measure_truth's lever term turns into this IMU-point mean.
         t_a = np.maximum(t_s - self.dt_s, min(0.0, float(t_s.min())))
@@ -352,7 +408,7 @@ class ImuModel:
         w, al, r = k["omega_body"], k["alpha_body"], self.r_m
         lever = np.einsum("nij,nj->ni", k["rot"], np.cross(al, r) + np.cross(w, np.cross(w, r)))
         acc = np.where(span > 1e-6, a_imu - lever, k["acc_enu"])
-        return self.measure_truth(t_ns, q_vs, acc, w, al, mag_dist_rad=dmag)
+        return self.measure_truth(t_ns, k["quat_wxyz"], acc, w, al, mag_dist_rad=dmag, rot_vs=k["rot"])
 
     def _imu_velocity(self, k) -> np.ndarray:
         """Site-ENU velocity of the IMU point, v + R_v (w x r)."""
@@ -529,8 +585,9 @@ class GnssModel:
             for i in range(n)
         ]
 
-    def measure(self, t_ns, t_s, tractor) -> list[SimGnssEpoch]:
+    def measure(self, t_ns, t_s, tractor, kin: dict | None = None) -> list[SimGnssEpoch]:
+        """Epochs at ``t_ns`` (= ``t_s``); ``kin``: the tractor's kinematics there, if known."""
         if self.world is None:
             self.world = getattr(tractor, "world", None)
-        pos, vel = self.antenna_truth(tractor.kinematics(t_s))
+        pos, vel = self.antenna_truth(kin if kin is not None else tractor.kinematics(t_s))
         return self.measure_truth(t_ns, pos, vel)

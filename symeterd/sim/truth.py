@@ -36,25 +36,35 @@ from pathlib import Path
 import numpy as np
 
 from ..geo import SiloGrid
-from .world import SiloWorld, points_in_rect
+from .world import SiloWorld, points_in_rects
 
+#: truth pose columns: (shape per pose, dtype) of t_ns, pos_enu, quat_wxyz, vel_enu, speed, steer
+_POSE_COLUMNS = (((), np.int64), ((3,), np.float64), ((4,), np.float32), ((3,), np.float32), ((), np.float32), ((), np.float32))
 #: a layer counts for a cell when it adds at least this much thickness there
 LAYER_MIN_M = 0.01
 
 
 class TyreTraversal:
-    """Rising-edge detector of tyre coverage over a set of grid points (one set per tyre)."""
+    """Rising-edge detector of tyre coverage over a set of grid points (one set per tyre):
+    each point remembers the update in which each tyre last covered it."""
 
-    def __init__(self, n_tyres: int = 4):
-        self._prev = [np.empty(0, dtype=np.int64) for _ in range(n_tyres)]
+    def __init__(self, n_tyres: int = 4, n_points: int = 0):
+        self._seen = [np.full(n_points, -2, dtype=np.int64) for _ in range(n_tyres)]
+        self._k = 0
 
     def update(self, covered: list[np.ndarray]) -> list[np.ndarray]:
-        """``covered[i]``: flat indices under tyre i now -> those that tyre i just entered."""
+        """``covered[i]``: flat indices under tyre i now (no repeats) -> those that tyre i
+        just entered (not covered by it in the previous update)."""
         out = []
+        k = self._k
         for i, cov in enumerate(covered):
-            cov = np.unique(cov)
-            out.append(np.setdiff1d(cov, self._prev[i], assume_unique=True))
-            self._prev[i] = cov
+            cov = np.asarray(cov, dtype=np.int64)
+            seen = self._seen[i]
+            if len(cov) and int(cov.max()) >= len(seen):
+                seen = self._seen[i] = np.concatenate([seen, np.full(int(cov.max()) + 1 - len(seen), -2, dtype=np.int64)])
+            out.append(cov[seen[cov] != k - 1])
+            seen[cov] = k
+        self._k = k + 1
         return out
 
 
@@ -140,7 +150,9 @@ class Truth(_Queries):
         self.layers = np.zeros((grid.nu, grid.nv), dtype=np.int16)
         self.passes_since_layer = np.zeros((grid.nu, grid.nv), dtype=np.int32)
         self._cu, self._cv = grid.cell_centres()
-        self._pose_chunks: list[tuple] = []
+        # poses in growing buffers (one small array per tick would cost more than the data)
+        self._pose_buf = [np.zeros((0,) + shape, dtype=dt) for shape, dt in _POSE_COLUMNS]
+        self._pose_n = 0
         self._surf_t: list[int] = []
         self._surf: list[np.ndarray] = []
         self._next_surface_ns = self.t0_ns
@@ -156,24 +168,44 @@ class Truth(_Queries):
     # ------------------------------------------------------------------ updates (simulator)
 
     def covered_cells(self, patches) -> np.ndarray:
+        return self.covered_cells_rects(np.array([p.centre_uv for p in patches]), [p.yaw_silo_rad for p in patches],
+                                        [p.length_m for p in patches], [p.width_m for p in patches])
+
+    def covered_cells_rects(self, centres_uv, yaws_rad, lengths_m, widths_m) -> np.ndarray:
+        """Cells under the tyre rectangles (silo frame). A cell under two tyres appears twice,
+        which the pass counter takes as one (its updates are per-index assignments)."""
         g = self.grid
-        parts = [
-            points_in_rect(p.centre_uv, p.yaw_silo_rad, p.length_m, p.width_m,
-                           g.u0_m + 0.5 * g.cell_m, g.cell_m, g.nu, g.v0_m + 0.5 * g.cell_m, g.cell_m, g.nv)
-            for p in patches
-        ]
-        return np.unique(np.concatenate(parts)) if parts else np.empty(0, dtype=np.int64)
+        if len(centres_uv) == 0:
+            return np.empty(0, dtype=np.int64)
+        return np.concatenate(points_in_rects(centres_uv, yaws_rad, lengths_m, widths_m,
+                                              g.u0_m + 0.5 * g.cell_m, g.cell_m, g.nu, g.v0_m + 0.5 * g.cell_m, g.cell_m, g.nv))
 
     def count_passes(self, patches, u: float, v: float, psi_silo: float, speed_mps: float) -> None:
-        new = self._pc.update(u, v, psi_silo, speed_mps, self.covered_cells(patches))
+        self._count(self.covered_cells(patches), u, v, psi_silo, speed_mps)
+
+    def count_passes_rects(self, rects, u: float, v: float, psi_silo: float, speed_mps: float) -> None:
+        """:meth:`count_passes` from (centres, yaws, lengths, widths) of the tyre patches."""
+        self._count(self.covered_cells_rects(*rects), u, v, psi_silo, speed_mps)
+
+    def _count(self, cells, u, v, psi_silo, speed_mps) -> None:
+        new = self._pc.update(u, v, psi_silo, speed_mps, cells)
         self.passes_since_layer.reshape(-1)[new] += 1
 
     def record_poses(self, t_ns, pos_enu, quat_wxyz, vel_enu, speed_mps, steer_rad) -> None:
-        self._pose_chunks.append((
-            np.asarray(t_ns, dtype=np.int64), np.asarray(pos_enu, dtype=np.float64).reshape(-1, 3),
-            np.asarray(quat_wxyz, dtype=np.float32).reshape(-1, 4), np.asarray(vel_enu, dtype=np.float32).reshape(-1, 3),
-            np.asarray(speed_mps, dtype=np.float32).reshape(-1), np.asarray(steer_rad, dtype=np.float32).reshape(-1),
-        ))
+        cols = (t_ns, pos_enu, quat_wxyz, vel_enu, speed_mps, steer_rad)
+        m = len(np.atleast_1d(t_ns))
+        n = self._pose_n
+        if n + m > len(self._pose_buf[0]):
+            cap = max(1024, 2 * (n + m))
+            grown = []
+            for buf, (shape, dt) in zip(self._pose_buf, _POSE_COLUMNS):
+                g = np.zeros((cap,) + shape, dtype=dt)
+                g[:n] = buf[:n]
+                grown.append(g)
+            self._pose_buf = grown
+        for buf, col, (shape, _) in zip(self._pose_buf, cols, _POSE_COLUMNS):
+            buf[n:n + m] = np.asarray(col).reshape((m,) + shape)
+        self._pose_n = n + m
 
     def record_pose(self, t_ns: int, pos_enu, quat_wxyz, vel_enu, speed_mps: float, steer_rad: float) -> None:
         self.record_poses([t_ns], pos_enu, quat_wxyz, vel_enu, [speed_mps], [steer_rad])
@@ -212,11 +244,11 @@ class Truth(_Queries):
     def pose_history(self) -> dict[str, np.ndarray]:
         """Vehicle truth at ``pose_hz``: t_ns (int64), pos_enu (N,3), quat_wxyz (N,4) vehicle ->
         site, vel_enu (N,3), speed_mps (N,) signed, steer_rad (N,)."""
-        if not self._pose_chunks:
+        if not self._pose_n:
             z = np.zeros((0, 3))
             return {"t_ns": np.zeros(0, dtype=np.int64), "pos_enu": z, "quat_wxyz": np.zeros((0, 4)), "vel_enu": z,
                     "speed_mps": np.zeros(0), "steer_rad": np.zeros(0)}
-        cols = [np.concatenate([c[i] for c in self._pose_chunks]) for i in range(6)]
+        cols = [buf[:self._pose_n].copy() for buf in self._pose_buf]
         return dict(zip(("t_ns", "pos_enu", "quat_wxyz", "vel_enu", "speed_mps", "steer_rad"), cols))
 
     def surfaces(self) -> dict[str, np.ndarray]:

@@ -62,6 +62,8 @@ HEAP_TOE_U_M = 1.0
 #: Loose (freshly laid) density as a fraction of the packed density rho_f.
 LOOSE_DENSITY_FRACTION = 0.5
 _PLANES_PER_BOX = 5
+#: Node rows per band of the ray casts' height bound along u (0.5 m at 5 cm).
+U_BAND_NODES = 10
 #: Fraction k of the loose excess removed by one tyre pass.
 COMPACTION_PER_PASS = 0.35
 
@@ -72,26 +74,46 @@ def points_in_rect(
 ) -> np.ndarray:
     """Flat indices ``ix * ny + iy`` of the grid points ``(x0 + ix dx, y0 + iy dy)`` inside a
     rectangle (centre, long axis at ``yaw_rad``, length along it, width across it)."""
-    cx, cy = float(centre_xy[0]), float(centre_xy[1])
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    hl, hw = 0.5 * length_m, 0.5 * width_m
-    ex = abs(c) * hl + abs(s) * hw  # half extents of the bounding box
-    ey = abs(s) * hl + abs(c) * hw
-    i0 = max(0, int(math.ceil((cx - ex - x0) / dx)))
-    i1 = min(nx - 1, int(math.floor((cx + ex - x0) / dx)))
-    j0 = max(0, int(math.ceil((cy - ey - y0) / dy)))
-    j1 = min(ny - 1, int(math.floor((cy + ey - y0) / dy)))
-    if i1 < i0 or j1 < j0:
-        return np.empty(0, dtype=np.int64)
-    ix = np.arange(i0, i1 + 1)
-    iy = np.arange(j0, j1 + 1)
-    px = (x0 + ix * dx - cx)[:, None]
-    py = (y0 + iy * dy - cy)[None, :]
-    along = px * c + py * s
-    across = -px * s + py * c
-    inside = (np.abs(along) <= hl) & (np.abs(across) <= hw)
-    ii, jj = np.nonzero(inside)
-    return (ix[ii] * ny + iy[jj]).astype(np.int64)
+    return points_in_rects(np.reshape(centre_xy, (1, 2)), [yaw_rad], [length_m], [width_m], x0, dx, nx, y0, dy, ny)[0]
+
+
+def points_in_rects(
+    centres_xy, yaws_rad, lengths_m, widths_m,
+    x0: float, dx: float, nx: int, y0: float, dy: float, ny: int,
+    *, i_range: tuple[int, int] | None = None, j_range: tuple[int, int] | None = None,
+) -> list[np.ndarray]:
+    """:func:`points_in_rect` for P rectangles at once (one window per rectangle, all the
+    size of the largest); ``i_range``/``j_range`` (first, last) restrict the grid indices."""
+    cx = np.asarray(centres_xy, dtype=float).reshape(-1, 2)
+    P = len(cx)
+    yaw = np.asarray(yaws_rad, dtype=float)
+    hl = 0.5 * np.asarray(lengths_m, dtype=float)
+    hw = 0.5 * np.asarray(widths_m, dtype=float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    ex = np.abs(c) * hl + np.abs(s) * hw  # half extents of the bounding boxes
+    ey = np.abs(s) * hl + np.abs(c) * hw
+    ilo, ihi = i_range if i_range is not None else (0, nx - 1)
+    jlo, jhi = j_range if j_range is not None else (0, ny - 1)
+    i0 = np.maximum(ilo, np.ceil((cx[:, 0] - ex - x0) / dx).astype(np.int64))
+    i1 = np.minimum(ihi, np.floor((cx[:, 0] + ex - x0) / dx).astype(np.int64))
+    j0 = np.maximum(jlo, np.ceil((cx[:, 1] - ey - y0) / dy).astype(np.int64))
+    j1 = np.minimum(jhi, np.floor((cx[:, 1] + ey - y0) / dy).astype(np.int64))
+    ni = int((i1 - i0).max()) + 1
+    nj = int((j1 - j0).max()) + 1
+    if ni <= 0 or nj <= 0:
+        return [np.empty(0, dtype=np.int64) for _ in range(P)]
+    ix = i0[:, None] + np.arange(ni)  # (P, ni)
+    iy = j0[:, None] + np.arange(nj)  # (P, nj)
+    px = (x0 + ix * dx - cx[:, :1])[:, :, None]
+    py = (y0 + iy * dy - cx[:, 1:])[:, None, :]
+    cc, ss = c[:, None, None], s[:, None, None]
+    inside = np.abs(px * cc + py * ss) <= hl[:, None, None]
+    inside &= np.abs(-px * ss + py * cc) <= hw[:, None, None]
+    inside &= (ix <= i1[:, None])[:, :, None]
+    inside &= (iy <= j1[:, None])[:, None, :]
+    pp, a, b = np.nonzero(inside)
+    flat = ix[pp, a] * ny + iy[pp, b]
+    return np.split(flat, np.cumsum(np.bincount(pp, minlength=P))[:-1])
 
 
 @dataclass(frozen=True)
@@ -169,6 +191,8 @@ class SiloWorld:
         self.zmin = min(0.0, self.slope * self.L)
         self._floor_max = max(0.0, self.slope * self.L)
         self._boxes = self._wall_boxes() if self.walls else (np.zeros((0, 3)), np.zeros(0), 0)
+        if not self.walls:
+            self._slabs = tuple(np.zeros(0) for _ in range(6))
         self.heap_height_m = float(heap_height_m)
         self.heap_toe_u_m = HEAP_TOE_U_M
         if heap_height_m > 0:
@@ -339,13 +363,14 @@ class SiloWorld:
         return removed
 
     def compact_nodes(self, flat_idx: np.ndarray, passes: int = 1) -> None:
-        """Apply ``passes`` tyre passes to the nodes ``flat_idx`` (flat indices into (NU, NV))."""
+        """Apply ``passes`` tyre passes (a number, or one per node) to the nodes ``flat_idx``
+        (flat indices into (NU, NV), no repeats)."""
         if len(flat_idx) == 0:
             return
         th = self.thick.reshape(-1)
         m = self.mass.reshape(-1)
         hf = m[flat_idx] / self.rho_f
-        th[flat_idx] = hf + (1.0 - self.k_pass) ** passes * (th[flat_idx] - hf)
+        th[flat_idx] = hf + (1.0 - self.k_pass) ** np.asarray(passes) * (th[flat_idx] - hf)
         self._zs.reshape(-1)[flat_idx] = th[flat_idx] + self._floor_nodes[flat_idx // self.NV]
         self.revision += 1
         # zmax stays a valid upper bound: compaction only lowers the surface
@@ -358,10 +383,12 @@ class SiloWorld:
 
     def nodes_in_rect(self, centre_uv, yaw_rad: float, length_m: float, width_m: float) -> np.ndarray:
         """Flat indices of interior heap nodes inside a rectangle (silo frame, yaw from +u)."""
-        idx = points_in_rect(centre_uv, yaw_rad, length_m, width_m, self.u_start, self.hu, self.NU, self.v_start, self.hv, self.NV)
-        iu, iv = idx // self.NV, idx % self.NV
-        keep = (iu > 0) & (iu < self.NU - 1) & (iv > 0) & (iv < self.NV - 1)
-        return idx[keep]
+        return self.nodes_in_rects(np.reshape(centre_uv, (1, 2)), [yaw_rad], [length_m], [width_m])[0]
+
+    def nodes_in_rects(self, centres_uv, yaws_rad, lengths_m, widths_m) -> list[np.ndarray]:
+        """:meth:`nodes_in_rect` for several rectangles (the tyre patches) at once."""
+        return points_in_rects(centres_uv, yaws_rad, lengths_m, widths_m, self.u_start, self.hu, self.NU,
+                               self.v_start, self.hv, self.NV, i_range=(1, self.NU - 2), j_range=(1, self.NV - 2))
 
     def _update_bounds(self) -> None:
         # floor + heap on the nodes: the floor is linear in u between nodes (its kinks at 0 and
@@ -369,6 +396,19 @@ class SiloWorld:
         # clamped at its edges, is exactly floor + heap everywhere
         self._zs = self.thick + self._floor_nodes[:, None]
         self.zmax = max(float(self._zs.max()), self._floor_max)
+        # the highest surface in each band of U_BAND_NODES rows (all v), as a sparse table
+        # for range maxima: row l holds the max over 2^l bands from each band. Compaction only
+        # lowers the surface, so the table stays an upper bound until the next rebuild.
+        nb = -(-self.NU // U_BAND_NODES)
+        zb = np.full(nb * U_BAND_NODES, -np.inf)
+        zb[:self.NU] = self._zs.max(axis=1)
+        table = [zb.reshape(nb, U_BAND_NODES).max(axis=1)]
+        while (1 << len(table)) <= nb:
+            prev, h = table[-1], 1 << (len(table) - 1)
+            nxt = prev.copy()
+            nxt[:nb - h] = np.maximum(prev[:nb - h], prev[h:])
+            table.append(nxt)
+        self._band_max = np.array(table)
         self.revision = getattr(self, "revision", 0) + 1  # bumped on every change of the surface
 
     # ------------------------------------------------------------------ queries
@@ -482,47 +522,58 @@ class SiloWorld:
             [n[5 * b + 4, 0] for b in range(nb)], [d[5 * b + 4] for b in range(nb)]))
         return n, d, nb
 
-    def _cast_walls(self, O: np.ndarray, D: np.ndarray) -> np.ndarray:
-        """Distance to the nearest wall box along each ray (inf for none) and the unit normal
-        of the face hit (its sign is not fixed); Cyrus-Beck: ``t_in = max over entering
-        planes``, ``t_out = min over exiting planes``, hit if ``t_in <= t_out`` and
-        ``t_out >= 0``. The boxes are u and v slabs under a top plane ``a u + z <= c``, so
-        the planes are taken two by two (slab method) for all boxes at once."""
+    def _cast_walls(self, O: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distance to the nearest wall box along each ray (inf for none), the box hit and
+        the face hit (0: a u face, 1: a v face, 2: the top; :meth:`_wall_normals`).
+        Cyrus-Beck: ``t_in = max over entering planes``, ``t_out = min over exiting planes``,
+        hit if ``t_in <= t_out`` and ``t_out >= 0``. The boxes are u and v slabs under a top
+        plane ``a u + z <= c``, so the planes are taken two by two (slab method) for all
+        boxes at once (arrays (boxes, rays))."""
         n, d, nb = self._boxes
+        N = len(O)
         if nb == 0:
-            return np.full(len(O), np.inf), np.zeros((len(O), 3))
-        u_lo, u_hi, v_lo, v_hi, a, c = self._slabs
-        ox, oy, oz = O[:, 0:1], O[:, 1:2], O[:, 2:3]
-        dx, dy, dz = D[:, 0:1], D[:, 1:2], D[:, 2:3]
+            return np.full(N, np.inf), np.zeros(N, dtype=np.intp), np.zeros(N, dtype=np.intp)
+        u_lo, u_hi, v_lo, v_hi, a, c = (x[:, None] for x in self._slabs)
+        ox, oy, oz = O[:, 0], O[:, 1], O[:, 2]
+        dx, dy, dz = D[:, 0], D[:, 1], D[:, 2]
         # a ray parallel to a pair of planes: a tiny denominator gives +-huge t, i.e. no
         # constraint when between them, no hit when outside (as the general form below)
         ix = 1.0 / np.where(dx == 0.0, 1e-300, dx)
         iy = 1.0 / np.where(dy == 0.0, 1e-300, dy)
-        t1, t2 = (u_lo - ox) * ix, (u_hi - ox) * ix
-        tu_in, tu_out = np.minimum(t1, t2), np.maximum(t1, t2)
-        t1, t2 = (v_lo - oy) * iy, (v_hi - oy) * iy
-        tv_in, tv_out = np.minimum(t1, t2), np.maximum(t1, t2)
+        t1 = (u_lo - ox) * ix
+        t2 = (u_hi - ox) * ix
+        tu_in = np.minimum(t1, t2)
+        t_out = np.maximum(t1, t2, out=t2)
+        t1 = (v_lo - oy) * iy
+        t2 = (v_hi - oy) * iy
+        tv_in = np.minimum(t1, t2)
+        np.minimum(t_out, np.maximum(t1, t2, out=t2), out=t_out)
         den = a * dx + dz
-        den = np.where(den == 0.0, -1e-300, den)
+        den[den == 0.0] = -1e-300
         tt = (c - (a * ox + oz)) / den
-        tt_in = np.where(den < 0, tt, -np.inf)
-        tt_out = np.where(den > 0, tt, np.inf)
-        t_in = np.maximum(np.maximum(tu_in, tv_in), tt_in)
-        t_out = np.minimum(np.minimum(tu_out, tv_out), tt_out)
-        th = np.where((t_in <= t_out) & (t_out >= 0), np.maximum(t_in, 0.0), np.inf)
-        b = th.argmin(axis=1)
-        rows = np.arange(len(O))
-        tb, tin = th[rows, b], t_in[rows, b]
-        face = np.where(tin == tu_in[rows, b], 0, np.where(tin == tv_in[rows, b], 1, 2))
-        nrm = np.zeros((len(O), 3))
+        up = den > 0
+        t_in = np.maximum(tu_in, tv_in)
+        np.maximum(t_in, np.where(up, -np.inf, tt), out=t_in)
+        np.minimum(t_out, np.where(up, tt, np.inf), out=t_out)
+        th = np.maximum(t_in, 0.0)
+        th[(t_in > t_out) | (t_out < 0)] = np.inf
+        b = th.argmin(axis=0)
+        cols = np.arange(N)
+        tin = t_in[b, cols]
+        face = np.where(tin == tu_in[b, cols], 0, np.where(tin == tv_in[b, cols], 1, 2))
+        return th[b, cols], b, face
+
+    def _wall_normals(self, b: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """(M, 3) unit normals (sign not fixed) of faces ``face`` of wall boxes ``b``."""
+        nrm = np.zeros((len(b), 3))
         nrm[face == 0, 0] = 1.0
         nrm[face == 1, 1] = 1.0
         top = face == 2
-        at = a[b[top]]
+        at = self._slabs[4][b[top]]
         k = 1.0 / np.sqrt(1.0 + at * at)
         nrm[top, 0] = at * k
         nrm[top, 2] = k
-        return tb, nrm
+        return nrm
 
     def _cast_walls_planes(self, O: np.ndarray, D: np.ndarray) -> np.ndarray:
         """:meth:`_cast_walls` in the general half-space form (reference for the tests)."""
@@ -550,18 +601,95 @@ class SiloWorld:
         return z - self._bilinear(self._zs, u, v)
 
     def terrain_normal(self, u, v) -> np.ndarray:
-        """(N, 3) unit upward normal of floor + heap from central differences of the bilinear
-        surface over one node spacing."""
-        u = np.asarray(u, dtype=float)
-        v = np.asarray(v, dtype=float)
-        hu, hv = 0.5 * self.hu, 0.5 * self.hv
-        gu = (self._bilinear(self._zs, u + hu, v) - self._bilinear(self._zs, u - hu, v)) / (2 * hu)
-        gv = (self._bilinear(self._zs, u, v + hv) - self._bilinear(self._zs, u, v - hv)) / (2 * hv)
+        """(N, 3) unit upward normal of floor + heap: the exact normal of the bilinear cell
+        at (u, v) (its analytic gradient; the normal the ray casts use)."""
+        u = np.atleast_1d(np.asarray(u, dtype=float))
+        v = np.atleast_1d(np.asarray(v, dtype=float))
+        _, gu, gv = self._grid_lookup((u - self.u_start) * (1.0 / self.hu), (v - self.v_start) * (1.0 / self.hv), grad=True)
         nrm = np.column_stack([-gu, -gv, np.ones_like(gu)])
         return nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
 
+    def _grid_lookup(self, fi: np.ndarray, fj: np.ndarray, grad: bool = False):
+        """Floor + heap at fractional node coordinates ``fi, fj`` (overwritten), clamped onto
+        the pad ring; with ``grad`` also its u and v derivatives (per metre) in the cell
+        (zero along a clamped axis: the surface is constant beyond the grid)."""
+        if grad:
+            out_i = (fi < 0.0) | (fi > self.NU - 1.000001)
+            out_j = (fj < 0.0) | (fj > self.NV - 1.000001)
+        np.minimum(np.maximum(fi, 0.0, out=fi), self.NU - 1.000001, out=fi)
+        np.minimum(np.maximum(fj, 0.0, out=fj), self.NV - 1.000001, out=fj)
+        i0 = fi.astype(np.intp)
+        j0 = fj.astype(np.intp)
+        fi -= i0
+        fj -= j0
+        flat = self._zs.reshape(-1)
+        k = i0 * self.NV
+        k += j0
+        f00 = flat[k]
+        f01 = flat[k + 1]
+        k += self.NV
+        f10 = flat[k]
+        f11 = flat[k + 1]
+        if grad:
+            a = f10 - f00  # u differences on the two cell edges
+            b = f11 - f01
+            gu = (a + (b - a) * fj) * (1.0 / self.hu)
+            gv = ((f01 - f00) + (b - a) * fi) * (1.0 / self.hv)
+            gu[out_i] = 0.0
+            gv[out_j] = 0.0
+        f10 -= f00
+        f10 *= fi
+        f00 += f10  # top edge
+        f11 -= f01
+        f11 *= fi
+        f01 += f11  # bottom edge
+        f01 -= f00
+        f01 *= fj
+        f00 += f01
+        return (f00, gu, gv) if grad else f00
+
+    def _u_range_top(self, i0, i1) -> np.ndarray:
+        """Upper bound of floor + heap over all v between the fractional node rows ``i0`` and
+        ``i1`` (per ray; rows beyond the grid clamp to its edge rows, as the lookups do)."""
+        nb = self._band_max.shape[1]
+        f = 1.0 / U_BAND_NODES
+        a = np.clip((np.minimum(i0, i1) * f).astype(np.int64), 0, nb - 1)
+        b = np.clip((np.maximum(i0, i1) * f).astype(np.int64), 0, nb - 1)
+        lev = np.frexp((b - a + 1).astype(float))[1] - 1  # floor(log2(number of bands))
+        return np.maximum(self._band_max[lev, a], self._band_max[lev, b - (1 << lev) + 1])
+
+    def _march(self, ray, ta, dt, k0, k1):
+        """Samples ``k0 <= k < k1`` (t = ta + k dt) of each ray, all in one flat array; for each
+        ray with a sample under the surface, the first: (ray index, k, gap there, gap at
+        k - 1 or NaN when that sample is not in this march)."""
+        (ai, aj, az), (bi, bj, bz) = ray
+        n = k1 - k0
+        total = int(n.sum())
+        start = np.cumsum(n) - n
+        kf = np.arange(total, dtype=float)
+        kf -= np.repeat((start - k0).astype(float), n)  # the sample's k along its ray
+        fi = np.repeat(ai + ta * bi, n)
+        fi += kf * np.repeat(bi * dt, n)
+        fj = np.repeat(aj + ta * bj, n)
+        fj += kf * np.repeat(bj * dt, n)
+        gap = np.repeat(az + ta * bz, n)
+        gap += kf * np.repeat(bz * dt, n)
+        gap -= self._grid_lookup(fi, fj)
+        below = np.flatnonzero(gap <= 0)
+        if not len(below):
+            e = np.empty(0)
+            return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.int64), e, e
+        # first sample under the surface of each ray (below is sorted)
+        pos = np.searchsorted(below, start)
+        s = below[np.minimum(pos, len(below) - 1)]
+        rr = np.flatnonzero((pos < len(below)) & (s < start + n))
+        s = s[rr]
+        first = s == start[rr]
+        g_lo = np.where(first, np.nan, gap[np.maximum(s - 1, 0)])
+        return rr, s - start[rr] + k0[rr], gap[s], g_lo
+
     def cast_rays(self, origins, dirs, max_range_m: float = 30.0, step_m: float = 0.25, n_bisect: int = 6,
-                  return_cos: bool = False):
+                  return_cos: bool = False, t_guess=None):
         """Ranges (m) from ``origins`` (N, 3) along ``dirs`` (N, 3) in the silo frame to the
         first surface (floor, heap, walls); NaN where nothing is hit within ``max_range_m``.
 
@@ -571,19 +699,26 @@ class SiloWorld:
         the maximum range. That interval is sampled every ``step_m`` for all rays at once
         (one flat array), the first sample below the surface brackets the crossing, then
         ``n_bisect`` bisections and a final secant step locate it (error << 1 mm on the
-        smooth heap). Walls: exact convex-box clipping. Features thinner than ``step_m``
+        smooth heap; fewer bisections with false-position steps were measured to leave
+        errors of several mm at kinks and faces). Walls: exact convex-box clipping. Features thinner than ``step_m``
         seen at grazing incidence can be stepped over: the same limitation as a real
         sensor's footprint, far below the lidar's noise for this scene.
 
+        ``t_guess`` (N,), optional: where each ray is expected to hit (e.g. the same beam in
+        the previous scan; NaN: no idea). The march then first runs to a little beyond it and
+        continues only for the rays without a crossing there: the samples are the same, so
+        the result is too (any guess gives the same result), but the samples behind an
+        early hit are skipped.
+
         ``return_cos=True`` also returns ``|cos|`` of the incidence angle between the ray and
-        the surface normal at the hit (NaN where nothing is hit): terrain normal from
-        :meth:`terrain_normal`, wall normal of the face hit.
+        the surface normal at the hit (NaN where nothing is hit): the exact normal of the
+        bilinear terrain cell hit, or the wall normal of the face hit.
         """
         O = np.ascontiguousarray(origins, dtype=float).reshape(-1, 3)
         D = np.asarray(dirs, dtype=float).reshape(-1, 3)
-        D = D / np.linalg.norm(D, axis=1, keepdims=True)
+        D = D / np.sqrt(np.einsum("ij,ij->i", D, D))[:, None]
         N = len(O)
-        t_wall, n_wall = self._cast_walls(O, D)
+        t_wall, b_wall, face_wall = self._cast_walls(O, D)
         t_lim = np.minimum(t_wall, max_range_m)
         oz, dz = O[:, 2], D[:, 2]
         # the slab is padded by 1 mm so that even a flat floor (zmin = zmax) brackets its hit
@@ -595,62 +730,90 @@ class SiloWorld:
         t_b = np.minimum(t_b, t_lim)
         rays = np.flatnonzero(t_a < t_b)
         t_hit = np.full(N, np.inf)
+        gu_hit = gv_hit = None
         if len(rays):
             ta, tb = t_a[rays], t_b[rays]
-            ns = np.ceil((tb - ta) / step_m).astype(np.int64) + 1  # samples incl. both ends
-            ns = np.maximum(ns, 2)
+            ns = np.ceil((tb - ta) * (1.0 / step_m)).astype(np.int64) + 1  # samples incl. both ends
+            np.maximum(ns, 2, out=ns)
             dt = (tb - ta) / (ns - 1)
-            total = int(ns.sum())
-            start = np.cumsum(ns) - ns
-            r_of = np.repeat(np.arange(len(rays)), ns)
-            k = np.arange(total) - np.repeat(start, ns)
-            t = ta[r_of] + k * dt[r_of]
+            # the ray in node units: i(t) = ai + bi t, j(t) = aj + bj t
+            ih, jh = 1.0 / self.hu, 1.0 / self.hv
             Or, Dr = O[rays], D[rays]
-            gap = self._terrain_gap(
-                Or[r_of, 0] + t * Dr[r_of, 0], Or[r_of, 1] + t * Dr[r_of, 1], Or[r_of, 2] + t * Dr[r_of, 2]
-            )
-            below = np.flatnonzero(gap <= 0)
-            if len(below):
-                rb = r_of[below]
-                first = np.ones(len(below), dtype=bool)
-                first[1:] = rb[1:] != rb[:-1]
-                s = below[first]  # first sample under the surface, per ray that has one
-                rr = rb[first]
-                at_start = k[s] == 0
-                hi = t[s]
-                lo = np.where(at_start, hi, t[np.maximum(s - 1, 0)])
-                g_lo = np.where(at_start, 0.0, gap[np.maximum(s - 1, 0)])
-                g_hi = gap[s]
-                o, d = Or[rr], Dr[rr]
+            ray = (((Or[:, 0] - self.u_start) * ih, (Or[:, 1] - self.v_start) * jh, Or[:, 2]),
+                   (Dr[:, 0] * ih, Dr[:, 1] * jh, Dr[:, 2]))
+            k_end = ns
+            if t_guess is not None:
+                # march first to a little beyond the guess, the rest only for rays not hit yet
+                g = np.asarray(t_guess, dtype=float).reshape(-1)[rays]
+                with np.errstate(invalid="ignore"):
+                    kg = np.ceil((1.1 * g + 0.5 - ta) / dt) + 2
+                k_end = np.where(kg < ns, np.maximum(kg, 2), ns).astype(np.int64)
+            # skip the samples above the highest surface along the u range marched: they
+            # are above the surface (same samples, fewer evaluated)
+            (ai, _, az), (bi, _, bz) = ray
+            t_e = ta + (k_end - 1) * dt
+            top = self._u_range_top(ai + ta * bi, ai + t_e * bi) + 1e-3
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_top = np.where(az + ta * bz > top, np.where(bz < 0, (az - top) / -bz, np.inf), ta)
+            k0 = np.clip(np.floor((t_top - ta) / dt), 0, k_end - 1).astype(np.int64)
+            rr, ks, g_hi, g_lo = self._march(ray, ta, dt, k0, k_end)
+            if t_guess is not None:
+                hit = np.zeros(len(rays), dtype=bool)
+                hit[rr] = True
+                rest = np.flatnonzero(~hit & (k_end < ns))
+                if len(rest):
+                    sub = tuple(tuple(x[rest] for x in part) for part in ray)
+                    r2, k2, gh2, gl2 = self._march(sub, ta[rest], dt[rest], k_end[rest] - 1, ns[rest])
+                    rr = np.concatenate([rr, rest[r2]])
+                    ks, g_hi, g_lo = np.concatenate([ks, k2]), np.concatenate([g_hi, gh2]), np.concatenate([g_lo, gl2])
+            if len(rr):
+                at_start = ks == 0
+                dtr = dt[rr]
+                hi = ta[rr] + ks * dtr
+                lo = np.where(at_start, hi, hi - dtr)
+                g_lo = np.where(at_start, 0.0, g_lo)
+                (ai, aj, az), (bi, bj, bz) = ((x[rr] for x in part) for part in ray)
+
+                def gap_at(t):
+                    return az + t * bz - self._grid_lookup(ai + t * bi, aj + t * bj)
+
                 for _ in range(n_bisect):
                     mid = 0.5 * (lo + hi)
-                    g = self._terrain_gap(o[:, 0] + mid * d[:, 0], o[:, 1] + mid * d[:, 1], o[:, 2] + mid * d[:, 2])
+                    g = gap_at(mid)
                     above = g > 0
                     lo = np.where(above, mid, lo)
                     g_lo = np.where(above, g, g_lo)
                     hi = np.where(above, hi, mid)
                     g_hi = np.where(above, g_hi, g)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    f = np.where(g_lo - g_hi > 0, g_lo / (g_lo - g_hi), 0.0)
-                t_hit[rays[rr]] = lo + f * (hi - lo)
+                den = g_lo - g_hi
+                f = np.divide(g_lo, den, out=np.zeros_like(den), where=den > 0)
+                th = lo + f * (hi - lo)
+                t_hit[rays[rr]] = th
+                if return_cos:
+                    _, gu_hit, gv_hit = self._grid_lookup(ai + th * bi, aj + th * bj, grad=True)
+                    hit_rays = rays[rr]
         r = np.minimum(t_hit, t_wall)
         r = np.where(r <= max_range_m, r, np.nan)
         if not return_cos:
             return r
         cos = np.full(N, np.nan)
         wall = np.isfinite(r) & (t_wall <= t_hit)
-        cos[wall] = np.abs((D[wall] * n_wall[wall]).sum(axis=1))
-        ter = np.isfinite(r) & ~wall
-        if ter.any():
-            P = O[ter] + r[ter, None] * D[ter]
-            cos[ter] = np.abs((D[ter] * self.terrain_normal(P[:, 0], P[:, 1])).sum(axis=1))
+        cos[wall] = np.abs((D[wall] * self._wall_normals(b_wall[wall], face_wall[wall])).sum(axis=1))
+        if gu_hit is not None:
+            ter = np.isfinite(r[hit_rays]) & ~wall[hit_rays]
+            hr = hit_rays[ter]
+            gu, gv = gu_hit[ter], gv_hit[ter]
+            Dh = D[hr]
+            # normal (-gu, -gv, 1) / |.|
+            cos[hr] = np.abs(-gu * Dh[:, 0] - gv * Dh[:, 1] + Dh[:, 2]) / np.sqrt(1.0 + gu * gu + gv * gv)
         return r, cos
 
     def silo_from_site(self, xyz) -> np.ndarray:
         """Site ENU points/vectors (..., 3) -> silo frame (u, v, z) (pure rotation about z)."""
-        xyz = np.asarray(xyz, dtype=float)
-        ua, va = self.grid.u_axis, self.grid.v_axis
-        return np.stack([xyz[..., 0] * ua[0] + xyz[..., 1] * ua[1], xyz[..., 0] * va[0] + xyz[..., 1] * va[1], xyz[..., 2]], axis=-1)
+        if getattr(self, "_M_site", None) is None:
+            ua, va = self.grid.u_axis, self.grid.v_axis
+            self._M_site = np.array([[ua[0], va[0], 0.0], [ua[1], va[1], 0.0], [0.0, 0.0, 1.0]])  # x_site @ M = x_silo
+        return np.asarray(xyz, dtype=float) @ self._M_site
 
     def cast_rays_site(self, origins_enu, dirs_enu, max_range_m: float = 30.0, **kw):
         """:meth:`cast_rays` for rays given in the site ENU frame (ranges are frame-free)."""
