@@ -42,12 +42,14 @@ every quantity.
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 
 from .. import geo
 from ..config import TractorConfig
 from ..messages import Pose
+from .elevation import TILE_CELLS
 
 
 def _heading(q: np.ndarray) -> float:
@@ -313,12 +315,23 @@ class CompactionState:
     history), keeping its passes.
 
     History: the last ``HISTORY_LAYERS`` closed layers per cell in fixed arrays
-    (loose and settlement float16, passes uint8, start/cover time int32 s since the reset), so
-    memory is bounded whatever the session length; :meth:`layer_history` reads them.
+    (loose and settlement float16, passes uint8, start time int32 s since the reset; a
+    layer's cover time is the next layer's start), so memory is bounded whatever the session
+    length; :meth:`layer_history` reads them.
+
+    Incremental work (docs/compaction.md, "Cost"): with the elevation grid's dirty tiles
+    (``on_surface(..., dirty_tiles=)``) only the cells of those tiles, and of tiles where a
+    cell's state moved at the last sample, are stepped: a cell whose state did not move on
+    its height stays put while the height does not change (the rules only compare the
+    height with its own state, and leaving the growth window changes nothing for such a
+    cell). The silo figures (:meth:`summary`) and the advice layer are kept per tile and
+    recomputed on the tiles whose cells changed (surface or passes).
     """
 
     #: share of the loose thickness below which a sunk layer counts as removed
     REMOVED_SHARE = 0.3
+    #: the block of :meth:`most_in_need` kept incrementally for :meth:`summary`
+    NEED_BLOCK_M = 2.0
 
     def __init__(self, grid: geo.SiloGrid, cfg=None, history_layers: int = HISTORY_LAYERS):
         from ..config import CompactionConfig
@@ -338,14 +351,20 @@ class CompactionState:
         d_wall = grid.width_m / 2 - np.abs(v[0])  # distance of each column from its wall face
         inside_col = self._inside.reshape(grid.nu, grid.nv).any(axis=0)
         self._gain_cols = []
+        self._band_col = np.zeros(grid.nv, dtype=bool)
         for side in (v[0] < 0, v[0] > 0):
             band = np.flatnonzero(side & inside_col & (d_wall < ALERT_WALL_BAND_M))
             ref = np.flatnonzero(side & inside_col & (d_wall >= ALERT_WALL_BAND_M) & (d_wall < 2 * ALERT_WALL_BAND_M))
             if band.size and ref.size:
                 self._gain_cols.append((band, ref))
+                self._band_col[band] = True
         # loose volume: the band's layers are those of the rest of its row (same share per row)
         zone_cols = inside_col & (d_wall >= ALERT_WALL_BAND_M)
         self._band_scale = float(inside_col.sum() / zone_cols.sum()) if zone_cols.any() else 1.0
+        T = TILE_CELLS
+        self._ntu, self._ntv = -(-grid.nu // T), -(-grid.nv // T)
+        self._blk = max(1, int(round(self.NEED_BLOCK_M / grid.cell_m)))
+        self._nbu, self._nbv = -(-grid.nu // self._blk), -(-grid.nv // self._blk)
         self.reset_layers()
 
     def reset_layers(self) -> None:
@@ -365,12 +384,23 @@ class CompactionState:
         self._h_settle = np.full((K, nc), np.nan, dtype=np.float16)
         self._h_passes = np.zeros((K, nc), dtype=np.uint8)
         self._h_start_s = np.zeros((K, nc), dtype=np.int32)
-        self._h_cover_s = np.zeros((K, nc), dtype=np.int32)
         self.layers_started = 0  # cells x layers started since the reset (layer >= 1)
         self.layers_removed = 0  # cells x "layers" found carried away (mounds)
         self.layer_epochs: list[tuple[int, int]] = []  # (first t_ns, layer k) when layer k first appeared
         self._closed_n = 0  # closed layers (k >= 1): count and sum of their passes, for the mean
         self._closed_passes = 0
+        # incremental bookkeeping (class docstring): tiles to step again, tiles whose figures
+        # are stale, the last surface time (time going back: a full pass)
+        ntiles = self._ntu * self._ntv
+        self._full_next = True
+        self._unsettled = np.zeros(ntiles, dtype=bool)
+        self._last_surface_ns: int | None = None
+        self.advice_layer = np.zeros(nc, dtype=np.int8)  # advice codes, kept per tile
+        self._tile_i = np.zeros((self.N_TILE_INT, ntiles), dtype=np.int64)  # per-tile figures, see _refresh
+        self._tile_f = np.zeros((self.N_TILE_FLOAT, ntiles), dtype=np.float64)
+        self._blk_sum = np.zeros((3, self._nbu, self._nbv), dtype=np.float64)  # seen, deficit, thick per block
+        self._row_gain = np.zeros((len(self._gain_cols), 4, self.grid.nu), dtype=np.float64)
+        self._published: dict[str, weakref.ref] = {}  # the last snapshot's layers, while a snapshot holds them
         self.reset_session(0)
 
     def reset_session(self, t_ns: int) -> None:
@@ -386,6 +416,37 @@ class CompactionState:
         self.packing_s = 0.0
         self._last_pose_ns: int | None = None
         self.new_thick_ns = 0  # last time a new layer started thicker than the maximum
+        self._all_stale()
+
+    def _all_stale(self) -> None:
+        self._stale_tiles = np.ones(self._ntu * self._ntv, dtype=bool)
+        self._stale_rows = np.ones(self.grid.nu, dtype=bool)
+        self._changed = set(self.LAYER_NAMES)
+
+    # ------------------------------------------------------------------ tiles
+
+    def _tile_of(self, c: np.ndarray) -> np.ndarray:
+        iu, iv = np.divmod(c, self.grid.nv)
+        return (iu // TILE_CELLS) * self._ntv + iv // TILE_CELLS
+
+    def _rect_cells(self, rects: np.ndarray, size: int, nrv: int) -> tuple[np.ndarray, np.ndarray]:
+        """Flat cells of the squares ``rects`` (flat index in a grid of ``size``-cell squares,
+        ``nrv`` per row), square by square, and the offset of each square's first cell."""
+        g = self.grid
+        ru, rv = np.divmod(np.asarray(rects, dtype=np.int64), nrv)
+        a = np.arange(size)
+        iu = ru[:, None, None] * size + a[None, :, None]
+        iv = rv[:, None, None] * size + a[None, None, :]
+        ok = (iu < g.nu) & (iv < g.nv)
+        cells = np.broadcast_to(iu * g.nv + iv, ok.shape)[ok]
+        n = ok.sum(axis=(1, 2))
+        return cells, np.concatenate(([0], np.cumsum(n)[:-1]))
+
+    def _mark(self, c: np.ndarray) -> None:
+        """Cells ``c`` changed: their tiles' figures (and rows, blocks) are stale."""
+        if c.size:
+            self._stale_tiles[self._tile_of(c)] = True
+            self._stale_rows[c // self.grid.nv] = True
 
     # ------------------------------------------------------------------ inputs
 
@@ -403,6 +464,8 @@ class CompactionState:
             lp[new_cells] = np.minimum(lp[new_cells].astype(np.int32) + 1, 32767).astype(np.int16)
             self.total_passes[new_cells] += 1
             self.last_pass_ns[new_cells] = t_ns
+            self._stale_tiles[self._tile_of(new_cells)] = True
+            self._changed.update(("layer_passes", "last_pass_ns"))
 
     def _rel_s(self, t_ns) -> np.ndarray:
         return ((np.asarray(t_ns, dtype=np.int64) - self._t_ref_ns) // 1_000_000_000).astype(np.int32)
@@ -410,61 +473,112 @@ class CompactionState:
     def _abs_ns(self, s) -> int:
         return int(self._t_ref_ns + int(s) * 1_000_000_000)
 
-    def on_surface(self, height_m: np.ndarray, t_ns: int) -> None:
-        """One sample of the elevation grid (flat or (nu, nv); NaN = unobserved)."""
+    def on_surface(self, height_m: np.ndarray, t_ns: int, dirty_tiles: np.ndarray | None = None) -> None:
+        """One sample of the elevation grid (flat or (nu, nv); NaN = unobserved).
+
+        ``dirty_tiles``: the elevation grid's tiles (``TILE_CELLS`` square) whose heights
+        changed since the last sample; only those (and the tiles still settling) are stepped.
+        None: every cell."""
         h = np.asarray(height_m, dtype=np.float32).reshape(-1)
         t_ns = int(t_ns)
         if self._t_ref_ns is None:
             self._t_ref_ns = t_ns
+        ntiles = self._ntu * self._ntv
+        full = (dirty_tiles is None or self._full_next or np.size(dirty_tiles) != ntiles
+                or (self._last_surface_ns is not None and t_ns < self._last_surface_ns))
+        self._last_surface_ns = t_ns
+        if full:
+            self._full_next = False
+            c = np.arange(h.size)
+            self._unsettled[:] = False
+        else:
+            todo = np.asarray(dirty_tiles, dtype=bool).reshape(-1) | self._unsettled
+            c, _ = self._rect_cells(np.flatnonzero(todo), TILE_CELLS, self._ntv)
+            self._unsettled[todo] = False
+        moved = self._step(c, h[c], t_ns)
+        if moved.size:
+            self._unsettled[self._tile_of(moved)] = True
+        self._refresh()
+        # a layer started in the last minute thicker than the maximum, not yet packed to target
+        if self._tile_i[self.TI_FRESH_START].max() >= t_ns - 60_000_000_000:
+            self.new_thick_ns = t_ns
+
+    def _step(self, c: np.ndarray, h: np.ndarray, t_ns: int) -> np.ndarray:
+        """The layer rules on cells ``c`` with their heights ``h`` (float32); returns the
+        cells whose state moved (to be stepped again at the next sample)."""
         obs = np.isfinite(h)
-        np.copyto(self.height, h, where=obs)
-        first = obs & (self.layer_index < 0)
+        c, h = c[obs], h[obs]
+        new_h = ~(self.height[c] == h)
+        self.height[c] = h
+        self._mark(c[new_h])
+        if new_h.any():
+            self._changed.add("settlement_m")
+        moved = []
+        li = self.layer_index[c]
+        first = li < 0
         if first.any():
-            self.layer_index[first] = 0
-            self.peak[first] = self.low[first] = h[first]
-            self.peak_ns[first] = t_ns
-            self.layer_start_ns[first] = t_ns
-            sb = np.isnan(self.session_base) & first
-            self.session_base[sb] = h[sb]
-            self._late_base[sb] = 1
+            cf, hf = c[first], h[first]
+            self.layer_index[cf] = 0
+            self.peak[cf] = hf
+            self.low[cf] = hf
+            self.peak_ns[cf] = t_ns
+            self.layer_start_ns[cf] = t_ns
+            sb = np.isnan(self.session_base[cf])
+            self.session_base[cf[sb]] = hf[sb]
+            self._late_base[cf[sb]] = 1
+            moved.append(cf)
+            self._changed.update(("layer_index", "layer_thickness_m", "settlement_m"))
         # a cell first seen after the session began: its start surface is unknown. The first
         # sight is the baseline, unless the surface later falls more than max_layer_m below it
         # (more than tyres can settle a layer: the first sight was on a tipped mound that has
         # gone); from then on the lowest surface seen is the baseline
-        lb = (self._late_base > 0) & obs
-        if lb.any():
+        lbv = self._late_base[c]
+        if (lbv > 0).any():
+            sbase = self.session_base[c]
             with np.errstate(invalid="ignore"):
-                self._late_base[lb & (h < self.session_base - np.float32(self.cfg.max_layer_m))] = 2
-            np.minimum(self.session_base, h, out=self.session_base, where=obs & (self._late_base == 2))
-        known = obs & ~first
+                to2 = (lbv > 0) & (h < sbase - np.float32(self.cfg.max_layer_m))
+            lbv[to2] = 2
+            self._late_base[c[to2]] = 2
+            m2 = (lbv == 2) & (h < sbase)
+            self.session_base[c[m2]] = h[m2]  # = minimum(session_base, h)
+            moved.append(c[to2 | m2])
+        known = ~first
+        c, h = c[known], h[known]
+        li, peak, low, base = self.layer_index[c], self.peak[c], self.low[c], self.base[c]
         thr = np.float32(self.cfg.new_layer_threshold_m)
-        in_window = known & (self.layer_index >= 1) & (t_ns - self.peak_ns <= self.growth_window_ns)
+        in_window = (li >= 1) & (t_ns - self.peak_ns[c] <= self.growth_window_ns)
         # growing: above the peak, or a push-sized rise above the packed surface, within the window
-        growing = in_window & ((h > self.peak) | (h > self.low + thr))
-        up = growing & (h > self.peak)
-        self.peak[up] = h[up]
-        self.low[growing] = h[growing]
-        self.peak_ns[growing] = t_ns
-        known &= ~growing
-        new = known & ~in_window & (h > self.low + thr)
+        growing = in_window & ((h > peak) | (h > low + thr))
+        up = growing & (h > peak)
+        self.peak[c[up]] = h[up]
+        cg = c[growing]
+        self.low[cg] = h[growing]
+        self.peak_ns[cg] = t_ns
+        if up.any():
+            self._changed.update(("layer_thickness_m", "settlement_m"))
+        moved.append(cg)
+        not_g = ~growing
+        new = not_g & ~in_window & (h > low + thr)
         if new.any():
-            self._close(np.flatnonzero(new), h, t_ns)
-        rest = known & ~new  # below the threshold: settling or noise, the reference stays put
-        np.minimum(self.low, h, out=self.low, where=rest)
+            self._close(c[new], h[new], t_ns)
+            moved.append(c[new])
+        rest = not_g & ~new  # below the threshold: settling or noise, the reference stays put
+        lower = rest & (h < low)
+        self.low[c[lower]] = h[lower]  # = minimum(low, h)
+        moved.append(c[lower])
         # carried away (a mound spread, forage pushed on): back to the layer below
         with np.errstate(invalid="ignore"):
-            gone = rest & (self.layer_index >= 1) & (self.peak - self.base >= thr) & \
-                (h < self.base + np.float32(self.REMOVED_SHARE) * (self.peak - self.base))
+            gone = rest & (li >= 1) & (peak - base >= thr) & \
+                (h < base + np.float32(self.REMOVED_SHARE) * (peak - base))
         if gone.any():
-            self._revert(np.flatnonzero(gone), h)
-        thick = (self.layer_index >= 1) & (self.peak - self.base > self.cfg.max_layer_m) & \
-            (self.layer_passes < self.cfg.target_passes)
-        fresh = thick & (self.layer_start_ns >= t_ns - 60_000_000_000)
-        if fresh.any():
-            self.new_thick_ns = t_ns
+            self._revert(c[gone], h[gone])
+            moved.append(c[gone])
+        moved = np.concatenate(moved) if moved else np.zeros(0, dtype=np.int64)
+        self._mark(moved)
+        return moved
 
-    def _close(self, c: np.ndarray, h: np.ndarray, t_ns: int) -> None:
-        """Cells ``c`` start a new layer at ``t_ns``: their current layer goes to the history."""
+    def _close(self, c: np.ndarray, hc: np.ndarray, t_ns: int) -> None:
+        """Cells ``c`` (heights ``hc``) start a new layer at ``t_ns``: their current layer goes to the history."""
         K = self.history_layers
         k = self.layer_index[c].astype(np.int64)
         slot = k % K
@@ -473,27 +587,27 @@ class CompactionState:
         self._h_settle[slot, c] = np.maximum(0.0, self.peak[c] - self.low[c])
         self._h_passes[slot, c] = np.minimum(self.layer_passes[c], 255).astype(np.uint8)
         self._h_start_s[slot, c] = self._rel_s(self.layer_start_ns[c])
-        self._h_cover_s[slot, c] = self._rel_s(t_ns)
         real = k >= 1
         self._closed_n += int(real.sum())
         self._closed_passes += int(self.layer_passes[c][real].sum())
         sess = real & (self.layer_start_ns[c] >= self.session_t0_ns) & self._alert_zone[c]
         self._loose_closed_session += float(np.nansum(loose[sess]))
         self.base[c] = self.low[c]
-        self.peak[c] = self.low[c] = h[c]
+        self.peak[c] = self.low[c] = hc
         self.peak_ns[c] = t_ns
         self.layer_index[c] += 1
         self.layer_passes[c] = 0
         self.layer_start_ns[c] = t_ns
         self.layers_started += int(c.size)
+        self._changed.update(("layer_index", "layer_thickness_m", "settlement_m", "layer_passes"))
         kmax = int(self.layer_index[c].max())
         known_k = {kk for _, kk in self.layer_epochs}
         for kk in range(1, kmax + 1):
             if kk not in known_k:
                 self.layer_epochs.append((t_ns, kk))
 
-    def _revert(self, c: np.ndarray, h: np.ndarray) -> None:
-        """Cells ``c``: the current layer was removed; the closed layer below is current again."""
+    def _revert(self, c: np.ndarray, hc: np.ndarray) -> None:
+        """Cells ``c`` (heights ``hc``): the current layer was removed; the closed layer below is current again."""
         K = self.history_layers
         j = self.layer_index[c].astype(np.int64) - 1
         slot = j % K
@@ -505,7 +619,7 @@ class CompactionState:
         self._loose_closed_session -= float(np.nansum(loose[sess]))
         self._closed_n -= int(real.sum())
         self._closed_passes -= int(self._h_passes[slot, c][real].astype(np.int64).sum())
-        self.low[c] = np.minimum(self.base[c], h[c])
+        self.low[c] = np.minimum(self.base[c], hc)
         self.peak[c] = peak
         self.base[c] = peak - loose  # NaN for layer 0
         self.layer_passes[c] = np.minimum(self.layer_passes[c].astype(np.int32) + self._h_passes[slot, c], 32767)
@@ -515,6 +629,125 @@ class CompactionState:
         self._h_loose[slot, c] = np.nan
         self._h_settle[slot, c] = np.nan
         self.layers_removed += int(c.size)
+        self._changed.update(("layer_index", "layer_thickness_m", "settlement_m", "layer_passes"))
+
+    # ------------------------------------------------------------------ per-tile figures
+
+    # rows of _tile_i / _tile_f (see _refresh)
+    (TI_SEEN, TI_DONE, TI_NEEDS, TI_THICK, TI_CUR_N, TI_CUR_PASSES, TI_TH_N, TI_LI_MAX, TI_AL_N, TI_AL_U,
+     TI_AL_V, TI_STALE_LAST, TI_FRESH_START) = range(13)
+    N_TILE_INT = 13
+    TF_TH_SUM, TF_LOOSE, TF_AL_MAX, TF_GAIN = range(4)
+    N_TILE_FLOAT = 4
+    LAYER_NAMES = ("layer_thickness_m", "settlement_m", "layer_passes", "advice", "layer_index", "last_pass_ns")
+
+    def _refresh(self) -> None:
+        """Recompute the figures of the stale tiles (and their rows and blocks of cells)."""
+        tiles = np.flatnonzero(self._stale_tiles)
+        if tiles.size:
+            self._refresh_tiles(tiles)
+            tu = tiles // self._ntv
+            tv = tiles % self._ntv
+            T, k = TILE_CELLS, self._blk
+            blk = np.zeros((self._nbu, self._nbv), dtype=bool)
+            for du in (0, T - 1):  # a tile meets the blocks of its corners' cells (blocks >= tiles)
+                for dv in (0, T - 1):
+                    bu = np.minimum(tu * T + du, self.grid.nu - 1) // k
+                    bv = np.minimum(tv * T + dv, self.grid.nv - 1) // k
+                    blk[bu, bv] = True
+            if k >= T:
+                self._refresh_blocks(np.flatnonzero(blk))
+            else:
+                self._refresh_blocks(np.arange(self._nbu * self._nbv))
+            self._stale_tiles[:] = False
+        rows = np.flatnonzero(self._stale_rows)
+        if rows.size:
+            self._refresh_rows(rows)
+            self._stale_rows[:] = False
+
+    def _refresh_tiles(self, tiles: np.ndarray) -> None:
+        cfg = self.cfg
+        c, starts = self._rect_cells(tiles, TILE_CELLS, self._ntv)
+        li = self.layer_index[c]
+        lp = self.layer_passes[c]
+        ins, az = self._inside[c], self._alert_zone[c]
+        thk = self.peak[c] - self.base[c]
+        ls = self.layer_start_ns[c]
+        obs = li >= 0
+        needs = obs & (lp < cfg.target_passes)
+        with np.errstate(invalid="ignore"):
+            over = thk > cfg.max_layer_m
+        a = np.full(c.size, ADVICE_NONE, dtype=np.int8)
+        a[obs] = ADVICE_DONE
+        a[needs] = ADVICE_NEEDS_PASSES
+        a[needs & over] = ADVICE_TOO_THICK
+        if not np.array_equal(self.advice_layer[c], a):
+            self.advice_layer[c] = a
+            self._changed.add("advice")
+        seen = obs & ins
+        cur = seen & (li >= 1)
+        th = cur & az & np.isfinite(thk)
+        young = (li >= 1) & (lp < cfg.target_passes)  # a fresh layer, not packed to target
+        al = az & young & over & (ls >= self.session_t0_ns)
+        stale_c = az & young
+        fresh = young & over
+        iu, iv = np.divmod(c, self.grid.nv)
+        big = np.iinfo(np.int64).max
+        I = np.empty((self.N_TILE_INT, c.size), dtype=np.int64)
+        I[self.TI_SEEN] = seen
+        I[self.TI_DONE] = seen & (a == ADVICE_DONE)
+        I[self.TI_NEEDS] = seen & (a == ADVICE_NEEDS_PASSES)
+        I[self.TI_THICK] = seen & (a == ADVICE_TOO_THICK)
+        I[self.TI_CUR_N] = cur
+        I[self.TI_CUR_PASSES] = np.where(cur, lp, 0)
+        I[self.TI_TH_N] = th
+        I[self.TI_AL_N] = al
+        I[self.TI_AL_U] = np.where(al, iu, 0)
+        I[self.TI_AL_V] = np.where(al, iv, 0)
+        s = np.add.reduceat(I[:self.TI_LI_MAX + 1], starts, axis=1)
+        s[self.TI_LI_MAX] = np.maximum.reduceat(li.astype(np.int64), starts)
+        self._tile_i[:self.TI_LI_MAX + 1, tiles] = s
+        self._tile_i[self.TI_AL_N:self.TI_AL_V + 1, tiles] = np.add.reduceat(I[self.TI_AL_N:self.TI_AL_V + 1], starts, axis=1)
+        last = np.maximum(self.last_pass_ns[c], ls)
+        self._tile_i[self.TI_STALE_LAST, tiles] = np.minimum.reduceat(np.where(stale_c, last, big), starts)
+        self._tile_i[self.TI_FRESH_START, tiles] = np.maximum.reduceat(np.where(fresh, ls, -big), starts)
+        F = np.zeros((self.N_TILE_FLOAT, c.size), dtype=np.float64)
+        F[self.TF_TH_SUM] = np.where(th, thk, 0.0)
+        loose = az & (li >= 1) & (ls >= self.session_t0_ns) & np.isfinite(thk)
+        F[self.TF_LOOSE] = np.where(loose, thk, 0.0)
+        F[self.TF_AL_MAX] = np.where(al, thk, -np.inf)
+        gain = self.height[c].astype(np.float64) - self.session_base[c]
+        ok = ins & np.isfinite(gain) & ~self._band_col[iv]
+        F[self.TF_GAIN] = np.where(ok, gain, 0.0)
+        sf = np.add.reduceat(F, starts, axis=1)
+        sf[self.TF_AL_MAX] = np.maximum.reduceat(F[self.TF_AL_MAX], starts)
+        self._tile_f[:, tiles] = sf
+
+    def _refresh_blocks(self, blocks: np.ndarray) -> None:
+        """Sums per block of ``NEED_BLOCK_M`` (cells seen, pass deficit, too thick) for most_in_need."""
+        c, starts = self._rect_cells(blocks, self._blk, self._nbv)
+        seen, deficit, thick = self._need_cells(c)
+        s = np.add.reduceat(np.stack([seen, deficit, thick]).astype(np.float64), starts, axis=1)
+        bu, bv = np.divmod(blocks, self._nbv)
+        self._blk_sum[:, bu, bv] = s
+
+    def _need_cells(self, c):
+        seen = (self.layer_index[c] >= 0) & self._inside[c]
+        deficit = np.where(seen, np.maximum(0, self.cfg.target_passes - self.layer_passes[c].astype(np.int32)), 0)
+        with np.errstate(invalid="ignore"):
+            thick = seen & ((self.peak[c] - self.base[c]) > self.cfg.max_layer_m)
+        return seen, deficit, thick
+
+    def _refresh_rows(self, rows: np.ndarray) -> None:
+        """Per row and wall side: Σ and count of the reference band's gain, count and Σ of the band's."""
+        nv = self.grid.nv
+        for s, (band, ref) in enumerate(self._gain_cols):
+            for j, cols in ((0, ref), (2, band)):
+                c = (rows[:, None] * nv + cols[None, :]).reshape(-1)
+                g = np.where(self._inside[c], self.height[c].astype(np.float64) - self.session_base[c], np.nan)
+                g = g.reshape(rows.size, cols.size)
+                self._row_gain[s, j, rows] = np.nansum(g, axis=1)
+                self._row_gain[s, j + 1, rows] = np.isfinite(g).sum(axis=1)
 
     # ------------------------------------------------------------------ read-out
 
@@ -548,12 +781,17 @@ class CompactionState:
         K = self.history_layers
         for j in range(max(0, k - K), max(k, 0)):
             sl = j % K
+            # covered when the next layer started
+            cover_s = self._h_start_s[(j + 1) % K, c] if j + 1 < k else self._rel_s(self.layer_start_ns[c])
             out.append({"layer": j, "loose_m": float(self._h_loose[sl, c]), "settlement_m": float(self._h_settle[sl, c]),
                         "passes": int(self._h_passes[sl, c]), "start_ns": self._abs_ns(self._h_start_s[sl, c]),
-                        "covered_ns": self._abs_ns(self._h_cover_s[sl, c]), "current": False})
+                        "covered_ns": self._abs_ns(cover_s), "current": False})
         if k >= 0:
-            out.append({"layer": k, "loose_m": float(self.thickness()[c]),
-                        "settlement_m": float(self.settlement()[c]), "passes": int(self.layer_passes[c]),
+            with np.errstate(invalid="ignore"):
+                h = self.height[c]
+                settle = np.maximum(np.float32(0.0), self.peak[c] - h) if np.isfinite(h) else np.nan
+            out.append({"layer": k, "loose_m": float(self.peak[c] - self.base[c]),
+                        "settlement_m": float(settle), "passes": int(self.layer_passes[c]),
                         "start_ns": int(self.layer_start_ns[c]), "covered_ns": None, "current": True})
         return out
 
@@ -562,7 +800,8 @@ class CompactionState:
         (surface now - surface when first seen in the session), inside the walls. A cell in the
         wall band (``ALERT_WALL_BAND_M`` from a wall face) counts the mean gain of the band next
         to it inwards in its row (the wall's top and face leak into its own surface); without a
-        seen reference cell in that row it counts its own."""
+        seen reference cell in that row it counts its own. (Full pass; :meth:`summary` keeps it
+        per tile and row.)"""
         ok = self._inside & np.isfinite(self.session_base) & np.isfinite(self.height)
         gain = np.where(ok, self.height.astype(np.float64) - self.session_base, np.nan).reshape(self.grid.nu, self.grid.nv)
         for band, ref in self._gain_cols:
@@ -574,6 +813,15 @@ class CompactionState:
             gain[:, band] = np.where(np.isfinite(b) & np.isfinite(mean)[:, None], mean[:, None], b)
         return float(np.nansum(gain) * self.grid.cell_area_m2)
 
+    def _volume_gain_kept(self) -> float:
+        """:meth:`volume_gain_m3` from the per-tile and per-row sums."""
+        v = float(self._tile_f[self.TF_GAIN].sum())
+        for s in range(len(self._gain_cols)):
+            ref_sum, ref_n, band_sum, band_n = self._row_gain[s]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                v += float(np.where(ref_n > 0, band_n * (ref_sum / np.maximum(ref_n, 1)), band_sum).sum())
+        return v * self.grid.cell_area_m2
+
     def loose_volume_m3(self) -> float:
         """Loose (peak) volume of the layers started this session, inside the walls: summed
         away from the wall band and scaled to the full width (the band's "layers" are partly
@@ -583,52 +831,82 @@ class CompactionState:
         v = float(np.nansum(self.thickness()[cur].astype(np.float64))) + self._loose_closed_session
         return v * a * self._band_scale
 
+    def _alert_list(self, t_ns: int, thick: tuple | None, stale: tuple | None) -> list[dict]:
+        """The alerts from (area of cells, centre u, v, max thickness) of each condition."""
+        cfg = self.cfg
+        out = []
+        if thick is not None:
+            area, uc, vc, mx = thick
+            out.append({"kind": "thick_layer", "severity": "error", "area_m2": area,
+                        "u_m": uc, "v_m": vc, "max_m": mx,
+                        "message": (f"Layer too thick: {area:.0f} m² spread more than "
+                                    f"{cfg.max_layer_m * 100:.0f} cm (up to {mx * 100:.0f} cm) "
+                                    f"around {uc:.0f} m. Spread thinner or pack it extra.")})
+        if stale is not None:
+            area, uc, vc, _ = stale
+            out.append({"kind": "not_packed", "severity": "warning", "area_m2": area,
+                        "u_m": uc, "v_m": vc,
+                        "message": (f"Not packed for {cfg.not_packed_alert_min:.0f} min: {area:.0f} m² of fresh "
+                                    f"layer around {uc:.0f} m has fewer than {cfg.target_passes} passes.")})
+        return out
+
+    def _centre(self, n: int, su: int, sv: int) -> tuple[float, float]:
+        g = self.grid
+        return float(g.u0_m + (su / n + 0.5) * g.cell_m), float(g.v0_m + (sv / n + 0.5) * g.cell_m)
+
     def alerts(self, t_ns: int) -> list[dict]:
-        """Active compaction conditions: ``thick_layer`` and ``not_packed`` (area, centre)."""
+        """Active compaction conditions: ``thick_layer`` and ``not_packed`` (area, centre).
+        (Full pass; :meth:`summary` uses the per-tile figures.)"""
         cfg = self.cfg
         g = self.grid
-        out = []
         area = g.cell_area_m2
         inside = self._alert_zone
-
-        def centre(mask):  # mean (u, v) of the cells in ``mask`` (no full-grid coordinate arrays)
-            iu, iv = np.divmod(np.flatnonzero(mask), g.nv)
-            return float(g.u0_m + (iu.mean() + 0.5) * g.cell_m), float(g.v0_m + (iv.mean() + 0.5) * g.cell_m)
-
+        thick_a = stale_a = None
         with np.errstate(invalid="ignore"):
             # only layers spread during this session are "freshly spread"
             thick = inside & (self.layer_index >= 1) & (self.thickness() > cfg.max_layer_m) & \
                 (self.layer_passes < cfg.target_passes) & (self.layer_start_ns >= self.session_t0_ns)
         n = int(thick.sum())
         if n * area >= cfg.alert_min_area_m2:
-            uc, vc = centre(thick)
-            mx = float(np.nanmax(self.thickness()[thick]))
-            out.append({"kind": "thick_layer", "severity": "error", "area_m2": n * area,
-                        "u_m": uc, "v_m": vc, "max_m": mx,
-                        "message": (f"Layer too thick: {n * area:.0f} m² spread more than "
-                                    f"{cfg.max_layer_m * 100:.0f} cm (up to {mx * 100:.0f} cm) "
-                                    f"around {uc:.0f} m. Spread thinner or pack it extra.")})
+            iu, iv = np.divmod(np.flatnonzero(thick), g.nv)
+            thick_a = (n * area, *self._centre(n, int(iu.sum()), int(iv.sum())), float(np.nanmax(self.thickness()[thick])))
         limit_ns = int(cfg.not_packed_alert_min * 60e9)
         last = np.maximum(self.last_pass_ns, self.layer_start_ns)
         stale = inside & (self.layer_index >= 1) & (self.layer_passes < cfg.target_passes) & (t_ns - last > limit_ns)
         n = int(stale.sum())
         if n * area >= cfg.alert_min_area_m2:
-            uc, vc = centre(stale)
-            out.append({"kind": "not_packed", "severity": "warning", "area_m2": n * area,
-                        "u_m": uc, "v_m": vc,
-                        "message": (f"Not packed for {cfg.not_packed_alert_min:.0f} min: {n * area:.0f} m² of fresh "
-                                    f"layer around {uc:.0f} m has fewer than {cfg.target_passes} passes.")})
-        return out
+            iu, iv = np.divmod(np.flatnonzero(stale), g.nv)
+            stale_a = (n * area, *self._centre(n, int(iu.sum()), int(iv.sum())), None)
+        return self._alert_list(t_ns, thick_a, stale_a)
+
+    def _alerts_kept(self, t_ns: int) -> list[dict]:
+        cfg = self.cfg
+        area = self.grid.cell_area_m2
+        ti, tf = self._tile_i, self._tile_f
+        thick_a = stale_a = None
+        n = int(ti[self.TI_AL_N].sum())
+        if n * area >= cfg.alert_min_area_m2:
+            thick_a = (n * area, *self._centre(n, int(ti[self.TI_AL_U].sum()), int(ti[self.TI_AL_V].sum())),
+                       float(np.float32(tf[self.TF_AL_MAX].max())))
+        limit_ns = int(cfg.not_packed_alert_min * 60e9)
+        tiles = np.flatnonzero(t_ns - ti[self.TI_STALE_LAST] > limit_ns)  # tiles with a stale cell
+        if tiles.size:
+            c, _ = self._rect_cells(tiles, TILE_CELLS, self._ntv)
+            last = np.maximum(self.last_pass_ns[c], self.layer_start_ns[c])
+            stale = self._alert_zone[c] & (self.layer_index[c] >= 1) & (self.layer_passes[c] < cfg.target_passes) & \
+                (t_ns - last > limit_ns)
+            n = int(stale.sum())
+            if n * area >= cfg.alert_min_area_m2:
+                iu, iv = np.divmod(c[stale], self.grid.nv)
+                stale_a = (n * area, *self._centre(n, int(iu.sum()), int(iv.sum())), None)
+        return self._alert_list(t_ns, thick_a, stale_a)
 
     def most_in_need(self, block_m: float = 2.0, n: int = 5) -> list[dict]:
         """The ``n`` blocks (``block_m`` square) with the largest pass deficit on the current
         layer, worst first: centre (u, v), mean deficit in passes, and share too thick."""
         g = self.grid
         k = max(1, int(round(block_m / g.cell_m)))
-        seen = (self.layer_index >= 0) & self._inside
-        deficit = np.where(seen, np.maximum(0, self.cfg.target_passes - self.layer_passes.astype(np.int32)), 0)
-        with np.errstate(invalid="ignore"):
-            thick = seen & (self.thickness() > self.cfg.max_layer_m)
+        seen, deficit, thick = self._need_cells(slice(None))
         nu, nv = g.nu, g.nv
         pu, pv = -nu % k, -nv % k
 
@@ -636,7 +914,10 @@ class CompactionState:
             a = np.pad(a.reshape(nu, nv).astype(float), ((0, pu), (0, pv)))
             return a.reshape((nu + pu) // k, k, (nv + pv) // k, k).sum(axis=(1, 3))
 
-        cnt, dsum, tsum = red(seen), red(deficit), red(thick)
+        return self._most_in_need_from(red(seen), red(deficit), red(thick), k, n)
+
+    def _most_in_need_from(self, cnt, dsum, tsum, k: int, n: int) -> list[dict]:
+        g = self.grid
         with np.errstate(invalid="ignore", divide="ignore"):
             mean = np.where(cnt >= 0.5 * k * k, dsum / cnt, 0.0)
         order = np.argsort(-mean, axis=None)[:n]
@@ -650,36 +931,95 @@ class CompactionState:
         return out
 
     def summary(self, t_ns: int) -> dict:
-        """Per-silo figures for the dashboard (JSON-ready)."""
-        cfg = self.cfg
-        area = self.grid.cell_area_m2
+        """Per-silo figures for the dashboard (JSON-ready), from the per-tile figures."""
+        self._refresh()
+        ti, tf = self._tile_i, self._tile_f
+        n_seen = int(ti[self.TI_SEEN].sum())
+        n_th = int(ti[self.TI_TH_N].sum())
+        cur_n = int(ti[self.TI_CUR_N].sum())
+        fig = {
+            "n_seen": n_seen, "done": int(ti[self.TI_DONE].sum()), "needs": int(ti[self.TI_NEEDS].sum()),
+            "thick": int(ti[self.TI_THICK].sum()), "cur_n": cur_n, "cur_passes": int(ti[self.TI_CUR_PASSES].sum()),
+            "mean_th": float(tf[self.TF_TH_SUM].sum() / n_th) if n_th else None,
+            "layers_max": int(ti[self.TI_LI_MAX].max()) if n_seen else 0,
+            "volume_gain_m3": self._volume_gain_kept(),
+            "loose_volume_m3": (float(tf[self.TF_LOOSE].sum()) + self._loose_closed_session)
+            * self.grid.cell_area_m2 * self._band_scale,
+            "most_in_need": self._most_in_need_from(*self._blk_sum, self._blk, 5),
+            "alerts": self._alerts_kept(t_ns),
+        }
+        return self._summary_dict(fig)
+
+    def summary_full(self, t_ns: int) -> dict:
+        """:meth:`summary` by a full pass over the cells (the reference of the kept figures)."""
         seen = (self.layer_index >= 0) & self._inside
         a = self.advice()
         n_seen = int(seen.sum())
-        done = int((seen & (a == ADVICE_DONE)).sum())
         cur = self.layer_passes[seen & (self.layer_index >= 1)]
-        n_layers = self._closed_n + int(cur.size)
-        mean_passes = (self._closed_passes + int(cur.sum())) / n_layers if n_layers else None
         th = self.thickness()[seen & self._alert_zone & (self.layer_index >= 1)]  # not the wall band
+        fig = {
+            "n_seen": n_seen, "done": int((seen & (a == ADVICE_DONE)).sum()),
+            "needs": int((seen & (a == ADVICE_NEEDS_PASSES)).sum()), "thick": int((seen & (a == ADVICE_TOO_THICK)).sum()),
+            "cur_n": int(cur.size), "cur_passes": int(cur.sum()),
+            "mean_th": float(np.nanmean(th)) if th.size and np.isfinite(th).any() else None,
+            "layers_max": int(self.layer_index.max()) if n_seen else 0,
+            "volume_gain_m3": self.volume_gain_m3(), "loose_volume_m3": self.loose_volume_m3(),
+            "most_in_need": self.most_in_need(), "alerts": self.alerts(t_ns),
+        }
+        return self._summary_dict(fig)
+
+    def _summary_dict(self, f: dict) -> dict:
+        cfg = self.cfg
+        area = self.grid.cell_area_m2
+        n_seen = f["n_seen"]
+        n_layers = self._closed_n + f["cur_n"]
+        mean_passes = (self._closed_passes + f["cur_passes"]) / n_layers if n_layers else None
         return {
             "target_passes": cfg.target_passes, "max_layer_m": cfg.max_layer_m,
-            "coverage_target": done / n_seen if n_seen else None,
-            "area_done_m2": done * area,
-            "area_needs_passes_m2": int((seen & (a == ADVICE_NEEDS_PASSES)).sum()) * area,
-            "area_too_thick_m2": int((seen & (a == ADVICE_TOO_THICK)).sum()) * area,
+            "coverage_target": f["done"] / n_seen if n_seen else None,
+            "area_done_m2": f["done"] * area,
+            "area_needs_passes_m2": f["needs"] * area,
+            "area_too_thick_m2": f["thick"] * area,
             "area_seen_m2": n_seen * area,
             "mean_passes_per_layer": float(mean_passes) if mean_passes is not None else None,
-            "mean_layer_thickness_m": float(np.nanmean(th)) if th.size and np.isfinite(th).any() else None,
-            "layers_max": int(self.layer_index.max()) if n_seen else 0,
-            "volume_gain_m3": self.volume_gain_m3(),
-            "loose_volume_m3": self.loose_volume_m3(),
+            "mean_layer_thickness_m": f["mean_th"],
+            "layers_max": f["layers_max"],
+            "volume_gain_m3": f["volume_gain_m3"],
+            "loose_volume_m3": f["loose_volume_m3"],
             "packing_s": self.packing_s,
-            "most_in_need": self.most_in_need(),
-            "alerts": self.alerts(t_ns),
+            "most_in_need": f["most_in_need"],
+            "alerts": f["alerts"],
         }
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Layers for the snapshot, shaped (nu, nv)."""
+        """Layers for the snapshot, shaped (nu, nv). A layer that did not change since the last
+        call is the same (read-only) array as then while a snapshot still holds it: snapshots
+        share it (held weakly here: the state keeps no copy of its own)."""
+        self._refresh()
+        sh = (self.grid.nu, self.grid.nv)
+        out = {}
+        for name in self.LAYER_NAMES:
+            ref = self._published.get(name)
+            a = ref() if ref is not None else None
+            if name in self._changed or a is None:
+                if name == "layer_thickness_m":
+                    a = np.subtract(self.peak, self.base)
+                elif name == "settlement_m":
+                    a = np.subtract(self.peak, self.height)
+                    with np.errstate(invalid="ignore"):
+                        np.maximum(np.float32(0.0), a, out=a)  # NaN where never observed (height NaN)
+                else:
+                    a = {"layer_passes": self.layer_passes, "advice": self.advice_layer, "layer_index": self.layer_index,
+                         "last_pass_ns": self.last_pass_ns}[name].copy()
+                a = a.reshape(sh)
+                a.flags.writeable = False
+                self._published[name] = weakref.ref(a)
+            out[name] = a
+        self._changed = set()
+        return out
+
+    def arrays_full(self) -> dict[str, np.ndarray]:
+        """:meth:`arrays` by a full pass (the reference)."""
         sh = (self.grid.nu, self.grid.nv)
         return {
             "layer_thickness_m": self.thickness().reshape(sh).astype(np.float32),

@@ -240,8 +240,9 @@ class Mapper:
             dirty = np.ones_like(self.elevation.dirty_tiles) if self._session_all_dirty else self.elevation.dirty_tiles
             vol_session = self._session_volume.update(a["height_m"], a["variance_m2"], self._session_lower, dirty)
             self._session_all_dirty = False
+        dirty = self.elevation.dirty_tiles.copy()  # the compaction state steps only these tiles
         self.elevation.dirty_tiles[:] = False
-        self.compaction.on_surface(a["height_m"], self._newest_ns)
+        self.compaction.on_surface(a["height_m"], self._newest_ns, dirty_tiles=dirty)
         comp = self.compaction.arrays()
         summary = self.compaction.summary(self._newest_ns)
         self._seq += 1

@@ -49,6 +49,7 @@ def sequence(n_snap: int = 160):
     U, V = (a.reshape(-1) for a in GRID.cell_centres())
     inside = GRID.inside_mask().reshape(-1)
     truth = np.where(inside, 1.0 + 0.02 * np.sin(U / 2.0), np.nan)
+    mound = inside & (np.hypot(U - 9.0, V - 1.5) < 0.6)
     seen = inside & (U < 7.0)  # the far end is first seen later
     h_pub = np.full(nu * nv, np.nan, dtype=np.float32)
     x_tr, dx = 1.0, 0.35
@@ -59,10 +60,10 @@ def sequence(n_snap: int = 160):
                                 (140, 6.0, 10.0, 0.09)):
             if k == k0:
                 truth[inside & (U >= u0) & (U <= u1)] += dz
-        if k == 70:  # a mound tipped near the far wall ...
-            truth[inside & (np.hypot(U - 9.0, V - 1.5) < 0.6)] += 0.4
-        if k == 95:  # ... and spread away
-            truth[inside & (np.hypot(U - 9.0, V - 1.5) < 0.6)] -= 0.4
+        if k == 80:  # a mound tipped near the far wall ...
+            truth[mound] += 0.4
+        if k == 95:  # ... and spread away, 8 cm of it left (a new layer the snapshot after)
+            truth[mound] -= 0.32
         if k == 50:
             seen |= inside
         # the tractor shuttles along u: its tyres settle the surface they cover
@@ -72,8 +73,11 @@ def sequence(n_snap: int = 160):
         under = inside & (np.abs(U - x_tr) < 0.3) & (np.abs(np.abs(V) - 0.9) < 0.25)
         yield ("pose", t - 10_000_000, True, np.flatnonzero(under))
         truth[under] -= 0.004
-        # the map: the lidar sees a window ahead of the tractor (and some noise), NaN elsewhere
-        look = seen & (np.abs(U - x_tr - 2.0 * np.sign(dx)) < 2.5)
+        # the map: the lidar sees a window ahead of the tractor, not its tyres (with some noise);
+        # elsewhere the published heights stay as they were, NaN where never seen
+        look = seen & (np.abs(U - x_tr - 2.0 * np.sign(dx)) < 1.5)
+        if k >= 95:  # the spread mound is seen once and then no more: its tiles do not change
+            look = (look & ~mound) | (mound if k == 95 else False)
         obs = truth + rng.normal(0.0, 0.003, truth.size)
         new = h_pub.copy()
         new[look] = obs[look].astype(np.float32)
@@ -99,32 +103,32 @@ def run(incremental: bool):
                 cs.on_surface(h, t, dirty_tiles=dirty)
             else:
                 cs.on_surface(h, t)
-            arrays = cs.arrays()
-            summary = cs.summary(t)
+            if incremental:
+                arrays, summary = cs.arrays(), cs.summary(t)
+            else:  # (before the incremental path, arrays and summary were the full pass)
+                arrays = getattr(cs, "arrays_full", cs.arrays)()
+                summary = getattr(cs, "summary_full", cs.summary)(t)
             out.append((arrays, summary))
     hist = [cs.layer_history(iu, iv) for iu, iv in ((40, 40), (100, 60), (180, 70), (30, 20))]
     return out, hist, cs
 
 
-def _same_summary(a: dict, b: dict, path: str = "") -> None:
-    assert set(a) == set(b), path
-    for k in a:
-        x, y = a[k], b[k]
-        if isinstance(x, dict):
-            _same_summary(x, y, f"{path}.{k}")
-        elif isinstance(x, list):
-            assert len(x) == len(y), f"{path}.{k}"
-            for i, (p, q) in enumerate(zip(x, y)):
-                if isinstance(p, dict):
-                    _same_summary(p, q, f"{path}.{k}[{i}]")
-                else:
-                    assert p == q, f"{path}.{k}[{i}]"
-        elif isinstance(x, float) and isinstance(y, float) and np.isnan(x):
-            assert np.isnan(y), f"{path}.{k}: {x} != {y}"
-        elif isinstance(x, float) and isinstance(y, float):
-            assert x == pytest.approx(y, rel=1e-6, abs=1e-9), f"{path}.{k}: {x} != {y}"
-        else:
-            assert x == y, f"{path}.{k}: {x} != {y}"
+def _same_summary(a, b, path: str = "") -> None:
+    """Equal JSON-like values: floats to float32 precision, NaN equal to NaN."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), path
+        for k in a:
+            _same_summary(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (p, q) in enumerate(zip(a, b)):
+            _same_summary(p, q, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float) and np.isnan(a):
+        assert np.isnan(b), f"{path}: {a} != {b}"
+    elif isinstance(a, float) and isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-6, abs=1e-9), f"{path}: {a} != {b}"
+    else:
+        assert a == b and type(a) is type(b), f"{path}: {a!r} != {b!r}"
 
 
 def _same_arrays(a: dict, b: dict, where: str) -> None:
@@ -159,7 +163,7 @@ def test_incremental_read_out_equals_the_full_pass():
     for i, ((af, sf), (ai, si)) in enumerate(zip(full, inc)):
         _same_arrays(af, ai, f"snapshot {i}")
         _same_summary(sf, si, f"snapshot {i}")
-    _same_summary({"h": hist_f}, {"h": hist_i})
+    _same_summary(hist_f, hist_i, "history")
 
 
 def test_results_equal_those_recorded_before_the_incremental_path():
@@ -168,7 +172,7 @@ def test_results_equal_those_recorded_before_the_incremental_path():
     for j, i in enumerate(rec["keep"]):
         assert _digest(inc[i][0]) == rec["layers"][j], f"snapshot {i}"
         _same_summary(rec["summaries"][j], json.loads(json.dumps(inc[i][1])), f"snapshot {i}")
-    _same_summary({"h": rec["history"]}, {"h": json.loads(json.dumps(hist_i))})
+    _same_summary(rec["history"], json.loads(json.dumps(hist_i)), "history")
 
 
 if __name__ == "__main__":

@@ -209,8 +209,8 @@ def test_layer_history_is_bounded():
     assert all(x["loose_m"] == pytest.approx(0.1, abs=1e-3) for x in hist[1:])
     assert cs.summary(120 * S)["mean_passes_per_layer"] == 0.0
     # fixed-size arrays: a long session does not grow the state
-    big = [a.nbytes for a in (cs._h_loose, cs._h_settle, cs._h_passes, cs._h_start_s, cs._h_cover_s)]
-    assert sum(big) == cs.history_layers * NC * (2 + 2 + 1 + 4 + 4)
+    big = [a.nbytes for a in (cs._h_loose, cs._h_settle, cs._h_passes, cs._h_start_s)]
+    assert sum(big) == cs.history_layers * NC * (2 + 2 + 1 + 4)
     assert cs.base.dtype == np.float32 and cs.height.dtype == np.float32
 
 
