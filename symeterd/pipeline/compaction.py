@@ -442,6 +442,13 @@ class CompactionState:
         n = ok.sum(axis=(1, 2))
         return cells, np.concatenate(([0], np.cumsum(n)[:-1]))
 
+    #: tiles processed at once (32 k cells: a few MB of temporaries)
+    CHUNK_TILES = 32
+
+    def _chunks(self, tiles: np.ndarray):
+        for k in range(0, tiles.size, self.CHUNK_TILES):
+            yield tiles[k:k + self.CHUNK_TILES]
+
     def _mark(self, c: np.ndarray) -> None:
         """Cells ``c`` changed: their tiles' figures (and rows, blocks) are stale."""
         if c.size:
@@ -489,15 +496,15 @@ class CompactionState:
         self._last_surface_ns = t_ns
         if full:
             self._full_next = False
-            c = np.arange(h.size)
-            self._unsettled[:] = False
+            todo = np.ones(ntiles, dtype=bool)
         else:
             todo = np.asarray(dirty_tiles, dtype=bool).reshape(-1) | self._unsettled
-            c, _ = self._rect_cells(np.flatnonzero(todo), TILE_CELLS, self._ntv)
-            self._unsettled[todo] = False
-        moved = self._step(c, h[c], t_ns)
-        if moved.size:
-            self._unsettled[self._tile_of(moved)] = True
+        self._unsettled[todo] = False
+        for tiles in self._chunks(np.flatnonzero(todo)):  # bounded temporaries
+            c, _ = self._rect_cells(tiles, TILE_CELLS, self._ntv)
+            moved = self._step(c, h[c], t_ns)
+            if moved.size:
+                self._unsettled[self._tile_of(moved)] = True
         self._refresh()
         # a layer started in the last minute thicker than the maximum, not yet packed to target
         if self._tile_i[self.TI_FRESH_START].max() >= t_ns - 60_000_000_000:
@@ -645,7 +652,8 @@ class CompactionState:
         """Recompute the figures of the stale tiles (and their rows and blocks of cells)."""
         tiles = np.flatnonzero(self._stale_tiles)
         if tiles.size:
-            self._refresh_tiles(tiles)
+            for chunk in self._chunks(tiles):
+                self._refresh_tiles(chunk)
             tu = tiles // self._ntv
             tv = tiles % self._ntv
             T, k = TILE_CELLS, self._blk
@@ -655,10 +663,10 @@ class CompactionState:
                     bu = np.minimum(tu * T + du, self.grid.nu - 1) // k
                     bv = np.minimum(tv * T + dv, self.grid.nv - 1) // k
                     blk[bu, bv] = True
-            if k >= T:
-                self._refresh_blocks(np.flatnonzero(blk))
-            else:
-                self._refresh_blocks(np.arange(self._nbu * self._nbv))
+            blocks = np.flatnonzero(blk) if k >= T else np.arange(self._nbu * self._nbv)
+            per = max(1, self.CHUNK_TILES * T * T // (k * k))
+            for j in range(0, blocks.size, per):
+                self._refresh_blocks(blocks[j:j + per])
             self._stale_tiles[:] = False
         rows = np.flatnonzero(self._stale_rows)
         if rows.size:
@@ -693,7 +701,7 @@ class CompactionState:
         fresh = young & over
         iu, iv = np.divmod(c, self.grid.nv)
         big = np.iinfo(np.int64).max
-        I = np.empty((self.N_TILE_INT, c.size), dtype=np.int64)
+        I = np.zeros((self.TI_AL_V + 1, c.size), dtype=np.int64)
         I[self.TI_SEEN] = seen
         I[self.TI_DONE] = seen & (a == ADVICE_DONE)
         I[self.TI_NEEDS] = seen & (a == ADVICE_NEEDS_PASSES)
@@ -889,16 +897,16 @@ class CompactionState:
             thick_a = (n * area, *self._centre(n, int(ti[self.TI_AL_U].sum()), int(ti[self.TI_AL_V].sum())),
                        float(np.float32(tf[self.TF_AL_MAX].max())))
         limit_ns = int(cfg.not_packed_alert_min * 60e9)
-        tiles = np.flatnonzero(t_ns - ti[self.TI_STALE_LAST] > limit_ns)  # tiles with a stale cell
-        if tiles.size:
+        n = su = sv = 0
+        for tiles in self._chunks(np.flatnonzero(t_ns - ti[self.TI_STALE_LAST] > limit_ns)):  # with a stale cell
             c, _ = self._rect_cells(tiles, TILE_CELLS, self._ntv)
             last = np.maximum(self.last_pass_ns[c], self.layer_start_ns[c])
             stale = self._alert_zone[c] & (self.layer_index[c] >= 1) & (self.layer_passes[c] < cfg.target_passes) & \
                 (t_ns - last > limit_ns)
-            n = int(stale.sum())
-            if n * area >= cfg.alert_min_area_m2:
-                iu, iv = np.divmod(c[stale], self.grid.nv)
-                stale_a = (n * area, *self._centre(n, int(iu.sum()), int(iv.sum())), None)
+            iu, iv = np.divmod(c[stale], self.grid.nv)
+            n, su, sv = n + int(stale.sum()), su + int(iu.sum()), sv + int(iv.sum())
+        if n * area >= cfg.alert_min_area_m2:
+            stale_a = (n * area, *self._centre(n, su, sv), None)
         return self._alert_list(t_ns, thick_a, stale_a)
 
     def most_in_need(self, block_m: float = 2.0, n: int = 5) -> list[dict]:
