@@ -399,6 +399,7 @@ class CompactionState:
         self._tile_i = np.zeros((self.N_TILE_INT, ntiles), dtype=np.int64)  # per-tile figures, see _refresh
         self._tile_f = np.zeros((self.N_TILE_FLOAT, ntiles), dtype=np.float64)
         self._blk_sum = np.zeros((3, self._nbu, self._nbv), dtype=np.float64)  # seen, deficit, thick per block
+        self._tile_blk = np.zeros((3, ntiles, 4), dtype=np.float64)  # each tile's part of them, see _tile_blocks
         self._row_gain = np.zeros((len(self._gain_cols), 4, self.grid.nu), dtype=np.float64)
         self._published: dict[str, weakref.ref] = {}  # the last snapshot's layers, while a snapshot holds them
         self.reset_session(0)
@@ -654,19 +655,12 @@ class CompactionState:
         if tiles.size:
             for chunk in self._chunks(tiles):
                 self._refresh_tiles(chunk)
-            tu = tiles // self._ntv
-            tv = tiles % self._ntv
             T, k = TILE_CELLS, self._blk
-            blk = np.zeros((self._nbu, self._nbv), dtype=bool)
-            for du in (0, T - 1):  # a tile meets the blocks of its corners' cells (blocks >= tiles)
-                for dv in (0, T - 1):
-                    bu = np.minimum(tu * T + du, self.grid.nu - 1) // k
-                    bv = np.minimum(tv * T + dv, self.grid.nv - 1) // k
-                    blk[bu, bv] = True
-            blocks = np.flatnonzero(blk) if k >= T else np.arange(self._nbu * self._nbv)
-            per = max(1, self.CHUNK_TILES * T * T // (k * k))
-            for j in range(0, blocks.size, per):
-                self._refresh_blocks(blocks[j:j + per])
+            if k < T:  # (coarse grids) blocks smaller than tiles: recount them all
+                blocks = np.arange(self._nbu * self._nbv)
+                per = max(1, self.CHUNK_TILES * T * T // (k * k))
+                for j in range(0, blocks.size, per):
+                    self._refresh_blocks(blocks[j:j + per])
             self._stale_tiles[:] = False
         rows = np.flatnonzero(self._stale_rows)
         if rows.size:
@@ -719,6 +713,8 @@ class CompactionState:
         last = np.maximum(self.last_pass_ns[c], ls)
         self._tile_i[self.TI_STALE_LAST, tiles] = np.minimum.reduceat(np.where(stale_c, last, big), starts)
         self._tile_i[self.TI_FRESH_START, tiles] = np.maximum.reduceat(np.where(fresh, ls, -big), starts)
+        if self._blk >= TILE_CELLS:
+            self._tile_blocks(tiles, c, starts, iu, iv, seen, over)
         F = np.zeros((self.N_TILE_FLOAT, c.size), dtype=np.float64)
         F[self.TF_TH_SUM] = np.where(th, thk, 0.0)
         loose = az & (li >= 1) & (ls >= self.session_t0_ns) & np.isfinite(thk)
@@ -730,6 +726,26 @@ class CompactionState:
         sf = np.add.reduceat(F, starts, axis=1)
         sf[self.TF_AL_MAX] = np.maximum.reduceat(F[self.TF_AL_MAX], starts)
         self._tile_f[:, tiles] = sf
+
+    def _tile_blocks(self, tiles, c, starts, iu, iv, seen, over) -> None:
+        """most_in_need's block sums (seen, deficit, too thick) kept as the sum of each tile's
+        part in each of the (at most 2 x 2) blocks it meets: the tiles' new parts replace
+        their old ones in the block sums (integer-valued: exact)."""
+        T, k = TILE_CELLS, self._blk
+        tu, tv = np.divmod(tiles, self._ntv)
+        bu0, bv0 = (tu * T) // k, (tv * T) // k
+        n = np.diff(np.append(starts, c.size))
+        pos = np.repeat(np.arange(tiles.size), n)
+        key = pos * 4 + (iu // k - bu0[pos]) * 2 + (iv // k - bv0[pos])
+        deficit = np.where(seen, np.maximum(0, self.cfg.target_passes - self.layer_passes[c].astype(np.int32)), 0)
+        new = np.stack([np.bincount(key, weights=w.astype(np.float64), minlength=4 * tiles.size)
+                        for w in (seen, deficit, seen & over)]).reshape(3, tiles.size, 4)
+        delta = new - self._tile_blk[:, tiles, :]
+        self._tile_blk[:, tiles, :] = new
+        bu = np.minimum(bu0[:, None] + np.array([0, 0, 1, 1])[None, :], self._nbu - 1)  # out of range: part 0
+        bv = np.minimum(bv0[:, None] + np.array([0, 1, 0, 1])[None, :], self._nbv - 1)
+        for q in range(3):
+            np.add.at(self._blk_sum[q], (bu, bv), delta[q])
 
     def _refresh_blocks(self, blocks: np.ndarray) -> None:
         """Sums per block of ``NEED_BLOCK_M`` (cells seen, pass deficit, too thick) for most_in_need."""
