@@ -5,9 +5,10 @@ carried away, settlement under passes, areas first seen late, a session restart)
 through CompactionState three ways: the full pass per snapshot (no dirty tiles), the
 incremental path fed the dirty 32x32 tiles as the elevation grid reports them, and figures
 recorded from the code before the incremental path existed (tests/unit/data/
-compaction_sequence_before.json: SHA-256 of each layer and the summaries, written by ``python -m tests.unit.test_compaction_incremental``
-at that commit). All three must agree to float32 precision.
-"""
+compaction_sequence_before.json: SHA-256 of each layer, the summaries and four cells' layer
+histories, written by ``python -m tests.unit.test_compaction_incremental`` with
+symeterd/pipeline/compaction.py of commit 4840e73). Layers must be equal, summaries equal to
+float32 precision (sums per tile are added in another order)."""
 
 from __future__ import annotations
 
