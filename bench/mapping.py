@@ -207,7 +207,9 @@ def big_cfg() -> Config:
     return Config().replace(silo={"length_m": 60.0, "width_m": 20.0})
 
 
-def speed(run: Run) -> dict:
+def speed(run: Run, full: bool = True) -> dict:
+    """Speed and memory on the run's recorded messages; ``full=False``: the grid and the chain
+    only (no reference accumulators, no live-rate mapper process)."""
     cfg = big_cfg()
     grid = geo.SiloGrid.from_config(cfg.silo)
     hist = PoseHistory(capacity=1 << 16)
@@ -271,6 +273,8 @@ def speed(run: Run) -> dict:
            "grid_points_per_s_unbatched": n_pts / grid1_s, "grid_points_per_cpu_s_unbatched": n_pts / grid1_cpu,
            "chain_points_per_s": n_chain / chain_s, "chain_points_per_cpu_s": n_chain / chain_cpu,
            "elevation_grid_mb": grid_nbytes / 2**20}
+    if not full:
+        return out
     try:
         import octomap
 
@@ -414,10 +418,18 @@ def main() -> None:
     ap.add_argument("--static-s", type=float, default=60.0, help="simulated seconds of packing the static heap")
     ap.add_argument("--change-s", type=float, default=20.0, help="simulated seconds after each change")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only the grid and chain rates, on the points of --static-s of packing (no accuracy, "
+                         "no reference accumulators, no live-rate/memory part)")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    acc, run = accuracy(args.static_s, args.change_s, args.seed, record=True)
-    sp = speed(run)
+    if args.speed_only:
+        run = Run(Config(), args.seed, record=True)
+        run.step(args.static_s)
+        acc, sp = {}, speed(run, full=False)
+    else:
+        acc, run = accuracy(args.static_s, args.change_s, args.seed, record=True)
+        sp = speed(run)
     out = {"bench": "mapping", **acc, **sp,
            "bench_process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
            "cell_m": Config().silo.cell_m, "static_s": args.static_s, "change_s": args.change_s,
