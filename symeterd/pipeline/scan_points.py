@@ -122,6 +122,14 @@ def _beam_dirs(r_vl: bytes, n: int, angle0: float, step: float) -> np.ndarray:
     return d
 
 
+@functools.lru_cache(maxsize=16)
+def _beam_dirs_t(r_vl: bytes, n: int, angle0: float, step: float) -> np.ndarray:
+    """:func:`_beam_dirs` as rows (3, n): x, y, z components each contiguous."""
+    d = np.ascontiguousarray(_beam_dirs(r_vl, n, angle0, step).T)
+    d.flags.writeable = False
+    return d
+
+
 #: poses are interpolated exactly at every KNOT_BEAMS-th beam and linearly between (the
 #: history itself is linear in time between poses 10 ms apart; over 64 beams = 1.2 ms the
 #: rotation turns by < 4e-3 rad even at 3 rad/s, so the chord error is < 2e-6 rad)
@@ -221,6 +229,152 @@ def scan_to_points(
                   pose_att_std_rad=float(np.max(att_std[:, :2])), n_dust=n_dust, n_body=n_body)
 
 
+def scans_to_points(
+    scans: "list[LidarScan]",
+    poses: PoseHistory,
+    mount: MountConfig,
+    min_range_m: float,
+    max_range_m: float,
+    noise: RangeNoise = UTM30LX_NOISE,
+    *,
+    body: BodyMask | None = None,
+    dust_jump_m: float = 0.0,
+) -> "list[Points | None]":
+    """:func:`scan_to_points` of several scans of one lidar in one pass (the same result per
+    scan, within float rounding): one pose-history lookup for the knots of all scans and one
+    transform over all their points, so the per-call numpy overhead is paid once per batch.
+    Scans whose beam geometry differs from the first are converted on their own."""
+    out: list[Points | None] = [None] * len(scans)
+    todo: list[int] = []
+    s0 = None
+    for i, sc in enumerate(scans):
+        n = sc.n_beams
+        if n == 0:
+            out[i] = empty_points()
+            continue
+        t_last = sc.t_ns + int(round(sc.beam_dt_ns * (n - 1)))
+        if not poses.covers(sc.t_ns, t_last):
+            continue  # None
+        if s0 is None:
+            s0 = sc
+        if (n, sc.angle0_rad, sc.angle_step_rad) == (s0.n_beams, s0.angle0_rad, s0.angle_step_rad):
+            todo.append(i)
+        else:
+            out[i] = scan_to_points(sc, poses, mount, min_range_m, max_range_m, noise, body=body,
+                                    dust_jump_m=dust_jump_m)
+    if not todo:
+        return out
+    n = s0.n_beams
+    S = len(todo)
+    r = np.empty((S, n))
+    for k, i in enumerate(todo):
+        r[k] = scans[i].range_m
+    t0 = np.array([scans[i].t_ns for i in todo], dtype=np.int64)
+    bdt = np.array([scans[i].beam_dt_ns for i in todo], dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        keep = np.isfinite(r) & (r >= min_range_m) & (r <= max_range_m)
+    n_dust = np.zeros(S, dtype=np.int64)
+    if dust_jump_m > 0 and n >= 3:
+        f = np.full((S, n + 2), np.inf)
+        np.copyto(f[:, 1:-1], r, where=np.isfinite(r))
+        c = f[:, 1:-1]
+        with np.errstate(invalid="ignore"):
+            dust = (c < np.inf) & (f[:, :-2] - c > dust_jump_m) & (f[:, 2:] - c > dust_jump_m) & keep
+        n_dust = np.count_nonzero(dust, axis=1)
+        keep &= ~dust
+    n_keep = np.count_nonzero(keep, axis=1)
+    has = n_keep > 0
+    for k in np.flatnonzero(~has):
+        out[todo[k]] = empty_points()  # as scan_to_points: no valid return
+    if not has.any():
+        return out
+    live = np.flatnonzero(has)
+    keep, n_keep, t0, bdt, n_dust = keep[live], n_keep[live], t0[live], bdt[live], n_dust[live]
+    S = live.size
+    sid, idx = np.nonzero(keep)  # row-major: per scan, beams in order
+    rr = r[live][sid, idx]
+    lo = np.argmax(keep, axis=1)
+    hi = n - 1 - np.argmax(keep[:, ::-1], axis=1)
+    # knots of each scan as in _sample_knots: lo, lo + KNOT_BEAMS, ... (< hi), then hi
+    m = -(-(hi - lo) // KNOT_BEAMS) + 1
+    off = np.concatenate([[0], np.cumsum(m)[:-1]])
+    ks = np.arange(int(m.sum())) - np.repeat(off, m)
+    kscan = np.repeat(np.arange(S), m)
+    kb = np.where(ks == np.repeat(m - 1, m), np.repeat(hi, m), np.repeat(lo, m) + KNOT_BEAMS * ks)
+    tk = np.repeat(t0, m) + np.round(np.repeat(bdt, m) * kb).astype(np.int64)
+    # vehicle-frame points first (they do not depend on the pose), so the body mask drops
+    # points before the pose interpolation; components as rows: contiguous 1-D numpy calls
+    R_VL, t_L = _mount_transform(mount)
+    dT = _beam_dirs_t(R_VL.tobytes(), n, s0.angle0_rad, s0.angle_step_rad)
+    dx, dy, dz = dT[0][idx], dT[1][idx], dT[2][idx]
+    vx, vy, vz = t_L[0] + rr * dx, t_L[1] + rr * dy, t_L[2] + rr * dz
+    n_body = np.zeros(S, dtype=np.int64)
+    if body is not None and body.half_width_m > 0:
+        on_body = ((vx >= body.x_min_m) & (vx <= body.x_max_m) & (np.abs(vy) <= body.half_width_m)
+                   & (vz >= body.z_min_m) & (vz <= body.z_max_m))
+        if on_body.any():
+            n_body = np.bincount(sid[on_body], minlength=S)
+            k = ~on_body
+            rr, idx, sid, dx, dy, dz, vx, vy, vz = (x[k] for x in (rr, idx, sid, dx, dy, dz, vx, vy, vz))
+    smp = poses.sample(tk)
+    ok_scan = np.ones(S, dtype=bool)
+    if not smp.valid.all():
+        ok_scan[np.unique(kscan[~smp.valid])] = False
+    # knot table as rows: position 0-2, rotation 3-11 (row-major), up std 12, roll/pitch std 13-14
+    DT = np.concatenate([smp.position_m.T, smp.rotation.reshape(-1, 9).T, smp.pos_std_m[:, 2:3].T,
+                         smp.att_std_rad[:, 0:2].T])
+    m_p = m[sid]
+    single = m_p == 1
+    lo_p = lo[sid]
+    off_p = off[sid]
+    j = np.minimum((idx - lo_p) // KNOT_BEAMS, np.maximum(m_p - 2, 0)) + off_p
+    j1 = np.minimum(j + 1, kb.size - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fr = np.where(single, 0.0, (idx - kb[j]) / (kb[j1] - kb[j]))
+    A = DT[:, j]
+    V = A + fr * (DT[:, j1] - A)
+    if single.any():
+        V[:, single] = A[:, single]  # one knot: that pose for every beam (exact, as scan_to_points)
+    R00, R01, R02, R10, R11, R12, R20, R21, R22 = V[3:12]
+    lx = R00 * vx + R01 * vy + R02 * vz  # s = R_SV p_V
+    ly = R10 * vx + R11 * vy + R12 * vz
+    lz = R20 * vx + R21 * vy + R22 * vz
+    xyz = np.empty((rr.size, 3))
+    np.add(V[0], lx, out=xyz[:, 0])
+    np.add(V[1], ly, out=xyz[:, 1])
+    np.add(V[2], lz, out=xyz[:, 2])
+    d_z = R20 * dx + R21 * dy + R22 * dz
+    sig_r = noise.std(rr)
+    var_pose = V[12] ** 2
+    var_pose = var_pose + (V[13] * (R00 * ly - R10 * lx)) ** 2
+    var_pose = var_pose + (V[14] * (R01 * ly - R11 * lx)) ** 2
+    var = (sig_r * d_z) ** 2 + var_pose
+    t = t0[sid] + np.round(bdt[sid] * idx).astype(np.int64)
+    pos_up = V[12]
+    att_max = np.maximum(V[13], V[14])
+    cnt = np.bincount(sid, minlength=S)
+    ends = np.cumsum(cnt)
+    starts = ends - cnt
+    nz = cnt > 0
+    up = np.zeros(S)
+    att = np.zeros(S)
+    if nz.any():
+        up[nz] = np.maximum.reduceat(pos_up, starts[nz])
+        att[nz] = np.maximum.reduceat(att_max, starts[nz])
+    for k in range(S):
+        i = todo[int(live[k])]
+        if not ok_scan[k]:
+            out[i] = None  # a gap in the history inside the scan
+        elif not cnt[k]:
+            out[i] = Points(np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64), n_dust=int(n_dust[k]),
+                            n_body=int(n_body[k]))
+        else:
+            a_, b_ = int(starts[k]), int(ends[k])
+            out[i] = Points(xyz[a_:b_], var[a_:b_], t[a_:b_], var_pose=var_pose[a_:b_], pose_std_up_m=float(up[k]),
+                            pose_att_std_rad=float(att[k]), n_dust=int(n_dust[k]), n_body=int(n_body[k]))
+    return out
+
+
 def naive_scan_to_points(scan: LidarScan, pose_position_m: np.ndarray, pose_rotation: np.ndarray, mount: MountConfig,
                          min_range_m: float, max_range_m: float) -> np.ndarray:
     """Every beam with ONE pose (no de-skew): the reference the tests compare de-skew against."""
@@ -235,4 +389,4 @@ def naive_scan_to_points(scan: LidarScan, pose_position_m: np.ndarray, pose_rota
     return pose_position_m + p_V @ np.asarray(pose_rotation).T
 
 
-__all__ = ["BodyMask", "Points", "RangeNoise", "UTM30LX_NOISE", "empty_points", "isolated_returns", "naive_scan_to_points", "scan_to_points"]
+__all__ = ["BodyMask", "Points", "RangeNoise", "UTM30LX_NOISE", "empty_points", "isolated_returns", "naive_scan_to_points", "scan_to_points", "scans_to_points"]

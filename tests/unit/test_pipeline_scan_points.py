@@ -11,7 +11,7 @@ from symeterd import geo
 from symeterd.config import MountConfig
 from symeterd.messages import FixType, LidarScan, Pose
 from symeterd.pipeline.localization import PoseHistory
-from symeterd.pipeline.scan_points import RangeNoise, naive_scan_to_points, scan_to_points
+from symeterd.pipeline.scan_points import BodyMask, RangeNoise, naive_scan_to_points, scan_to_points, scans_to_points
 
 MS = 1_000_000
 N_BEAMS = 1081
@@ -233,3 +233,63 @@ def test_pose_part_of_the_variance_and_pose_quality_are_reported():
     pts = scan_to_points(make_scan(0, r), static_history(p), LIDAR, 0.1, 30.0)
     assert pts.pose_std_up_m == pytest.approx(0.02) and pts.pose_att_std_rad == pytest.approx(math.radians(0.3))
     assert np.all(pts.var_pose >= 0.02**2) and np.all(pts.var_z > pts.var_pose)
+
+
+def test_batched_conversion_equals_scan_by_scan():
+    """scans_to_points over a batch gives what scan_to_points gives per scan: a moving, turning,
+    rolling vehicle with growing pose uncertainty, and in the batch the cases that take their
+    own path — not covered, a pose gap inside the scan, no valid return, one return (one
+    knot), only body returns, dust, another beam geometry."""
+    rng = np.random.default_rng(7)
+    hist = PoseHistory(max_gap_ns=30 * MS)
+    for k in range(200):  # 10 ms poses over 2 s, a 40 ms gap at 1.2 s
+        t = k * 10 * MS
+        if 120 * 10 * MS < t < 124 * 10 * MS:
+            continue
+        s = t * 1e-9
+        hist.add(pose(t, (3.0 * s, 0.5 * s * s, 0.2 * math.sin(3 * s)), roll=2 * math.sin(5 * s),
+                      pitch=1.5 * math.cos(4 * s), yaw=40 * s, pos_std=0.01 + 0.01 * s, att_std=1e-3 * (1 + s)))
+    body = BodyMask(x_min_m=-1.0, x_max_m=4.0, half_width_m=1.3, z_min_m=0.3, z_max_m=3.5)
+
+    def ranges() -> np.ndarray:
+        r = rng.uniform(0.5, 25.0, N_BEAMS)
+        r[rng.random(N_BEAMS) < 0.2] = np.nan
+        dust = rng.choice(np.arange(1, N_BEAMS - 1), 20, replace=False)
+        r[dust] = np.where(np.isfinite(r[dust - 1]) & np.isfinite(r[dust + 1]), 0.3, r[dust])
+        return r
+
+    scans = [make_scan(t, ranges()) for t in range(50 * MS, 1000 * MS, 25 * MS)]
+    one = np.full(N_BEAMS, np.nan)
+    one[499:502] = (0.05, 8.0, 0.05)  # neighbours below the min range: one return, not dust
+    own = np.full(N_BEAMS, np.nan)
+    own[540] = 0.7  # straight ahead, 1.6 + 0.7 m from the rear axle at 3.1 m: inside the body box
+    scans += [make_scan(1100 * MS, ranges()),  # across the gap
+              make_scan(2500 * MS, ranges()),  # after the history
+              make_scan(1300 * MS, np.full(N_BEAMS, np.nan)),
+              make_scan(1325 * MS, one), make_scan(1350 * MS, own),
+              LidarScan(1375 * MS, "lidar", 0, np.full(721, 6.0, np.float32), -math.pi / 2, STEP, BEAM_DT)]
+    scans += [make_scan(t, ranges()) for t in range(1400 * MS, 1700 * MS, 25 * MS)]
+    ref = [scan_to_points(s, hist, LIDAR, 0.1, 30.0, body=body, dust_jump_m=0.5) for s in scans]
+    got = []
+    for k in range(0, len(scans), 16):
+        got += scans_to_points(scans[k:k + 16], hist, LIDAR, 0.1, 30.0, body=body, dust_jump_m=0.5)
+    assert len(got) == len(scans)
+    kinds = set()
+    for a, b in zip(ref, got):
+        assert (a is None) == (b is None)
+        if a is None:
+            kinds.add("none")
+            continue
+        kinds.add(min(len(a), 2))
+        assert (len(a), a.n_dust, a.n_body) == (len(b), b.n_dust, b.n_body)
+        kinds.update(k for k, n in (("dust", a.n_dust), ("body", a.n_body)) if n)
+        np.testing.assert_array_equal(a.t_ns, b.t_ns)
+        np.testing.assert_allclose(b.xyz_site, a.xyz_site, rtol=0, atol=1e-12)
+        if len(a):
+            np.testing.assert_allclose(b.var_z, a.var_z, rtol=1e-12)
+            np.testing.assert_allclose(b.var_pose, a.var_pose, rtol=1e-12)
+            assert b.pose_std_up_m == pytest.approx(a.pose_std_up_m, rel=1e-12)
+            assert b.pose_att_std_rad == pytest.approx(a.pose_att_std_rad, rel=1e-12)
+    assert kinds == {"none", 0, 1, 2, "dust", "body"}  # every path was taken
+    other = next(i for i, s in enumerate(scans) if s.n_beams == 721)
+    assert len(got[other]) > 0  # the other geometry was converted
