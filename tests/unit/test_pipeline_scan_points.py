@@ -247,8 +247,10 @@ def test_batched_conversion_equals_scan_by_scan():
         if 120 * 10 * MS < t < 124 * 10 * MS:
             continue
         s = t * 1e-9
-        hist.add(pose(t, (3.0 * s, 0.5 * s * s, 0.2 * math.sin(3 * s)), roll=2 * math.sin(5 * s),
-                      pitch=1.5 * math.cos(4 * s), yaw=40 * s, pos_std=0.01 + 0.01 * s, att_std=1e-3 * (1 + s)))
+        p = pose(t, (3.0 * s, 0.5 * s * s, 0.2 * math.sin(3 * s)), roll=2 * math.sin(5 * s),
+                 pitch=1.5 * math.cos(4 * s), yaw=40 * s)
+        hist.add(Pose(t, p.position_m, p.quat_wxyz, p.velocity_mps, np.array([0.01, 0.02, 0.015 + 0.01 * s]),
+                      np.array([1e-3 * (1 + s), 2e-3 * (1 + s * s), 3e-3]), p.fix))
     body = BodyMask(x_min_m=-1.0, x_max_m=4.0, half_width_m=1.3, z_min_m=0.3, z_max_m=3.5)
 
     def ranges() -> np.ndarray:
