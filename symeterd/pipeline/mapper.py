@@ -21,7 +21,7 @@ from ._events import EventLimiter
 from .compaction import CompactionState, PassCounter
 from .elevation import TILE_CELLS, ElevationGrid
 from .localization import PoseHistory
-from .scan_points import BodyMask, scan_to_points
+from .scan_points import BodyMask, scans_to_points
 from .volume import FloorModel, TiledVolume, gap_halo
 
 
@@ -32,6 +32,12 @@ class Mapper:
       would smear the map and invent passes); their scans time out and are counted.
     * ``scan_timeout_s``: how long a scan may wait for poses.
     * ``max_pending_scans``: bound of the wait buffer (oldest dropped first).
+
+    Scans the pose history covers are converted to points in batches of
+    ``convert_batch_scans`` (= ``mapping.grid_batch_scans``, the grid's batch) by
+    :func:`scans_to_points`; :meth:`snapshot`, :meth:`flush` and the resets convert a partial
+    batch. A scan's events (refused, dropped for a pose gap) come out of the update that
+    completes its batch, or of the next update after a snapshot.
     """
 
     def __init__(
@@ -71,6 +77,11 @@ class Mapper:
         self.passes = PassCounter(self.grid, cfg.tractor, gnss_lever_m=(gl.x_m, gl.y_m, gl.z_m))
         self.compaction = CompactionState(self.grid, cfg.compaction)
         self._pending: collections.deque[LidarScan] = collections.deque(maxlen=max_pending_scans)
+        # scans the history covers, converted to points together (one numpy pass per batch, as
+        # the grid fuses them: the per-call overhead dominates a single scan's conversion)
+        self._ready: list[LidarScan] = []
+        self.convert_batch_scans = mc.grid_batch_scans
+        self._late_events: list[Event] = []  # events of a batch converted by snapshot()/reset_*()
         self._ev = EventLimiter("pipeline")
         self._seq = 0
         self._newest_ns = 0
@@ -87,8 +98,16 @@ class Mapper:
         if self._session_lower is not None:
             self._set_session_lower()
 
+    def flush(self) -> list[Event]:
+        """Convert and queue the ready scans now (else done per ``convert_batch_scans`` and by
+        :meth:`snapshot`); returns their events and any left from an earlier snapshot."""
+        self._convert(self._late_events)
+        out, self._late_events = self._late_events, []
+        return out
+
     def reset_map(self) -> None:
         """Forget the surface (an empty-silo survey starts from nothing)."""
+        self._convert(self._late_events)
         self.elevation.flush()
         self._sync_grid_counters()
         self.elevation.reset()
@@ -101,6 +120,7 @@ class Mapper:
         """A new packing session: passes start from zero (the surface map and layers are kept)."""
         self.passes.reset()
         self.compaction.reset_session(self._newest_ns)
+        self._convert(self._late_events)
         self._session_base_h = self.elevation.snapshot_arrays(("height_m",))["height_m"]
         self._set_session_lower()
 
@@ -110,7 +130,7 @@ class Mapper:
         self._session_all_dirty = True
 
     def update(self, msg: object) -> list[Event]:
-        out: list[Event] = []
+        out, self._late_events = self._late_events, []
         if isinstance(msg, Pose):
             self._on_pose(msg, out)
         elif isinstance(msg, LidarScan):
@@ -158,12 +178,41 @@ class Mapper:
             scan = self._pending.popleft()
             t_last = self._t_last(scan)
             if latest is not None and t_last <= latest:
-                self._process(scan, out)
+                if self._mount(scan.lidar) is None:
+                    self._process(scan, None, out)  # unknown lidar: reported now
+                elif not self.poses.covers(int(scan.t_ns), t_last):
+                    self._drop(scan, out, "the pose history does not cover them")
+                else:
+                    self._ready.append(scan)  # a gap inside it is found at conversion
             elif self._newest_ns - t_last > self.scan_timeout_ns:
                 self._drop(scan, out, "no poses for it in time")
             else:
                 keep.append(scan)
         self._pending.extend(keep)
+        if len(self._ready) >= self.convert_batch_scans:
+            self._convert(out)
+
+    def _convert(self, out: list) -> None:
+        """Ready scans -> points, per lidar in one batch, then fused in arrival order."""
+        if not self._ready:
+            return
+        ready, self._ready = self._ready, []
+        groups: dict[str, list[int]] = {}
+        for i, scan in enumerate(ready):
+            groups.setdefault(scan.lidar, []).append(i)
+        pts: list = [None] * len(ready)
+        mc = self.cfg.mapping
+        for name, ii in groups.items():
+            mount = self._mount(name)
+            if mount is None:
+                continue
+            lidar = getattr(self.cfg, name, self.cfg.lidar)
+            res = scans_to_points([ready[i] for i in ii], self.poses, mount, lidar.min_range_m, lidar.max_range_m,
+                                  body=self.body, dust_jump_m=mc.dust_jump_m)
+            for i, p in zip(ii, res):
+                pts[i] = p
+        for scan, p in zip(ready, pts):
+            self._process(scan, p, out)
 
     def _drop(self, scan: LidarScan, out: list, why: str) -> None:
         self.counters["scans_dropped_no_pose"] += 1
@@ -171,17 +220,13 @@ class Mapper:
                       f"Lidar scans dropped: {why} (is localization running with an RTK fix?)", out,
                       dropped_total=self.counters["scans_dropped_no_pose"])
 
-    def _process(self, scan: LidarScan, out: list) -> None:
-        mount = self._mount(scan.lidar)
-        if mount is None:
+    def _process(self, scan: LidarScan, pts, out: list) -> None:
+        if self._mount(scan.lidar) is None:
             self.counters["scans_unknown_lidar"] += 1
             self._ev.make(int(scan.t_ns), "unknown_lidar", Severity.ERROR,
                           f"Scan from lidar '{scan.lidar}' has no [mounts.{scan.lidar}] in the config; ignored", out)
             return
-        lidar = getattr(self.cfg, scan.lidar, self.cfg.lidar)
         mc = self.cfg.mapping
-        pts = scan_to_points(scan, self.poses, mount, lidar.min_range_m, lidar.max_range_m,
-                             body=self.body, dust_jump_m=mc.dust_jump_m)
         if pts is None:  # older than the history or across a pose gap
             self._drop(scan, out, "the pose history does not cover them")
             return
@@ -230,6 +275,7 @@ class Mapper:
 
     def snapshot(self) -> MapSnapshot:
         """Immutable copies of all layers plus the volume, the latest pose and the counters."""
+        self._convert(self._late_events)  # their events come out of the next update()/flush()
         a = self.elevation.snapshot_arrays(self._LAYERS)  # flushes the queued scans
         self._sync_grid_counters()
         n_fused = max(self.counters["scans_fused"], 1)
@@ -271,7 +317,7 @@ class Mapper:
         return a
 
     def status(self) -> dict:
-        return {"pending_scans": len(self._pending), "counters": dict(self.counters),
+        return {"pending_scans": len(self._pending), "ready_scans": len(self._ready), "counters": dict(self.counters),
                 "odometer_m": self.passes.odometer_m, "grid": dataclasses.asdict(self.grid)}
 
 

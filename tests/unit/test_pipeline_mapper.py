@@ -50,6 +50,8 @@ def test_scan_waits_for_poses_then_lands_on_the_surface():
     assert m.counters["scans_fused"] == 0  # no poses yet: buffered
     for k in range(0, 5):
         m.update(pose(k * 10 * MS))
+    assert m.counters["scans_fused"] == 0 and m.status()["ready_scans"] == 1  # covered: waits for its batch
+    assert m.flush() == []
     assert m.counters["scans_fused"] == 1
     snap = m.snapshot()
     assert isinstance(snap, MapSnapshot)
@@ -123,7 +125,7 @@ def test_scans_with_a_poor_pose_are_refused_and_reported():
     for k in range(5):
         p = pose(k * 10 * MS)
         m.update(Pose(p.t_ns, p.position_m, p.quat_wxyz, p.velocity_mps, np.array([0.02, 0.02, 0.5]), p.att_std_rad, p.fix))
-    out = m.update(scan_of_plane(5 * MS, pose(0)))
+    out = m.update(scan_of_plane(5 * MS, pose(0))) + m.flush()
     assert m.counters["scans_refused_pose"] == 1 and m.counters["scans_fused"] == 0
     assert [e.kind for e in out] == ["scan_refused_pose"]
     snap = m.snapshot()
@@ -161,7 +163,7 @@ def test_rtk_float_scans_within_the_thresholds_are_fused_down_weighted():
         m = Mapper(CFG)
         for k in range(5):
             m.update(pose(k * 10 * MS, fix=fix))
-        out = m.update(scan_of_plane(5 * MS, pose(0)))
+        out = m.update(scan_of_plane(5 * MS, pose(0))) + m.flush()
         assert out == [] and m.counters["scans_fused"] == 1 and m.counters["scans_refused_pose"] == 0
         assert m.counters["scans_fused_float"] == (1 if fix == FixType.RTK_FLOAT else 0)
         snap = m.snapshot()
