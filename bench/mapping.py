@@ -40,7 +40,7 @@ from symeterd.messages import FixType, LidarScan, Pose
 from symeterd.pipeline.elevation import ElevationGrid
 from symeterd.pipeline.localization import PoseHistory
 from symeterd.pipeline.mapper import Mapper
-from symeterd.pipeline.scan_points import BodyMask, scan_to_points
+from symeterd.pipeline.scan_points import BodyMask, scan_to_points, scans_to_points
 from symeterd.pipeline.volume import fill_gaps
 from symeterd.sim.scenario import Simulation
 from symeterd.sim.sensors import LidarModel
@@ -246,12 +246,23 @@ def speed(run: Run, full: bool = True) -> dict:
     grid1_s, grid1_cpu = time_grid(1)
     grid_nbytes = new_grid().nbytes
 
-    # chain: SCIP bytes -> decode -> LidarScan -> de-skewed points -> grid
+    # chain: SCIP bytes -> decode -> LidarScan -> de-skewed points (per batch) -> grid
     echo = scip.md(0, 1080).rstrip(b"\n")
     blobs = [scip.encode_scan_block(echo, i * 25, m.range_mm) for i, m in enumerate(run.sim_scans)]
     e2 = new_grid()
     reader = scip.ScipReader()
     n_chain = 0
+    ready: list[LidarScan] = []
+
+    def convert() -> int:  # as the mapper: scans converted per batch of grid_batch_scans
+        n = 0
+        for p in scans_to_points(ready, hist, cfg.mounts.lidar, 0.1, 30.0, body=body, dust_jump_m=mc.dust_jump_m):
+            if p is not None:
+                n += len(p)
+                e2.update(p)
+        ready.clear()
+        return n
+
     t0, c0 = time.perf_counter(), time.process_time()
     for blob, m in zip(blobs, run.sim_scans):
         for reply in reader.feed(blob):
@@ -259,11 +270,10 @@ def speed(run: Run, full: bool = True) -> dict:
             mm = data.ranges
             r = mm.astype(np.float32) * np.float32(1e-3)
             r[(mm < LidarModel.DMIN_MM) | (mm > 30000)] = np.nan
-            s = LidarScan(int(m.t_ns), "lidar", 0, r, ANGLE0, STEP, BEAM_DT)
-            p = scan_to_points(s, hist, cfg.mounts.lidar, 0.1, 30.0, body=body, dust_jump_m=mc.dust_jump_m)
-            if p is not None:
-                n_chain += len(p)
-                e2.update(p)
+            ready.append(LidarScan(int(m.t_ns), "lidar", 0, r, ANGLE0, STEP, BEAM_DT))
+            if len(ready) >= mc.grid_batch_scans:
+                n_chain += convert()
+    n_chain += convert()
     e2.flush()
     chain_s = time.perf_counter() - t0
     chain_cpu = time.process_time() - c0
