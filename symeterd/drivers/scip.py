@@ -434,16 +434,28 @@ class ScipReader:
                     self.bad_checksum += 1
                     return None
                 data.append(payload)
-        else:  # verify_line(kv=False) inlined: ~50 lines per scan block
-            for line in lines[2:]:
-                s = line[-1]
-                if len(line) < 2 or ((sum(line) - s) & 0x3F) + SUM_BASE != s:
-                    self.bad_checksum += 1
-                    return None
-                data.append(line[:-1])
+        elif len(lines) > 2:
+            if not _sums_ok(lines[2:]):
+                self.bad_checksum += 1
+                return None
+            data = [line[:-1] for line in lines[2:]]
         self.blocks += 1
         raw = b"\n".join(lines) + b"\n\n"
         return ScipReply(lines[0], status.decode("ascii"), tuple(data), raw)
+
+
+def _sums_ok(lines: list[bytes]) -> bool:
+    """Every line's last byte is the sum of the others (:func:`verify_line`, ``kv=False``),
+    checked over all lines of a block at once: one join and one segmented sum instead of a
+    Python ``sum`` per line (~50 lines per scan block)."""
+    lens = np.fromiter(map(len, lines), dtype=np.int64, count=len(lines))
+    if lens.min() < 2:
+        return False
+    a = np.frombuffer(b"".join(lines), dtype=np.uint8)
+    ends = np.cumsum(lens)
+    last = a[ends - 1].astype(np.int64)
+    total = np.add.reduceat(a, ends - lens, dtype=np.int64)  # a line's bytes incl. its sum
+    return bool(np.array_equal(((total - last) & 0x3F) + SUM_BASE, last))
 
 
 # --------------------------------------------------------------------------------------

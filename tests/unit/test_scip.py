@@ -354,3 +354,24 @@ def test_ci_fuzz_scip(seed):
     mutated valid stream in random chunks; nothing raises, every intact frame is decoded.
     bench/drivers.py runs 10^5+ cases of the same generator."""
     fuzz_cases.scip_case(random.Random(seed))
+
+
+def test_block_sum_check_agrees_with_verify_line_line_by_line():
+    """The reader checks a scan block's line sums all at once; it must say what verify_line
+    says of every line (any line wrong, lengths 1..70, the short last line, a sum off by 64)."""
+    rng = np.random.default_rng(3)
+    for case in range(400):
+        n = int(rng.integers(1, 60))
+        lines = []
+        for _ in range(n):
+            payload = bytes(rng.integers(0x30, 0x70, int(rng.integers(0, 70)), dtype=np.uint8))
+            lines.append(scip.with_sum(payload) if payload else b"0")
+        if case % 2:
+            k = int(rng.integers(0, n))
+            line = lines[k]
+            lines[k] = line[:-1] + bytes(((line[-1] + int(rng.integers(1, 64)) - 0x30) % 64 + 0x30 + 64 * (case % 4 == 1),))
+        want = all(scip.verify_line(line) is not None for line in lines)
+        assert scip._sums_ok(lines) == want
+        block = b"MD0000108001000\n99b\n" + b"\n".join(lines) + b"\n\n"
+        reader = scip.ScipReader()
+        assert len(reader.feed(block)) == int(want) and reader.bad_checksum == int(not want)
