@@ -331,10 +331,14 @@ def scans_to_points(
     j1 = np.minimum(j + 1, kb.size - 1)
     with np.errstate(invalid="ignore", divide="ignore"):
         fr = np.where(single, 0.0, (idx - kb[j]) / (kb[j1] - kb[j]))
-    A = DT[:, j]
-    V = A + fr * (DT[:, j1] - A)
+    # knot-to-next-knot steps once per knot, not per point (the same differences, so the same
+    # result as a + f (b - a) per point); a zero step after the last knot
+    step = np.zeros_like(DT)
+    np.subtract(DT[:, 1:], DT[:, :-1], out=step[:, :-1])
+    V = np.take(DT, j, axis=1)
+    V += fr * np.take(step, j, axis=1)
     if single.any():
-        V[:, single] = A[:, single]  # one knot: that pose for every beam (exact, as scan_to_points)
+        V[:, single] = DT[:, j[single]]  # one knot: that pose for every beam (exact, as scan_to_points)
     R00, R01, R02, R10, R11, R12, R20, R21, R22 = V[3:12]
     lx = R00 * vx + R01 * vy + R02 * vz  # s = R_SV p_V
     ly = R10 * vx + R11 * vy + R12 * vz
