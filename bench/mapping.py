@@ -249,34 +249,40 @@ def speed(run: Run, full: bool = True) -> dict:
     # chain: SCIP bytes -> decode -> LidarScan -> de-skewed points (per batch) -> grid
     echo = scip.md(0, 1080).rstrip(b"\n")
     blobs = [scip.encode_scan_block(echo, i * 25, m.range_mm) for i, m in enumerate(run.sim_scans)]
-    e2 = new_grid()
-    reader = scip.ScipReader()
-    n_chain = 0
-    ready: list[LidarScan] = []
+    def time_chain() -> tuple[int, float, float]:
+        e2 = new_grid()
+        reader = scip.ScipReader()
+        n_chain = 0
+        ready: list[LidarScan] = []
 
-    def convert() -> int:  # as the mapper: scans converted per batch of grid_batch_scans
-        n = 0
-        for p in scans_to_points(ready, hist, cfg.mounts.lidar, 0.1, 30.0, body=body, dust_jump_m=mc.dust_jump_m):
-            if p is not None:
-                n += len(p)
-                e2.update(p)
-        ready.clear()
-        return n
+        def convert() -> int:  # as the mapper: scans converted per batch of grid_batch_scans
+            n = 0
+            for p in scans_to_points(ready, hist, cfg.mounts.lidar, 0.1, 30.0, body=body, dust_jump_m=mc.dust_jump_m):
+                if p is not None:
+                    n += len(p)
+                    e2.update(p)
+            ready.clear()
+            return n
 
-    t0, c0 = time.perf_counter(), time.process_time()
-    for blob, m in zip(blobs, run.sim_scans):
-        for reply in reader.feed(blob):
-            data = scip.decode_scan(reply)
-            mm = data.ranges
-            r = mm.astype(np.float32) * np.float32(1e-3)
-            r[(mm < LidarModel.DMIN_MM) | (mm > 30000)] = np.nan
-            ready.append(LidarScan(int(m.t_ns), "lidar", 0, r, ANGLE0, STEP, BEAM_DT))
-            if len(ready) >= mc.grid_batch_scans:
-                n_chain += convert()
-    n_chain += convert()
-    e2.flush()
-    chain_s = time.perf_counter() - t0
-    chain_cpu = time.process_time() - c0
+        t0, c0 = time.perf_counter(), time.process_time()
+        for blob, m in zip(blobs, run.sim_scans):
+            for reply in reader.feed(blob):
+                data = scip.decode_scan(reply)
+                mm = data.ranges
+                r = mm.astype(np.float32) * np.float32(1e-3)
+                r[(mm < LidarModel.DMIN_MM) | (mm > 30000)] = np.nan
+                ready.append(LidarScan(int(m.t_ns), "lidar", 0, r, ANGLE0, STEP, BEAM_DT))
+                if len(ready) >= mc.grid_batch_scans:
+                    n_chain += convert()
+        n_chain += convert()
+        e2.flush()
+        return n_chain, time.perf_counter() - t0, time.process_time() - c0
+
+    # best of two runs, as the grid alone (the machine is shared)
+    runs = [time_chain() for _ in range(2)]
+    n_chain = runs[0][0]
+    chain_s = min(r[1] for r in runs)
+    chain_cpu = min(r[2] for r in runs)
 
     out = {"points": n_pts, "scans": len(pts), "grid_batch_scans": mc.grid_batch_scans,
            "grid_points_per_s": n_pts / grid_s, "grid_points_per_cpu_s": n_pts / grid_cpu,
