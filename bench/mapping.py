@@ -113,6 +113,7 @@ class Run:
 
 
 def truth_and_map(run: Run):
+    run.mapper.flush()  # the scans waiting for their conversion batch, as Mapper.snapshot() does
     a = run.mapper.elevation.snapshot_arrays(("height_m", "last_seen_ns"))
     return run.sim.truth.surface_z_grid(), a["height_m"], a["last_seen_ns"]
 
