@@ -16,7 +16,8 @@ being within 3 cm of the truth (median over cells: ``layer_response_s``; p90 als
 Phase C settles the top 5 cm: ``drop_response_s`` likewise.
 
 Speed: the points of the run, on a 60 m x 20 m grid at 5 cm: the grid update alone, the chain
-from SCIP bytes (decode -> de-skewed points -> grid), OctoMap ``updateNodes`` and Open3D
+from SCIP bytes (decode -> de-skewed points, converted per batch of ``grid_batch_scans`` as the
+mapper does -> grid; both best of two runs, ``--speed-only`` for these two alone), OctoMap ``updateNodes`` and Open3D
 ``voxel_down_sample`` per scan on the same points, and the mapper's CPU share at the live rate
 (40 scans/s, poses at 100 Hz, snapshots at 4 Hz).
 """
