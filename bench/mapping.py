@@ -16,7 +16,8 @@ being within 3 cm of the truth (median over cells: ``layer_response_s``; p90 als
 Phase C settles the top 5 cm: ``drop_response_s`` likewise.
 
 Speed: the points of the run, on a 60 m x 20 m grid at 5 cm: the grid update alone, the chain
-from SCIP bytes (decode -> de-skewed points -> grid), OctoMap ``updateNodes`` and Open3D
+from SCIP bytes (decode -> de-skewed points, converted per batch of ``grid_batch_scans`` as the
+mapper does -> grid; both best of two runs, ``--speed-only`` for these two alone), OctoMap ``updateNodes`` and Open3D
 ``voxel_down_sample`` per scan on the same points, and the mapper's CPU share at the live rate
 (40 scans/s, poses at 100 Hz, snapshots at 4 Hz).
 """
@@ -40,7 +41,7 @@ from symeterd.messages import FixType, LidarScan, Pose
 from symeterd.pipeline.elevation import ElevationGrid
 from symeterd.pipeline.localization import PoseHistory
 from symeterd.pipeline.mapper import Mapper
-from symeterd.pipeline.scan_points import BodyMask, scan_to_points
+from symeterd.pipeline.scan_points import BodyMask, scan_to_points, scans_to_points
 from symeterd.pipeline.volume import fill_gaps
 from symeterd.sim.scenario import Simulation
 from symeterd.sim.sensors import LidarModel
@@ -113,6 +114,7 @@ class Run:
 
 
 def truth_and_map(run: Run):
+    run.mapper.flush()  # the scans waiting for their conversion batch, as Mapper.snapshot() does
     a = run.mapper.elevation.snapshot_arrays(("height_m", "last_seen_ns"))
     return run.sim.truth.surface_z_grid(), a["height_m"], a["last_seen_ns"]
 
@@ -207,7 +209,9 @@ def big_cfg() -> Config:
     return Config().replace(silo={"length_m": 60.0, "width_m": 20.0})
 
 
-def speed(run: Run) -> dict:
+def speed(run: Run, full: bool = True) -> dict:
+    """Speed and memory on the run's recorded messages; ``full=False``: the grid and the chain
+    only (no reference accumulators, no live-rate mapper process)."""
     cfg = big_cfg()
     grid = geo.SiloGrid.from_config(cfg.silo)
     hist = PoseHistory(capacity=1 << 16)
@@ -244,33 +248,51 @@ def speed(run: Run) -> dict:
     grid1_s, grid1_cpu = time_grid(1)
     grid_nbytes = new_grid().nbytes
 
-    # chain: SCIP bytes -> decode -> LidarScan -> de-skewed points -> grid
+    # chain: SCIP bytes -> decode -> LidarScan -> de-skewed points (per batch) -> grid
     echo = scip.md(0, 1080).rstrip(b"\n")
     blobs = [scip.encode_scan_block(echo, i * 25, m.range_mm) for i, m in enumerate(run.sim_scans)]
-    e2 = new_grid()
-    reader = scip.ScipReader()
-    n_chain = 0
-    t0, c0 = time.perf_counter(), time.process_time()
-    for blob, m in zip(blobs, run.sim_scans):
-        for reply in reader.feed(blob):
-            data = scip.decode_scan(reply)
-            mm = data.ranges
-            r = mm.astype(np.float32) * np.float32(1e-3)
-            r[(mm < LidarModel.DMIN_MM) | (mm > 30000)] = np.nan
-            s = LidarScan(int(m.t_ns), "lidar", 0, r, ANGLE0, STEP, BEAM_DT)
-            p = scan_to_points(s, hist, cfg.mounts.lidar, 0.1, 30.0, body=body, dust_jump_m=mc.dust_jump_m)
-            if p is not None:
-                n_chain += len(p)
-                e2.update(p)
-    e2.flush()
-    chain_s = time.perf_counter() - t0
-    chain_cpu = time.process_time() - c0
+    def time_chain() -> tuple[int, float, float]:
+        e2 = new_grid()
+        reader = scip.ScipReader()
+        n_chain = 0
+        ready: list[LidarScan] = []
+
+        def convert() -> int:  # as the mapper: scans converted per batch of grid_batch_scans
+            n = 0
+            for p in scans_to_points(ready, hist, cfg.mounts.lidar, 0.1, 30.0, body=body, dust_jump_m=mc.dust_jump_m):
+                if p is not None:
+                    n += len(p)
+                    e2.update(p)
+            ready.clear()
+            return n
+
+        t0, c0 = time.perf_counter(), time.process_time()
+        for blob, m in zip(blobs, run.sim_scans):
+            for reply in reader.feed(blob):
+                data = scip.decode_scan(reply)
+                mm = data.ranges
+                r = mm.astype(np.float32) * np.float32(1e-3)
+                r[(mm < LidarModel.DMIN_MM) | (mm > 30000)] = np.nan
+                ready.append(LidarScan(int(m.t_ns), "lidar", 0, r, ANGLE0, STEP, BEAM_DT))
+                if len(ready) >= mc.grid_batch_scans:
+                    n_chain += convert()
+        n_chain += convert()
+        e2.flush()
+        return n_chain, time.perf_counter() - t0, time.process_time() - c0
+
+    # best of two runs, as the grid alone (the machine is shared)
+    runs = [time_chain() for _ in range(2)]
+    n_chain = runs[0][0]
+    chain_s = min(r[1] for r in runs)
+    chain_cpu = min(r[2] for r in runs)
 
     out = {"points": n_pts, "scans": len(pts), "grid_batch_scans": mc.grid_batch_scans,
            "grid_points_per_s": n_pts / grid_s, "grid_points_per_cpu_s": n_pts / grid_cpu,
            "grid_points_per_s_unbatched": n_pts / grid1_s, "grid_points_per_cpu_s_unbatched": n_pts / grid1_cpu,
            "chain_points_per_s": n_chain / chain_s, "chain_points_per_cpu_s": n_chain / chain_cpu,
            "elevation_grid_mb": grid_nbytes / 2**20}
+    if not full:
+        return out
     try:
         import octomap
 
@@ -414,10 +436,18 @@ def main() -> None:
     ap.add_argument("--static-s", type=float, default=60.0, help="simulated seconds of packing the static heap")
     ap.add_argument("--change-s", type=float, default=20.0, help="simulated seconds after each change")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--speed-only", action="store_true",
+                    help="only the grid and chain rates, on the points of --static-s of packing (no accuracy, "
+                         "no reference accumulators, no live-rate/memory part)")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    acc, run = accuracy(args.static_s, args.change_s, args.seed, record=True)
-    sp = speed(run)
+    if args.speed_only:
+        run = Run(Config(), args.seed, record=True)
+        run.step(args.static_s)
+        acc, sp = {}, speed(run, full=False)
+    else:
+        acc, run = accuracy(args.static_s, args.change_s, args.seed, record=True)
+        sp = speed(run)
     out = {"bench": "mapping", **acc, **sp,
            "bench_process_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
            "cell_m": Config().silo.cell_m, "static_s": args.static_s, "change_s": args.change_s,
