@@ -30,8 +30,10 @@ def test_flat_floor_range_is_h_over_sin(elev_deg, az_deg):
     expect = h / math.sin(e)
     # rays that would reach a wall first are not this test's business
     hit = np.array([12.0, 0.0, h]) + expect * np.array(d)
-    if abs(hit[1]) < 5.0 and 0 < hit[0] < 30 and expect <= 30:
+    if abs(hit[1]) < 5.0 and hit[0] < 30 and expect <= 30:  # the floor, or the flat apron past the open end
         assert r == pytest.approx(expect, abs=1e-6)
+    else:  # a wall stands before the floor point, or the floor is beyond the sensor's range
+        assert math.isnan(r) or r < expect - 1e-3
 
 
 def test_sloped_floor_closed_form():
