@@ -71,6 +71,41 @@ SOFT_SUPPORT = 2
 TILE_CELLS = 32
 
 
+# Group reductions over points/groups already sorted by group, given each element's group id
+# (0..ng-1). ``ufunc.reduceat`` walks the groups one by one (most hold a few points) and costs
+# several times more than ``np.bincount`` for sums and ``ufunc.at`` for min/max, which take one
+# pass over the elements; both add in element order as the sequential sum does. docs/mapping.md
+# ("Batches", reductions) has the measured figures.
+def _gsum(gid: np.ndarray, ng: int, *rows: np.ndarray) -> list[np.ndarray]:
+    """Per-group sums of each row (float64)."""
+    return [np.bincount(gid, weights=r, minlength=ng) for r in rows]
+
+
+def _gmax(gid: np.ndarray, ng: int, *rows: np.ndarray) -> list[np.ndarray]:
+    """Per-group maxima of each row (every group non-empty: the −inf start never shows)."""
+    out = []
+    for r in rows:
+        o = np.full(ng, -np.inf)
+        np.maximum.at(o, gid, r)
+        out.append(o)
+    return out
+
+
+def _gmin(gid: np.ndarray, ng: int, *rows: np.ndarray) -> list[np.ndarray]:
+    out = []
+    for r in rows:
+        o = np.full(ng, np.inf)
+        np.minimum.at(o, gid, r)
+        out.append(o)
+    return out
+
+
+def _gany(gid: np.ndarray, ng: int, mask: np.ndarray) -> np.ndarray:
+    out = np.zeros(ng, dtype=bool)
+    out[gid[mask]] = True
+    return out
+
+
 class ElevationGrid:
     def __init__(
         self,
@@ -258,20 +293,22 @@ class ElevationGrid:
                                              None if sc is None else sc[band], sc0, nb, True)
 
     @staticmethod
-    def _starts(key: np.ndarray) -> np.ndarray:
-        brk = np.flatnonzero(key[1:] != key[:-1])
-        starts = np.empty(brk.size + 1, dtype=np.intp)
-        starts[0] = 0
-        np.add(brk, 1, out=starts[1:])
-        return starts
+    def _starts(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(first index of each run of equal keys, run number of each element)."""
+        first = np.empty(key.size, dtype=bool)
+        first[0] = True
+        np.not_equal(key[1:], key[:-1], out=first[1:])
+        gid = np.cumsum(first, dtype=np.intp)
+        gid -= 1
+        return np.flatnonzero(first), gid
 
     def _band_ref(self, flat: np.ndarray) -> np.ndarray:
         return self._band_ref_c[np.searchsorted(self._band_cells, flat)]
 
-    def _band_keep(self, flat: np.ndarray, z: np.ndarray, var: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    def _band_keep(self, flat: np.ndarray, z: np.ndarray, var: np.ndarray, starts: np.ndarray,
+                   gid: np.ndarray) -> np.ndarray:
         """Lower-envelope rule for wall-band points (module docstring)."""
-        sizes = np.diff(np.append(starts, flat.size))
-        zmin_pt = np.repeat(np.minimum.reduceat(z, starts), sizes)
+        zmin_pt = _gmin(gid, starts.size, z)[0][gid]
         sig3 = 3.0 * np.sqrt(var)
         lim = zmin_pt + self.envelope_tol_m + sig3
         r = self._band_ref(flat)
@@ -289,30 +326,24 @@ class ElevationGrid:
         if key.size > 1:
             order = np.argsort(key, kind="stable")
             key, flat, z, var, vp, t = key[order], flat[order], z[order], var[order], vp[order], t[order]
-        starts = self._starts(key)
+        starts, gid = self._starts(key)
         if band:
-            keep = self._band_keep(flat, z, var, starts)
+            keep = self._band_keep(flat, z, var, starts, gid)
             if not keep.all():
                 key, flat, z, var, vp, t = key[keep], flat[keep], z[keep], var[keep], vp[keep], t[keep]
                 if flat.size == 0:
                     return 0
-                starts = self._starts(key)
-        npt = flat.size
-        t0 = int(t.min())  # times relative to the batch: exact in float64, one stacked reduction
-        A = np.empty((4, npt))
-        np.divide(1.0, var, out=A[0])
-        np.multiply(A[0], z, out=A[1])
-        np.multiply(A[0], vp, out=A[2])
-        A[3] = 1.0
-        sw, swz, swp, n = np.add.reduceat(A, starts, axis=1)
-        B = np.empty((3, npt))
-        B[0] = z
-        np.negative(z, out=B[1])
-        np.subtract(t, t0, out=B[2])
-        zhi, nzlo, tr = np.maximum.reduceat(B, starts, axis=1)
+                starts, gid = self._starts(key)
+        ng = starts.size
+        t0 = int(t.min())  # times relative to the batch: exact in float64
+        w = np.divide(1.0, var).astype(np.float64, copy=False)
+        sw, swz, swp = _gsum(gid, ng, w, w * z, w * vp)
+        n = np.bincount(gid, minlength=ng).astype(np.float64)
+        zhi, tr = _gmax(gid, ng, z, (t - t0).astype(np.float64))
+        zlo = _gmin(gid, ng, z)[0]
         cells = flat[starts]
         scan_no = np.full(cells.size, sc0, dtype=np.int64) if sc is None else (key[starts] - cells * nb) + sc0
-        return self._fuse_groups(cells, scan_no, sw, swz, swp, n, -nzlo, zhi, tr, t0)
+        return self._fuse_groups(cells, scan_no, sw, swz, swp, n, zlo, zhi, tr, t0)
 
     def _fuse_groups(self, cells, scan_no, sw, swz, swp, n, zlo, zhi, tr, t0: int) -> int:
         """Groups = (cell, scan) sums, sorted by cell then scan (module docstring, "Batches");
@@ -366,7 +397,7 @@ class ElevationGrid:
         if soft.any():
             # a step inside the k-sigma gate that a neighbour saw alike in another scan is a change
             # (learnt), not noise (fused, which would absorb only part of it)
-            dep = dep | self._soft_supported(cells, fidx, single, cand, soft, dm, Pref + vs, scan_no,
+            dep = dep | self._soft_supported(cells, fidx, cid, single, cand, soft, dm, Pref + vs, scan_no,
                                              None if single else last_g, href, Pref,
                                              l0c if single else l0c[cid])
         wx = np.where(start, 0.0, wm)
@@ -378,20 +409,12 @@ class ElevationGrid:
             depc = dep
             sub = None
         else:
-            Q = np.empty((3, ng))
-            Q[0] = wx
-            np.multiply(wx, dm, out=Q[1])  # Σ w_j (m_j − h_ref)
-            Q[2] = n
-            W, S, N = np.add.reduceat(Q, fidx, axis=1)
-            M = np.empty((4, ng))
-            np.negative(zlo, out=M[0])
-            M[1] = zhi
-            np.negative(tr, out=M[2])
-            M[3] = tr
-            nZL, ZH, nTF, TL = np.maximum.reduceat(M, fidx, axis=1)
-            ZL, TF = -nZL, -nTF
+            nu = fidx.size
+            W, S, N = _gsum(cid, nu, wx, wx * dm, n)  # S = Σ w_j (m_j − h_ref)
+            ZH, TL = _gmax(cid, nu, zhi, tr)
+            ZL, TF = _gmin(cid, nu, zlo, tr)
             self._last[uc] = np.maximum(l0c, TL.astype(np.int64) + t0)
-            depc = np.logical_or.reduceat(dep, fidx)
+            depc = _gany(cid, nu, dep)
             sub = None
             if depc.any():
                 # cells with a departing scan: redo their sums over their consistent scans only,
@@ -405,20 +428,15 @@ class ElevationGrid:
                 scons = ~sdep
                 rank = (gi - fidx[cid[gi]]).astype(np.float64)
                 big = 1e300
-                M = np.empty((6, gi.size))
+                M = np.empty((5, gi.size))
                 np.copyto(M[0], np.where(sdep, -1.0, rank))
                 np.copyto(M[1], np.where(scons, -zlo[gi], -big))
                 np.copyto(M[2], np.where(scons, zhi[gi], -big))
                 np.copyto(M[3], np.where(scons, -tr[gi], -big))
                 np.copyto(M[4], np.where(scons, tr[gi], -big))
-                M[5] = 0.0
-                last_cons, nZL2, ZH2, nTF2, TL2, _ = np.maximum.reduceat(M, sf, axis=1)
+                last_cons, nZL2, ZH2, nTF2, TL2 = _gmax(scid, sf.size, *M[:5])
                 wxs = np.where(scons, wx[gi], 0.0)
-                Q = np.empty((3, gi.size))
-                Q[0] = wxs
-                np.multiply(wxs, dm[gi], out=Q[1])
-                np.copyto(Q[2], np.where(scons, n[gi], 0.0))
-                W2, S2, N2 = np.add.reduceat(Q, sf, axis=1)
+                W2, S2, N2 = _gsum(scid, sf.size, wxs, wxs * dm[gi], np.where(scons, n[gi], 0.0))
                 W[ci], S[ci], N[ci], ZL[ci], ZH[ci], TF[ci], TL[ci] = W2, S2, N2, -nZL2, ZH2, -nTF2, TL2
                 strail = sdep & (rank > last_cons[scid])
                 sub = (ci, gi, sf, scid, strail, sdep)
@@ -473,11 +491,11 @@ class ElevationGrid:
         only the cell's last scan counts (a restart). Then :meth:`_trailing`."""
         k2 = self.k_sigma * self.k_sigma
 
+        nu = fidx.size
+
         def sums(mask):
-            Q = np.empty((2, mask.size))
-            np.copyto(Q[0], np.where(mask, wm, 0.0))
-            np.multiply(Q[0], m, out=Q[1])
-            return np.add.reduceat(Q, fidx, axis=1)
+            wt = np.where(mask, wm, 0.0)
+            return _gsum(cid, nu, wt, wt * m)
 
         WT, SZ = sums(trail)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -486,7 +504,7 @@ class ElevationGrid:
             agree = ~trail | (dd * dd <= k2 * (vs + 1.0 / WT[cid]))
         if not agree.all():
             t2 = trail & agree
-            any2 = np.logical_or.reduceat(t2, fidx)
+            any2 = _gany(cid, nu, t2)
             is_last = np.empty(trail.size, dtype=bool)
             is_last[-1] = True
             is_last[:-1] = cells[1:] != cells[:-1]
@@ -499,11 +517,8 @@ class ElevationGrid:
         for k, (a, neg) in enumerate(((zlo, True), (zhi, False), (sn, True), (sn, False), (Pref, True),
                                       (tr, True), (tr, False))):
             np.copyto(M[k], np.where(trail, -a if neg else a, -big))
-        nZL, ZH, nlo, hi, nPr, nTF, TL = np.maximum.reduceat(M, fidx, axis=1)[:, i]
-        Q = np.empty((2, trail.size))
-        np.copyto(Q[0], np.where(trail, n, 0.0))
-        Q[1] = trail
-        NT, ntr = np.add.reduceat(Q, fidx, axis=1)[:, i]
+        nZL, ZH, nlo, hi, nPr, nTF, TL = (a[i] for a in _gmax(cid, nu, *M))
+        NT, ntr = (a[i] for a in _gsum(cid, nu, np.where(trail, n, 0.0), trail.astype(np.float64)))
         return self._trailing(uc[i], WT[i], SZ[i], NT, -nZL, ZH, (-nlo).astype(np.int64), hi.astype(np.int64),
                               ntr, -nPr, np.maximum(TL + nTF, 0.0), had_cons[i])
 
@@ -559,7 +574,7 @@ class ElevationGrid:
             self.cells_relearnt += int(r.size)
         return fused
 
-    def _soft_supported(self, cells, fidx, single, cand, soft, dm, var, scan_no, last_g, href, Pref, l0) -> np.ndarray:
+    def _soft_supported(self, cells, fidx, cid, single, cand, soft, dm, var, scan_no, last_g, href, Pref, l0) -> np.ndarray:
         """Groups of ``soft`` (k_soft σ < |step| ≤ k σ) whose step a neighbour took alike (support
         rule of :meth:`_neighbour_support`). First every cell with a candidate scan records its
         latest one (its step record, read by its neighbours; departures re-record it later)."""
@@ -568,10 +583,14 @@ class ElevationGrid:
             lo = scan_no[g]
         else:
             ng = cells.size
-            rank_c = np.maximum.reduceat(np.where(cand, np.arange(ng), -1), fidx)
-            g = rank_c[rank_c >= 0]
-            first_c = np.minimum.reduceat(np.where(cand, scan_no, np.iinfo(np.int64).max), fidx)
-            lo = first_c[rank_c >= 0]
+            nu = fidx.size
+            rank_c = np.full(nu, -1, dtype=np.intp)
+            np.maximum.at(rank_c, cid, np.where(cand, np.arange(ng), -1))
+            has = rank_c >= 0
+            g = rank_c[has]
+            first_c = np.full(nu, np.iinfo(np.int64).max, dtype=np.int64)
+            np.minimum.at(first_c, cid, np.where(cand, scan_no, np.iinfo(np.int64).max))
+            lo = first_c[has]
         c = cells[g]
         hi = scan_no[g]
         self._dep_hi[c] = hi
