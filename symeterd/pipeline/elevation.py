@@ -274,23 +274,29 @@ class ElevationGrid:
             return 0
         if vp is None:
             vp = np.zeros(npt)
+        # the per-point arrays (z, var, vp, t) are gathered once, in group order, by the index
+        # of each kept point (sel) composed with the sort (_reduce_and_fuse)
+        sel = None
         if n_ok < npt:
-            idx = np.flatnonzero(ok)
-            fu, fv, z, var, vp, t = fu[idx], fv[idx], z[idx], var[idx], vp[idx], t[idx]
+            sel = np.flatnonzero(ok)
+            fu, fv = fu[sel], fv[sel]
             if sc is not None:
-                sc = sc[idx]
+                sc = sc[sel]
         flat = fu.astype(np.int64) * self.grid.nv + fv.astype(np.int64)  # fu, fv >= 0: trunc = floor
         band = self._is_band[flat]
+        pts = (z, var, vp, t)
         if not band.any():
-            return self._reduce_and_fuse(flat, z, var, vp, t, sc, sc0, nb, False)
+            return self._reduce_and_fuse(flat, sel, pts, sc, sc0, nb, False)
         # interior cells first, so the wall band below compares with this batch's interior
         fused = 0
         inn = ~band
         if inn.any():
-            fused += self._reduce_and_fuse(flat[inn], z[inn], var[inn], vp[inn], t[inn],
-                                           None if sc is None else sc[inn], sc0, nb, False)
-        return fused + self._reduce_and_fuse(flat[band], z[band], var[band], vp[band], t[band],
-                                             None if sc is None else sc[band], sc0, nb, True)
+            ii = np.flatnonzero(inn)
+            fused += self._reduce_and_fuse(flat[ii], ii if sel is None else sel[ii], pts,
+                                           None if sc is None else sc[ii], sc0, nb, False)
+        ib = np.flatnonzero(band)
+        return fused + self._reduce_and_fuse(flat[ib], ib if sel is None else sel[ib], pts,
+                                             None if sc is None else sc[ib], sc0, nb, True)
 
     @staticmethod
     def _starts(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -320,12 +326,18 @@ class ElevationGrid:
         self.points_wall += int(keep.size - np.count_nonzero(keep))
         return keep
 
-    def _reduce_and_fuse(self, flat, z, var, vp, t, sc, sc0: int, nb: int, band: bool) -> int:
-        """Per-(cell, scan) sums over the points (one sort), then the per-cell update."""
+    def _reduce_and_fuse(self, flat, sel, pts, sc, sc0: int, nb: int, band: bool) -> int:
+        """Per-(cell, scan) sums over the points (one sort), then the per-cell update. ``pts`` =
+        the batch's (z, var, vp, t); ``sel`` = which of them (index; None: all) belong to ``flat``."""
         key = flat if sc is None else flat * nb + sc
         if key.size > 1:
             order = np.argsort(key, kind="stable")
-            key, flat, z, var, vp, t = key[order], flat[order], z[order], var[order], vp[order], t[order]
+            key, flat = key[order], flat[order]
+            sel = order if sel is None else sel[order]
+        if sel is None:
+            z, var, vp, t = pts
+        else:
+            z, var, vp, t = (a[sel] for a in pts)
         starts, gid = self._starts(key)
         if band:
             keep = self._band_keep(flat, z, var, starts, gid)
