@@ -439,17 +439,22 @@ class ElevationGrid:
                 sdep = dep[gi]
                 scons = ~sdep
                 rank = (gi - fidx[cid[gi]]).astype(np.float64)
-                big = 1e300
-                M = np.empty((5, gi.size))
-                np.copyto(M[0], np.where(sdep, -1.0, rank))
-                np.copyto(M[1], np.where(scons, -zlo[gi], -big))
-                np.copyto(M[2], np.where(scons, zhi[gi], -big))
-                np.copyto(M[3], np.where(scons, -tr[gi], -big))
-                np.copyto(M[4], np.where(scons, tr[gi], -big))
-                last_cons, nZL2, ZH2, nTF2, TL2 = _gmax(scid, sf.size, *M[:5])
-                wxs = np.where(scons, wx[gi], 0.0)
-                W2, S2, N2 = _gsum(scid, sf.size, wxs, wxs * dm[gi], np.where(scons, n[gi], 0.0))
-                W[ci], S[ci], N[ci], ZL[ci], ZH[ci], TF[ci], TL[ci] = W2, S2, N2, -nZL2, ZH2, -nTF2, TL2
+                # reductions over the consistent groups alone (a cell without one: sums 0,
+                # last consistent rank −1, min/max ±1e300 as no data)
+                nsf, big = sf.size, 1e300
+                gc = gi[scons]
+                kc = scid[scons]
+                last_cons = np.full(nsf, -1.0)
+                np.maximum.at(last_cons, kc, rank[scons])
+                ZH2, TL2 = np.full(nsf, -big), np.full(nsf, -big)
+                ZL2, TF2 = np.full(nsf, big), np.full(nsf, big)
+                np.maximum.at(ZH2, kc, zhi[gc])
+                np.maximum.at(TL2, kc, tr[gc])
+                np.minimum.at(ZL2, kc, zlo[gc])
+                np.minimum.at(TF2, kc, tr[gc])
+                wxs = wx[gc]
+                W2, S2, N2 = _gsum(kc, nsf, wxs, wxs * dm[gc], n[gc])
+                W[ci], S[ci], N[ci], ZL[ci], ZH[ci], TF[ci], TL[ci] = W2, S2, N2, ZL2, ZH2, TF2, TL2
                 strail = sdep & (rank > last_cons[scid])
                 sub = (ci, gi, sf, scid, strail, sdep)
         fused = 0
@@ -506,8 +511,8 @@ class ElevationGrid:
         nu = fidx.size
 
         def sums(mask):
-            wt = np.where(mask, wm, 0.0)
-            return _gsum(cid, nu, wt, wt * m)
+            wt = wm[mask]
+            return _gsum(cid[mask], nu, wt, wt * m[mask])
 
         WT, SZ = sums(trail)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -522,17 +527,20 @@ class ElevationGrid:
             is_last[:-1] = cells[1:] != cells[:-1]
             trail = np.where(any2[cid], t2, trail & is_last)
             WT, SZ = sums(trail)
-        i = np.flatnonzero(WT > 0)
-        big = 1e300
-        sn = scan_no.astype(np.float64)
-        M = np.empty((7, trail.size))
-        for k, (a, neg) in enumerate(((zlo, True), (zhi, False), (sn, True), (sn, False), (Pref, True),
-                                      (tr, True), (tr, False))):
-            np.copyto(M[k], np.where(trail, -a if neg else a, -big))
-        nZL, ZH, nlo, hi, nPr, nTF, TL = (a[i] for a in _gmax(cid, nu, *M))
-        NT, ntr = (a[i] for a in _gsum(cid, nu, np.where(trail, n, 0.0), trail.astype(np.float64)))
-        return self._trailing(uc[i], WT[i], SZ[i], NT, -nZL, ZH, (-nlo).astype(np.int64), hi.astype(np.int64),
-                              ntr, -nPr, np.maximum(TL + nTF, 0.0), had_cons[i])
+        i = np.flatnonzero(WT > 0)  # the cells with trailing groups
+        g = np.flatnonzero(trail)
+        kg = cid[g]
+        ZL, TF, Pr = _gmin(kg, nu, zlo[g], tr[g], np.broadcast_to(Pref, trail.shape)[g])
+        ZH, TL = _gmax(kg, nu, zhi[g], tr[g])
+        sg = scan_no[g]
+        lo = np.full(nu, np.iinfo(np.int64).max, dtype=np.int64)
+        hi = np.full(nu, np.iinfo(np.int64).min, dtype=np.int64)
+        np.minimum.at(lo, kg, sg)
+        np.maximum.at(hi, kg, sg)
+        NT = _gsum(kg, nu, n[g])[0][i]
+        ntr = np.bincount(kg, minlength=nu)[i].astype(np.float64)
+        return self._trailing(uc[i], WT[i], SZ[i], NT, ZL[i], ZH[i], lo[i], hi[i],
+                              ntr, Pr[i], np.maximum(TL[i] - TF[i], 0.0), had_cons[i])
 
     def _trailing(self, c, WT, SZ, NT, ZL, ZH, lo, hi, ntr, Pr, tspan, had_cons) -> int:
         """Change evidence of cells c (weight, weighted sum, points, min, max, first and last scan,
