@@ -395,9 +395,12 @@ class ElevationGrid:
             Pref = Pref + qn * (np.maximum(tr - (lr if single else lr[cid]), 0.0) * (seen if single else seen[cid]))
         dm = m - href
         start = first & new  # a new cell's first scan is its starting estimate, not an update
+        pv = Pref + vs
+        d2 = dm * dm
+        upd = ~start
         with np.errstate(invalid="ignore"):
-            dep = ~(dm * dm <= k2 * (Pref + vs)) & ~start
-            cand = (dm * dm > self.soft_k ** 2 * (Pref + vs)) & ~start  # departures and soft ones
+            dep = ~(d2 <= k2 * pv) & upd
+            cand = (d2 > self.soft_k ** 2 * pv) & upd  # departures and soft ones
         soft = cand & ~dep
         if single:
             last_cand = cand
@@ -409,7 +412,7 @@ class ElevationGrid:
         if soft.any():
             # a step inside the k-sigma gate that a neighbour saw alike in another scan is a change
             # (learnt), not noise (fused, which would absorb only part of it)
-            dep = dep | self._soft_supported(cells, fidx, cid, single, cand, soft, dm, Pref + vs, scan_no,
+            dep = dep | self._soft_supported(cells, fidx, cid, single, cand, soft, dm, pv, scan_no,
                                              None if single else last_g, href, Pref,
                                              l0c if single else l0c[cid])
         wx = np.where(start, 0.0, wm)
