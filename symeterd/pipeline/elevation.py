@@ -218,8 +218,8 @@ class ElevationGrid:
     # ------------------------------------------------------------------ fusion
     #
     # One batch of scans = one pass over its points: the cell of every point (flat index), one
-    # stable sort by (cell, scan), per-(cell, scan) sums with one ``reduceat`` over a stacked
-    # array, then the per-cell decision vectorised over the touched cells (no per-scan replay):
+    # stable sort by (cell, scan), per-(cell, scan) sums/min/max over group ids (_gsum, _gmax),
+    # then the per-cell decision vectorised over the touched cells (no per-scan replay):
     # each (cell, scan) mean is tested against the cell's estimate at the start of the batch;
     # consistent scans are fused with their summed weights; the *trailing* departing scans (after
     # the cell's last consistent scan of the batch) are the change evidence; departing scans
