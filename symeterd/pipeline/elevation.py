@@ -71,6 +71,41 @@ SOFT_SUPPORT = 2
 TILE_CELLS = 32
 
 
+# Group reductions over points/groups already sorted by group, given each element's group id
+# (0..ng-1). ``ufunc.reduceat`` walks the groups one by one (most hold a few points) and costs
+# several times more than ``np.bincount`` for sums and ``ufunc.at`` for min/max, which take one
+# pass over the elements; both add in element order as the sequential sum does. docs/mapping.md
+# ("Batches", reductions) has the measured figures.
+def _gsum(gid: np.ndarray, ng: int, *rows: np.ndarray) -> list[np.ndarray]:
+    """Per-group sums of each row (float64)."""
+    return [np.bincount(gid, weights=r, minlength=ng) for r in rows]
+
+
+def _gmax(gid: np.ndarray, ng: int, *rows: np.ndarray) -> list[np.ndarray]:
+    """Per-group maxima of each row (every group non-empty: the −inf start never shows)."""
+    out = []
+    for r in rows:
+        o = np.full(ng, -np.inf)
+        np.maximum.at(o, gid, r)
+        out.append(o)
+    return out
+
+
+def _gmin(gid: np.ndarray, ng: int, *rows: np.ndarray) -> list[np.ndarray]:
+    out = []
+    for r in rows:
+        o = np.full(ng, np.inf)
+        np.minimum.at(o, gid, r)
+        out.append(o)
+    return out
+
+
+def _gany(gid: np.ndarray, ng: int, mask: np.ndarray) -> np.ndarray:
+    out = np.zeros(ng, dtype=bool)
+    out[gid[mask]] = True
+    return out
+
+
 class ElevationGrid:
     def __init__(
         self,
@@ -183,8 +218,8 @@ class ElevationGrid:
     # ------------------------------------------------------------------ fusion
     #
     # One batch of scans = one pass over its points: the cell of every point (flat index), one
-    # stable sort by (cell, scan), per-(cell, scan) sums with one ``reduceat`` over a stacked
-    # array, then the per-cell decision vectorised over the touched cells (no per-scan replay):
+    # stable sort by (cell, scan), per-(cell, scan) sums/min/max over group ids (_gsum, _gmax),
+    # then the per-cell decision vectorised over the touched cells (no per-scan replay):
     # each (cell, scan) mean is tested against the cell's estimate at the start of the batch;
     # consistent scans are fused with their summed weights; the *trailing* departing scans (after
     # the cell's last consistent scan of the batch) are the change evidence; departing scans
@@ -239,39 +274,47 @@ class ElevationGrid:
             return 0
         if vp is None:
             vp = np.zeros(npt)
+        # the per-point arrays (z, var, vp, t) are gathered once, in group order, by the index
+        # of each kept point (sel) composed with the sort (_reduce_and_fuse)
+        sel = None
         if n_ok < npt:
-            idx = np.flatnonzero(ok)
-            fu, fv, z, var, vp, t = fu[idx], fv[idx], z[idx], var[idx], vp[idx], t[idx]
+            sel = np.flatnonzero(ok)
+            fu, fv = fu[sel], fv[sel]
             if sc is not None:
-                sc = sc[idx]
+                sc = sc[sel]
         flat = fu.astype(np.int64) * self.grid.nv + fv.astype(np.int64)  # fu, fv >= 0: trunc = floor
         band = self._is_band[flat]
+        pts = (z, var, vp, t)
         if not band.any():
-            return self._reduce_and_fuse(flat, z, var, vp, t, sc, sc0, nb, False)
+            return self._reduce_and_fuse(flat, sel, pts, sc, sc0, nb, False)
         # interior cells first, so the wall band below compares with this batch's interior
         fused = 0
         inn = ~band
         if inn.any():
-            fused += self._reduce_and_fuse(flat[inn], z[inn], var[inn], vp[inn], t[inn],
-                                           None if sc is None else sc[inn], sc0, nb, False)
-        return fused + self._reduce_and_fuse(flat[band], z[band], var[band], vp[band], t[band],
-                                             None if sc is None else sc[band], sc0, nb, True)
+            ii = np.flatnonzero(inn)
+            fused += self._reduce_and_fuse(flat[ii], ii if sel is None else sel[ii], pts,
+                                           None if sc is None else sc[ii], sc0, nb, False)
+        ib = np.flatnonzero(band)
+        return fused + self._reduce_and_fuse(flat[ib], ib if sel is None else sel[ib], pts,
+                                             None if sc is None else sc[ib], sc0, nb, True)
 
     @staticmethod
-    def _starts(key: np.ndarray) -> np.ndarray:
-        brk = np.flatnonzero(key[1:] != key[:-1])
-        starts = np.empty(brk.size + 1, dtype=np.intp)
-        starts[0] = 0
-        np.add(brk, 1, out=starts[1:])
-        return starts
+    def _starts(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(first index of each run of equal keys, run number of each element)."""
+        first = np.empty(key.size, dtype=bool)
+        first[0] = True
+        np.not_equal(key[1:], key[:-1], out=first[1:])
+        gid = np.cumsum(first, dtype=np.intp)
+        gid -= 1
+        return np.flatnonzero(first), gid
 
     def _band_ref(self, flat: np.ndarray) -> np.ndarray:
         return self._band_ref_c[np.searchsorted(self._band_cells, flat)]
 
-    def _band_keep(self, flat: np.ndarray, z: np.ndarray, var: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    def _band_keep(self, flat: np.ndarray, z: np.ndarray, var: np.ndarray, starts: np.ndarray,
+                   gid: np.ndarray) -> np.ndarray:
         """Lower-envelope rule for wall-band points (module docstring)."""
-        sizes = np.diff(np.append(starts, flat.size))
-        zmin_pt = np.repeat(np.minimum.reduceat(z, starts), sizes)
+        zmin_pt = _gmin(gid, starts.size, z)[0][gid]
         sig3 = 3.0 * np.sqrt(var)
         lim = zmin_pt + self.envelope_tol_m + sig3
         r = self._band_ref(flat)
@@ -283,36 +326,36 @@ class ElevationGrid:
         self.points_wall += int(keep.size - np.count_nonzero(keep))
         return keep
 
-    def _reduce_and_fuse(self, flat, z, var, vp, t, sc, sc0: int, nb: int, band: bool) -> int:
-        """Per-(cell, scan) sums over the points (one sort), then the per-cell update."""
+    def _reduce_and_fuse(self, flat, sel, pts, sc, sc0: int, nb: int, band: bool) -> int:
+        """Per-(cell, scan) sums over the points (one sort), then the per-cell update. ``pts`` =
+        the batch's (z, var, vp, t); ``sel`` = which of them (index; None: all) belong to ``flat``."""
         key = flat if sc is None else flat * nb + sc
         if key.size > 1:
             order = np.argsort(key, kind="stable")
-            key, flat, z, var, vp, t = key[order], flat[order], z[order], var[order], vp[order], t[order]
-        starts = self._starts(key)
+            key, flat = key[order], flat[order]
+            sel = order if sel is None else sel[order]
+        if sel is None:
+            z, var, vp, t = pts
+        else:
+            z, var, vp, t = (a[sel] for a in pts)
+        starts, gid = self._starts(key)
         if band:
-            keep = self._band_keep(flat, z, var, starts)
+            keep = self._band_keep(flat, z, var, starts, gid)
             if not keep.all():
                 key, flat, z, var, vp, t = key[keep], flat[keep], z[keep], var[keep], vp[keep], t[keep]
                 if flat.size == 0:
                     return 0
-                starts = self._starts(key)
-        npt = flat.size
-        t0 = int(t.min())  # times relative to the batch: exact in float64, one stacked reduction
-        A = np.empty((4, npt))
-        np.divide(1.0, var, out=A[0])
-        np.multiply(A[0], z, out=A[1])
-        np.multiply(A[0], vp, out=A[2])
-        A[3] = 1.0
-        sw, swz, swp, n = np.add.reduceat(A, starts, axis=1)
-        B = np.empty((3, npt))
-        B[0] = z
-        np.negative(z, out=B[1])
-        np.subtract(t, t0, out=B[2])
-        zhi, nzlo, tr = np.maximum.reduceat(B, starts, axis=1)
+                starts, gid = self._starts(key)
+        ng = starts.size
+        t0 = int(t.min())  # times relative to the batch: exact in float64
+        w = np.divide(1.0, var).astype(np.float64, copy=False)
+        sw, swz, swp = _gsum(gid, ng, w, w * z, w * vp)
+        n = np.bincount(gid, minlength=ng).astype(np.float64)
+        zhi, tr = _gmax(gid, ng, z, (t - t0).astype(np.float64))
+        zlo = _gmin(gid, ng, z)[0]
         cells = flat[starts]
         scan_no = np.full(cells.size, sc0, dtype=np.int64) if sc is None else (key[starts] - cells * nb) + sc0
-        return self._fuse_groups(cells, scan_no, sw, swz, swp, n, -nzlo, zhi, tr, t0)
+        return self._fuse_groups(cells, scan_no, sw, swz, swp, n, zlo, zhi, tr, t0)
 
     def _fuse_groups(self, cells, scan_no, sw, swz, swp, n, zlo, zhi, tr, t0: int) -> int:
         """Groups = (cell, scan) sums, sorted by cell then scan (module docstring, "Batches");
@@ -352,9 +395,12 @@ class ElevationGrid:
             Pref = Pref + qn * (np.maximum(tr - (lr if single else lr[cid]), 0.0) * (seen if single else seen[cid]))
         dm = m - href
         start = first & new  # a new cell's first scan is its starting estimate, not an update
+        pv = Pref + vs
+        d2 = dm * dm
+        upd = ~start
         with np.errstate(invalid="ignore"):
-            dep = ~(dm * dm <= k2 * (Pref + vs)) & ~start
-            cand = (dm * dm > self.soft_k ** 2 * (Pref + vs)) & ~start  # departures and soft ones
+            dep = ~(d2 <= k2 * pv) & upd
+            cand = (d2 > self.soft_k ** 2 * pv) & upd  # departures and soft ones
         soft = cand & ~dep
         if single:
             last_cand = cand
@@ -366,7 +412,7 @@ class ElevationGrid:
         if soft.any():
             # a step inside the k-sigma gate that a neighbour saw alike in another scan is a change
             # (learnt), not noise (fused, which would absorb only part of it)
-            dep = dep | self._soft_supported(cells, fidx, single, cand, soft, dm, Pref + vs, scan_no,
+            dep = dep | self._soft_supported(cells, fidx, cid, single, cand, soft, dm, pv, scan_no,
                                              None if single else last_g, href, Pref,
                                              l0c if single else l0c[cid])
         wx = np.where(start, 0.0, wm)
@@ -378,20 +424,12 @@ class ElevationGrid:
             depc = dep
             sub = None
         else:
-            Q = np.empty((3, ng))
-            Q[0] = wx
-            np.multiply(wx, dm, out=Q[1])  # Σ w_j (m_j − h_ref)
-            Q[2] = n
-            W, S, N = np.add.reduceat(Q, fidx, axis=1)
-            M = np.empty((4, ng))
-            np.negative(zlo, out=M[0])
-            M[1] = zhi
-            np.negative(tr, out=M[2])
-            M[3] = tr
-            nZL, ZH, nTF, TL = np.maximum.reduceat(M, fidx, axis=1)
-            ZL, TF = -nZL, -nTF
+            nu = fidx.size
+            W, S, N = _gsum(cid, nu, wx, wx * dm, n)  # S = Σ w_j (m_j − h_ref)
+            ZH, TL = _gmax(cid, nu, zhi, tr)
+            ZL, TF = _gmin(cid, nu, zlo, tr)
             self._last[uc] = np.maximum(l0c, TL.astype(np.int64) + t0)
-            depc = np.logical_or.reduceat(dep, fidx)
+            depc = _gany(cid, nu, dep)
             sub = None
             if depc.any():
                 # cells with a departing scan: redo their sums over their consistent scans only,
@@ -404,22 +442,22 @@ class ElevationGrid:
                 sdep = dep[gi]
                 scons = ~sdep
                 rank = (gi - fidx[cid[gi]]).astype(np.float64)
-                big = 1e300
-                M = np.empty((6, gi.size))
-                np.copyto(M[0], np.where(sdep, -1.0, rank))
-                np.copyto(M[1], np.where(scons, -zlo[gi], -big))
-                np.copyto(M[2], np.where(scons, zhi[gi], -big))
-                np.copyto(M[3], np.where(scons, -tr[gi], -big))
-                np.copyto(M[4], np.where(scons, tr[gi], -big))
-                M[5] = 0.0
-                last_cons, nZL2, ZH2, nTF2, TL2, _ = np.maximum.reduceat(M, sf, axis=1)
-                wxs = np.where(scons, wx[gi], 0.0)
-                Q = np.empty((3, gi.size))
-                Q[0] = wxs
-                np.multiply(wxs, dm[gi], out=Q[1])
-                np.copyto(Q[2], np.where(scons, n[gi], 0.0))
-                W2, S2, N2 = np.add.reduceat(Q, sf, axis=1)
-                W[ci], S[ci], N[ci], ZL[ci], ZH[ci], TF[ci], TL[ci] = W2, S2, N2, -nZL2, ZH2, -nTF2, TL2
+                # reductions over the consistent groups alone (a cell without one: sums 0,
+                # last consistent rank −1, min/max ±1e300 as no data)
+                nsf, big = sf.size, 1e300
+                gc = gi[scons]
+                kc = scid[scons]
+                last_cons = np.full(nsf, -1.0)
+                np.maximum.at(last_cons, kc, rank[scons])
+                ZH2, TL2 = np.full(nsf, -big), np.full(nsf, -big)
+                ZL2, TF2 = np.full(nsf, big), np.full(nsf, big)
+                np.maximum.at(ZH2, kc, zhi[gc])
+                np.maximum.at(TL2, kc, tr[gc])
+                np.minimum.at(ZL2, kc, zlo[gc])
+                np.minimum.at(TF2, kc, tr[gc])
+                wxs = wx[gc]
+                W2, S2, N2 = _gsum(kc, nsf, wxs, wxs * dm[gc], n[gc])
+                W[ci], S[ci], N[ci], ZL[ci], ZH[ci], TF[ci], TL[ci] = W2, S2, N2, ZL2, ZH2, TF2, TL2
                 strail = sdep & (rank > last_cons[scid])
                 sub = (ci, gi, sf, scid, strail, sdep)
         fused = 0
@@ -473,11 +511,11 @@ class ElevationGrid:
         only the cell's last scan counts (a restart). Then :meth:`_trailing`."""
         k2 = self.k_sigma * self.k_sigma
 
+        nu = fidx.size
+
         def sums(mask):
-            Q = np.empty((2, mask.size))
-            np.copyto(Q[0], np.where(mask, wm, 0.0))
-            np.multiply(Q[0], m, out=Q[1])
-            return np.add.reduceat(Q, fidx, axis=1)
+            wt = wm[mask]
+            return _gsum(cid[mask], nu, wt, wt * m[mask])
 
         WT, SZ = sums(trail)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -486,26 +524,26 @@ class ElevationGrid:
             agree = ~trail | (dd * dd <= k2 * (vs + 1.0 / WT[cid]))
         if not agree.all():
             t2 = trail & agree
-            any2 = np.logical_or.reduceat(t2, fidx)
+            any2 = _gany(cid, nu, t2)
             is_last = np.empty(trail.size, dtype=bool)
             is_last[-1] = True
             is_last[:-1] = cells[1:] != cells[:-1]
             trail = np.where(any2[cid], t2, trail & is_last)
             WT, SZ = sums(trail)
-        i = np.flatnonzero(WT > 0)
-        big = 1e300
-        sn = scan_no.astype(np.float64)
-        M = np.empty((7, trail.size))
-        for k, (a, neg) in enumerate(((zlo, True), (zhi, False), (sn, True), (sn, False), (Pref, True),
-                                      (tr, True), (tr, False))):
-            np.copyto(M[k], np.where(trail, -a if neg else a, -big))
-        nZL, ZH, nlo, hi, nPr, nTF, TL = np.maximum.reduceat(M, fidx, axis=1)[:, i]
-        Q = np.empty((2, trail.size))
-        np.copyto(Q[0], np.where(trail, n, 0.0))
-        Q[1] = trail
-        NT, ntr = np.add.reduceat(Q, fidx, axis=1)[:, i]
-        return self._trailing(uc[i], WT[i], SZ[i], NT, -nZL, ZH, (-nlo).astype(np.int64), hi.astype(np.int64),
-                              ntr, -nPr, np.maximum(TL + nTF, 0.0), had_cons[i])
+        i = np.flatnonzero(WT > 0)  # the cells with trailing groups
+        g = np.flatnonzero(trail)
+        kg = cid[g]
+        ZL, TF, Pr = _gmin(kg, nu, zlo[g], tr[g], np.broadcast_to(Pref, trail.shape)[g])
+        ZH, TL = _gmax(kg, nu, zhi[g], tr[g])
+        sg = scan_no[g]
+        lo = np.full(nu, np.iinfo(np.int64).max, dtype=np.int64)
+        hi = np.full(nu, np.iinfo(np.int64).min, dtype=np.int64)
+        np.minimum.at(lo, kg, sg)
+        np.maximum.at(hi, kg, sg)
+        NT = _gsum(kg, nu, n[g])[0][i]
+        ntr = np.bincount(kg, minlength=nu)[i].astype(np.float64)
+        return self._trailing(uc[i], WT[i], SZ[i], NT, ZL[i], ZH[i], lo[i], hi[i],
+                              ntr, Pr[i], np.maximum(TL[i] - TF[i], 0.0), had_cons[i])
 
     def _trailing(self, c, WT, SZ, NT, ZL, ZH, lo, hi, ntr, Pr, tspan, had_cons) -> int:
         """Change evidence of cells c (weight, weighted sum, points, min, max, first and last scan,
@@ -559,7 +597,7 @@ class ElevationGrid:
             self.cells_relearnt += int(r.size)
         return fused
 
-    def _soft_supported(self, cells, fidx, single, cand, soft, dm, var, scan_no, last_g, href, Pref, l0) -> np.ndarray:
+    def _soft_supported(self, cells, fidx, cid, single, cand, soft, dm, var, scan_no, last_g, href, Pref, l0) -> np.ndarray:
         """Groups of ``soft`` (k_soft σ < |step| ≤ k σ) whose step a neighbour took alike (support
         rule of :meth:`_neighbour_support`). First every cell with a candidate scan records its
         latest one (its step record, read by its neighbours; departures re-record it later)."""
@@ -568,10 +606,14 @@ class ElevationGrid:
             lo = scan_no[g]
         else:
             ng = cells.size
-            rank_c = np.maximum.reduceat(np.where(cand, np.arange(ng), -1), fidx)
-            g = rank_c[rank_c >= 0]
-            first_c = np.minimum.reduceat(np.where(cand, scan_no, np.iinfo(np.int64).max), fidx)
-            lo = first_c[rank_c >= 0]
+            nu = fidx.size
+            rank_c = np.full(nu, -1, dtype=np.intp)
+            np.maximum.at(rank_c, cid, np.where(cand, np.arange(ng), -1))
+            has = rank_c >= 0
+            g = rank_c[has]
+            first_c = np.full(nu, np.iinfo(np.int64).max, dtype=np.int64)
+            np.minimum.at(first_c, cid, np.where(cand, scan_no, np.iinfo(np.int64).max))
+            lo = first_c[has]
         c = cells[g]
         hi = scan_no[g]
         self._dep_hi[c] = hi
