@@ -63,7 +63,7 @@ from symeterd.config import Config
 from symeterd.messages import FixType, Pose
 from symeterd.pipeline.compaction import ALERT_WALL_BAND_M, CompactionState, PassCounter
 from symeterd.sim.demo import FakeDevices, SimRunner, _wait_streaming
-from symeterd.sim.scenario import Simulation
+from symeterd.sim.scenario import Simulation, scenario_config
 from symeterd.timebase import VirtualClock
 
 TARGETS = {"pass_count_exact_pct": (">=", 98.0), "pass_count_within1_pct": (">=", 99.0),
@@ -94,18 +94,25 @@ def _scored_job(spec, seconds: float, survey_s: float):
     return idx[-1] if idx else None
 
 
+def bench_config(scenario: str, seed: int, overrides: dict | None = None) -> tuple[Config, list[str]]:
+    """The run's config with the scenario's config changes (two-lidars fits ``[lidar2]``: the
+    daemon and the fake devices get it too, not the simulator alone) and its lidars' names."""
+    cfg = scenario_config(Config().replace(sim={"scenario": scenario, "seed": seed}, **(overrides or {})))
+    return cfg, [name for name, _, _ in cfg.lidars()]
+
+
 async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int = 1, load_every_s: float = 10.0,
               data_dir: str | None = None, dump: str | None = None, overrides: dict | None = None,
               survey_s: float = SURVEY_S) -> dict:
     from symeterd.daemon import Daemon
 
-    cfg = Config().replace(sim={"scenario": scenario, "seed": seed}, **(overrides or {}))
+    cfg, names = bench_config(scenario, seed, overrides)
     clock = VirtualClock()
     work = Path(tempfile.mkdtemp(prefix="symeter-bench-compaction-"))
-    devices = FakeDevices(clock, work, seed=seed)
+    devices = FakeDevices(clock, work, seed=seed, lidar_names=names)
     ep = await devices.start()
-    host, port = ep["lidar"]
-    dcfg = cfg.replace(lidar={"host": host, "port": port}, imu={"port": ep["imu"]},
+    lidars = {name: {"host": ep[name][0], "port": ep[name][1]} for name in names}
+    dcfg = cfg.replace(**lidars, imu={"port": ep["imu"]},
                        gnss={"port": ep["gnss"], "rtcm_source": "none"}, ntrip={"enabled": False},
                        daemon={"data_dir": str(Path(data_dir) if data_dir else work / "data")})
     daemon = Daemon(dcfg, clock, serve_ui=False, install_signals=False)
@@ -204,7 +211,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                     puts, pubs, obs, s0)
         out.update({"bench": "compaction", "scenario": scenario, "seed": seed, "sim_seconds": seconds,
                     "survey_s": survey_s, "wall_seconds": round(time.monotonic() - wall0, 1),
-                    "cpu_seconds": round(time.process_time() - cpu0, 1), "machine": f"{platform.machine()} "
+                    "cpu_seconds": round(time.process_time() - cpu0, 1), "lidars": names, "machine": f"{platform.machine()} "
                     f"{platform.processor() or ''} {os.cpu_count()} cpu".strip(),
                     "alerts": [a["kind"] for a in daemon.alert_status(snap)]})
         if dump:  # raw material for replaying PassCounter / CompactionState offline
