@@ -28,7 +28,8 @@ mass brought in since the last entry). Scored at the end, for the session:
   layer (layer 0, unknown) counts its whole true value as error;
 * ``layer_thickness_rmse_m_truth_surface`` / ``settlement_rmse_m_truth_surface``: the same cells,
   with a CompactionState fed the *true* surface of each cell at the map's observation times
-  (the layer rule alone, like the true poses for passes; the gap is the map's height error);
+  and the truth's tyre passes once a second (the layer rule alone, like the true poses for
+  passes; the gap is the map's height error);
   ``layer_cells_scored_without_layer``: scored cells showing no layer at the end (the map kept
   the old height although it observed the cell), ``map_error_now_on_those_m`` their map - truth;
   ``map_base_error_mean_rms_m`` / ``map_loose_top_error_mean_rms_m``: that height error (map -
@@ -171,6 +172,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                 await runner.run(t)
                 surf_t.append(t)
                 surf.append(truth.surface_z_grid())
+                _ideal_passes(obs, truth, sim.t0_ns + int(round(t * 1e9)))
             # start the session at a reversal of the tractor: a traversal does not straddle it,
             # so the truth's passes since then are the session's passes
             sign0 = np.sign(truth.pose_history()["speed_mps"][-1])
@@ -196,6 +198,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
             await runner.run(t)
             surf_t.append(t)
             surf.append(truth.surface_z_grid())
+            _ideal_passes(obs, truth, sim.t0_ns + int(round(t * 1e9)))
             if t % load_every_s < 1e-9 or t >= t_end:
                 m = truth.mass_kg()
                 if m - mass_entered > 1.0:
@@ -239,6 +242,17 @@ def _job_window_s(sim, i: int) -> tuple[float, float]:
     j = sim.spec.layers[i]
     t0 = j.t_start_s + sim._job_delay_s.get(i, 0.0)
     return t0, t0 + j.duration_s
+
+
+def _ideal_passes(obs: dict, truth, t_ns: int) -> None:
+    """The truth's tyre passes since the last sample to the rule check's CompactionState (a
+    cell passed more than once within a sample counts once: the layer rule only asks whether
+    a layer has been packed at all)."""
+    p = truth.passes_grid().reshape(-1)
+    prev = obs.get("passes_prev")
+    if prev is not None:
+        obs["ideal"].on_pose(t_ns, True, np.flatnonzero(p > prev))
+    obs["passes_prev"] = p.copy()
 
 
 def _observe(obs: dict, snap) -> None:

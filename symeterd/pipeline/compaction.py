@@ -310,9 +310,11 @@ class CompactionState:
 
     *Removed, not packed*: a tipped mound waiting to be spread (or forage pushed on) rises
     like a layer and then goes away again. Tyres can at most halve a loose layer, so when the
-    surface of the current layer falls back below ``base + REMOVED_SHARE * (peak - base)``,
-    the "layer" was carried away: the cell returns to the layer below it (restored from the
-    history), keeping its passes.
+    surface of a current layer no tyre has passed over falls back below ``base +
+    REMOVED_SHARE * (peak - base)``, the "layer" was carried away: the cell returns to the
+    layer below it (restored from the history), keeping its passes. A layer a tyre passed
+    over stays: its passes also pack the loose top of the layer below, so its surface can sink
+    below that share.
 
     History: the last ``HISTORY_LAYERS`` closed layers per cell in fixed arrays
     (loose and settlement float16, passes uint8, start time int32 s since the reset; a
@@ -384,6 +386,8 @@ class CompactionState:
         self._h_settle = np.full((K, nc), np.nan, dtype=np.float16)
         self._h_passes = np.zeros((K, nc), dtype=np.uint8)
         self._h_start_s = np.zeros((K, nc), dtype=np.int32)
+        # a tyre passed over the current layer (kept over a session restart, unlike layer_passes)
+        self._packed = np.zeros(nc, dtype=bool)
         self.layers_started = 0  # cells x layers started since the reset (layer >= 1)
         self.layers_removed = 0  # cells x "layers" found carried away (mounds)
         self.layer_epochs: list[tuple[int, int]] = []  # (first t_ns, layer k) when layer k first appeared
@@ -472,6 +476,7 @@ class CompactionState:
             lp[new_cells] = np.minimum(lp[new_cells].astype(np.int32) + 1, 32767).astype(np.int16)
             self.total_passes[new_cells] += 1
             self.last_pass_ns[new_cells] = t_ns
+            self._packed[new_cells] = True
             self._stale_tiles[self._tile_of(new_cells)] = True
             self._changed.update(("layer_passes", "last_pass_ns"))
 
@@ -574,9 +579,12 @@ class CompactionState:
         lower = rest & (h < low)
         self.low[c[lower]] = h[lower]  # = minimum(low, h)
         moved.append(c[lower])
-        # carried away (a mound spread, forage pushed on): back to the layer below
+        # carried away (a mound spread, forage pushed on): back to the layer below. Only a
+        # layer no tyre has passed over: tyres pack, they do not carry forage away, and packing
+        # also sinks the loose top of the layer below, so a packed surface can fall below the
+        # share (docs/compaction.md, "Removed, not packed")
         with np.errstate(invalid="ignore"):
-            gone = rest & (li >= 1) & (peak - base >= thr) & \
+            gone = rest & (li >= 1) & (peak - base >= thr) & ~self._packed[c] & \
                 (h < base + np.float32(self.REMOVED_SHARE) * (peak - base))
         if gone.any():
             self._revert(c[gone], h[gone])
@@ -605,6 +613,7 @@ class CompactionState:
         self.peak_ns[c] = t_ns
         self.layer_index[c] += 1
         self.layer_passes[c] = 0
+        self._packed[c] = False
         self.layer_start_ns[c] = t_ns
         self.layers_started += int(c.size)
         self._changed.update(("layer_index", "layer_thickness_m", "settlement_m", "layer_passes"))
@@ -631,6 +640,7 @@ class CompactionState:
         self.peak[c] = peak
         self.base[c] = peak - loose  # NaN for layer 0
         self.layer_passes[c] = np.minimum(self.layer_passes[c].astype(np.int32) + self._h_passes[slot, c], 32767)
+        self._packed[c] = self._h_passes[slot, c] > 0  # (this layer had none)
         self.layer_start_ns[c] = self._t_ref_ns + self._h_start_s[slot, c].astype(np.int64) * 1_000_000_000
         self.peak_ns[c] = 0
         self.layer_index[c] -= 1

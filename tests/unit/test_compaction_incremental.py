@@ -7,8 +7,10 @@ incremental path fed the dirty 32x32 tiles as the elevation grid reports them, a
 recorded from the code before the incremental path existed (tests/unit/data/
 compaction_sequence_before.json: SHA-256 of each layer, the summaries and four cells' layer
 histories, written by ``python -m tests.unit.test_compaction_incremental`` with
-symeterd/pipeline/compaction.py of commit 4840e73). Layers must be equal, summaries equal to
-float32 precision (sums per tile are added in another order)."""
+symeterd/pipeline/compaction.py of commit 4840e73, and written again when a layer a tyre has
+passed over stopped counting as carried away: from snapshot 95 on, 66 of the 448 mound cells,
+those under the tyres' band, keep their layer; the layer indices differ on no other cell). Layers must be equal,
+summaries equal to float32 precision (sums per tile are added in another order)."""
 
 from __future__ import annotations
 

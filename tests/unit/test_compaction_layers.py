@@ -278,3 +278,35 @@ def test_loose_volume_leaves_the_wall_band_out_and_scales_to_the_width():
     cs.on_surface(h, 300 * S)
     assert (cs.layer_index[inside & ~band] == 2).all()
     assert cs.loose_volume_m3() == pytest.approx(0.3 * inside.sum() * FINE.cell_area_m2, rel=1e-5)
+
+
+def test_a_packed_layer_that_sinks_below_the_removed_share_stays_a_layer():
+    # the simulator's compaction law (docs/simulator.md): a column of mass m packs towards
+    # m / rho_f, each tyre pass by COMPACTION_PER_PASS of what is left; the loose top of the
+    # layer below packs with the new one, so the surface can sink to the old surface
+    rho_f, rho_0, k = 700.0, 350.0, 0.35
+    mass = rho_f * 0.7 + rho_0 * 0.3 + rho_0 * 0.3  # packed 0.7 m, old loose top 0.3 m, new layer 0.3 m
+    hf = mass / rho_f
+    assert hf == pytest.approx(1.0)  # fully packed: back at the old surface
+    c = cells_in(2.0, 4.0)
+    packed, unpassed = (CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.06)) for _ in range(2))
+    h = flat(1.0)
+    for cs in (packed, unpassed):
+        cs.on_surface(h, 0)
+    th = 1.3
+    h[c] = th
+    for cs in (packed, unpassed):
+        cs.on_surface(h, 1 * S)
+    for n in range(1, 6):
+        th = hf + (1.0 - k) * (th - hf)
+        h[c] = th
+        packed.on_pose(n * S + S // 2, True, c)
+        for cs in (packed, unpassed):
+            cs.on_surface(h, (n + 1) * S)
+    assert th - 1.0 < CompactionState.REMOVED_SHARE * 0.3  # below the share of the loose thickness
+    assert (packed.layer_index[c] == 1).all() and packed.layers_removed == 0
+    assert packed.thickness()[c] == pytest.approx(0.3, abs=1e-5)
+    assert packed.settlement()[c] == pytest.approx(1.3 - th, abs=1e-5)
+    assert (packed.layer_passes[c] == 5).all()
+    # the same surfaces without a tyre pass: the forage was carried away, not packed
+    assert (unpassed.layer_index[c] == 0).all() and unpassed.layers_removed == c.size
