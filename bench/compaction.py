@@ -28,7 +28,8 @@ mass brought in since the last entry). Scored at the end, for the session:
   layer (layer 0, unknown) counts its whole true value as error;
 * ``layer_thickness_rmse_m_truth_surface`` / ``settlement_rmse_m_truth_surface``: the same cells,
   with a CompactionState fed the *true* surface of each cell at the map's observation times
-  (the layer rule alone, like the true poses for passes; the gap is the map's height error);
+  and the truth's tyre passes once a second (the layer rule alone, like the true poses for
+  passes; the gap is the map's height error);
   ``layer_cells_scored_without_layer``: scored cells showing no layer at the end (the map kept
   the old height although it observed the cell), ``map_error_now_on_those_m`` their map - truth;
   ``map_base_error_mean_rms_m`` / ``map_loose_top_error_mean_rms_m``: that height error (map -
@@ -63,7 +64,7 @@ from symeterd.config import Config
 from symeterd.messages import FixType, Pose
 from symeterd.pipeline.compaction import ALERT_WALL_BAND_M, CompactionState, PassCounter
 from symeterd.sim.demo import FakeDevices, SimRunner, _wait_streaming
-from symeterd.sim.scenario import Simulation
+from symeterd.sim.scenario import Simulation, scenario_config
 from symeterd.timebase import VirtualClock
 
 TARGETS = {"pass_count_exact_pct": (">=", 98.0), "pass_count_within1_pct": (">=", 99.0),
@@ -94,18 +95,25 @@ def _scored_job(spec, seconds: float, survey_s: float):
     return idx[-1] if idx else None
 
 
+def bench_config(scenario: str, seed: int, overrides: dict | None = None) -> tuple[Config, list[str]]:
+    """The run's config with the scenario's config changes (two-lidars fits ``[lidar2]``: the
+    daemon and the fake devices get it too, not the simulator alone) and its lidars' names."""
+    cfg = scenario_config(Config().replace(sim={"scenario": scenario, "seed": seed}, **(overrides or {})))
+    return cfg, [name for name, _, _ in cfg.lidars()]
+
+
 async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int = 1, load_every_s: float = 10.0,
               data_dir: str | None = None, dump: str | None = None, overrides: dict | None = None,
               survey_s: float = SURVEY_S) -> dict:
     from symeterd.daemon import Daemon
 
-    cfg = Config().replace(sim={"scenario": scenario, "seed": seed}, **(overrides or {}))
+    cfg, names = bench_config(scenario, seed, overrides)
     clock = VirtualClock()
     work = Path(tempfile.mkdtemp(prefix="symeter-bench-compaction-"))
-    devices = FakeDevices(clock, work, seed=seed)
+    devices = FakeDevices(clock, work, seed=seed, lidar_names=names)
     ep = await devices.start()
-    host, port = ep["lidar"]
-    dcfg = cfg.replace(lidar={"host": host, "port": port}, imu={"port": ep["imu"]},
+    lidars = {name: {"host": ep[name][0], "port": ep[name][1]} for name in names}
+    dcfg = cfg.replace(**lidars, imu={"port": ep["imu"]},
                        gnss={"port": ep["gnss"], "rtcm_source": "none"}, ntrip={"enabled": False},
                        daemon={"data_dir": str(Path(data_dir) if data_dir else work / "data")})
     daemon = Daemon(dcfg, clock, serve_ui=False, install_signals=False)
@@ -164,6 +172,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                 await runner.run(t)
                 surf_t.append(t)
                 surf.append(truth.surface_z_grid())
+                _ideal_passes(obs, truth, sim.t0_ns + int(round(t * 1e9)))
             # start the session at a reversal of the tractor: a traversal does not straddle it,
             # so the truth's passes since then are the session's passes
             sign0 = np.sign(truth.pose_history()["speed_mps"][-1])
@@ -189,6 +198,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
             await runner.run(t)
             surf_t.append(t)
             surf.append(truth.surface_z_grid())
+            _ideal_passes(obs, truth, sim.t0_ns + int(round(t * 1e9)))
             if t % load_every_s < 1e-9 or t >= t_end:
                 m = truth.mass_kg()
                 if m - mass_entered > 1.0:
@@ -204,7 +214,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                     puts, pubs, obs, s0)
         out.update({"bench": "compaction", "scenario": scenario, "seed": seed, "sim_seconds": seconds,
                     "survey_s": survey_s, "wall_seconds": round(time.monotonic() - wall0, 1),
-                    "cpu_seconds": round(time.process_time() - cpu0, 1), "machine": f"{platform.machine()} "
+                    "cpu_seconds": round(time.process_time() - cpu0, 1), "lidars": names, "machine": f"{platform.machine()} "
                     f"{platform.processor() or ''} {os.cpu_count()} cpu".strip(),
                     "alerts": [a["kind"] for a in daemon.alert_status(snap)]})
         if dump:  # raw material for replaying PassCounter / CompactionState offline
@@ -232,6 +242,17 @@ def _job_window_s(sim, i: int) -> tuple[float, float]:
     j = sim.spec.layers[i]
     t0 = j.t_start_s + sim._job_delay_s.get(i, 0.0)
     return t0, t0 + j.duration_s
+
+
+def _ideal_passes(obs: dict, truth, t_ns: int) -> None:
+    """The truth's tyre passes since the last sample to the rule check's CompactionState (a
+    cell passed more than once within a sample counts once: the layer rule only asks whether
+    a layer has been packed at all)."""
+    p = truth.passes_grid().reshape(-1)
+    prev = obs.get("passes_prev")
+    if prev is not None:
+        obs["ideal"].on_pose(t_ns, True, np.flatnonzero(p > prev))
+    obs["passes_prev"] = p.copy()
 
 
 def _observe(obs: dict, snap) -> None:
