@@ -775,7 +775,7 @@ class EskfLocalizer:
         dt = (t - self._t) * _NS
         if dt > 0.5:  # IMU gap: integrating across it would be fiction
             self._ev.always(t, "imu_gap", Severity.WARNING,
-                            f"No IMU data for {dt:.1f} s; localization re-initialised", gap_s=dt)
+                            f"No IMU data for {dt:.1f} s; localization re-initialised", out, gap_s=dt)
             self._reinit(t, out, count=False)
             self._prev_w, self._prev_f = w, f
             return

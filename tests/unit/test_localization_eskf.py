@@ -7,6 +7,7 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 
 from symeterd import geo
 from symeterd.config import LocalizationConfig, MountConfig, MountsConfig
@@ -233,3 +234,24 @@ def test_saturated_sample_is_clipped_not_dropped_and_raises_the_uncertainty():
     assert math.sqrt(P[6, 6]) >= 0.5 * math.radians(300.0) * 0.01 * 0.9
     assert np.all(np.isfinite(est.p)) and sv0 is not None
     assert float(np.linalg.norm(est.v)) < 1.0  # one clipped 10 ms sample, not a divergence
+
+
+def test_imu_gap_reinitialises_with_an_event_and_poses_resume():
+    m = mounts()
+    est = EskfLocalizer(m, SITE)
+    R = geo.quat_to_matrix(geo.euler_to_quat(0.0, 0.0, 0.3))
+    p0 = np.array([3.0, -2.0, 0.5])
+    p_ant = p0 + R @ np.array([m.gnss.x_m, m.gnss.y_m, m.gnss.z_m])
+    out = []
+    for k in range(1400):  # 14 s standing, no IMU (nor GNSS) from 6 to 7 s: a pulled cable
+        t = k * 10 * MS
+        if 600 <= k < 700:
+            continue
+        out += est.update(imu_at(t, R, m))
+        if k % 10 == 5:
+            out += est.update(fix_at(t + 5 * MS, p_ant))
+    gaps = [o for o in out if isinstance(o, Event) and o.kind == "imu_gap"]
+    assert len(gaps) == 1 and gaps[0].data["gap_s"] == pytest.approx(1.01, abs=0.02)
+    after = [p for p in poses(out) if p.t_ns > 10_000 * MS]
+    assert len(after) > 300  # the filter came back, it did not stop on the gap
+    np.testing.assert_allclose(after[-1].position_m, p0, atol=0.02)
