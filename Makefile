@@ -10,8 +10,8 @@ export CHROMIUM  # the browser tests read it
 
 setup: $(STAMP) chromium
 
-# The venv is rebuilt only when the package definition changes.
-$(STAMP): pyproject.toml
+# The venv is rebuilt only when the package definition or the compiled grid kernel changes.
+$(STAMP): pyproject.toml symeterd/pipeline/_fusec.c
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
@@ -43,4 +43,4 @@ bench: setup
 	$(PY) bench/compaction.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache build *.egg-info
+	rm -rf $(VENV) .pytest_cache build *.egg-info symeterd/pipeline/_fusec*.so

@@ -205,9 +205,11 @@ def test_process_noise_lets_a_long_observed_cell_follow_a_small_drop():
         for _ in range(4):
             e.update(patch_points(*area, 0.97, 0.02, per_cell=2, rng=rng, t_ns=t))
             t += 1_000_000_000
-        res[q] = np.mean(e.snapshot_arrays()["height_m"][sel])
-    assert res[0.0] > 0.985  # without process noise most of the drop is not seen
-    assert abs(res[1e-4] - 0.97) < 0.01
+        res[q] = e.snapshot_arrays()["height_m"][sel]
+    # scan by scan, chance departures find support in neighbours that departed in the previous
+    # scan, so part of the drop is learnt without process noise too: most cells, not the mean, lag
+    assert np.mean(np.abs(res[0.0] - 0.97) < 0.01) < 0.5  # without process noise most cells miss it
+    assert abs(np.mean(res[1e-4]) - 0.97) < 0.01
 
 
 def test_neighbour_support_learns_a_moving_front_at_first_sight():
@@ -237,12 +239,12 @@ def test_pose_variance_is_not_averaged_down_within_a_scan():
 
 
 def test_batched_fusion_matches_scan_by_scan():
-    """grid_batch_scans > 1: one sort per batch; a static surface, a new layer, a settlement
-    and an outlier scan give the same map as fusing scan by scan (within noise)."""
+    """grid_batch_scans > 1: the batch is fused in one call, scan by scan; a static surface, a new
+    layer, a settlement and an outlier scan give exactly the map of fusing scan by scan."""
     area = (0.5, 4.5, -1.0, 1.0)
     sel = cells(*area)
     seq = [1.0] * 12 + [1.10] * 8 + [1.05] * 6 + [1.35] + [1.05] * 5
-    maps = {}
+    maps, counters = {}, {}
     for batch in (1, 8):
         rng = np.random.default_rng(11)
         e = ElevationGrid(GRID, batch_scans=batch, process_noise_m2_per_s=1e-5)
@@ -252,16 +254,12 @@ def test_batched_fusion_matches_scan_by_scan():
             if k in (11, 19, 25, 26, len(seq) - 1):
                 states.append(e.snapshot_arrays())  # read-outs flush the batch
         maps[batch] = states
+        counters[batch] = (e.points_fused, e.points_pending, e.cells_relearnt, e.scans)
+    # (the earlier numpy batches emulated the rule and were bounded against it: 5 mm, 10 % variance)
     for a, b in zip(maps[1], maps[8]):
-        dh = np.abs(a["height_m"][sel] - b["height_m"][sel])
-        # a cell whose neighbours' estimates support its step may be learnt a scan earlier scan by
-        # scan than in a batch (where the neighbours are updated together with it)
-        assert np.mean(dh < 0.005) > 0.99 and np.max(dh) < 0.02
-        # approximated in a batch: the random walk inside it, and each scan is tested against the
-        # estimate at the start of the batch (a scan of a new cell near the gate may go either way)
-        rel = np.abs(a["variance_m2"][sel] / b["variance_m2"][sel] - 1.0)
-        # (a cell learnt a scan apart holds the variance of other scans: a few times more or less)
-        assert np.mean(rel < 0.1) > 0.99
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+    assert counters[1] == counters[8]
     last = maps[8][-1]
     assert np.max(np.abs(last["height_m"][sel] - 1.05)) < 0.01  # the outlier scan left no trace
     assert e.scans == len(seq) and e.nbytes < 80 * GRID.nu * GRID.nv

@@ -1,0 +1,330 @@
+/* Fusion kernel of the elevation grid (symeterd/pipeline/elevation.py; the rule is in that
+ * module's docstring, the method in docs/mapping.md, "Fusion kernel").
+ *
+ * Plain C over the grid's numpy arrays, called through ctypes (which releases the GIL for the
+ * call). One call fuses a batch of scans, scan by scan; per scan:
+ *   1. every valid point into its cell's accumulator (interior cells; wall-band points aside),
+ *   2. the interior cells decided, 3. the wall-band points through the lower-envelope rule
+ *      against their (just updated) interior reference cells, 4. the band cells decided.
+ * A cell touched by the scan keeps its state from before the scan in its accumulator and is
+ * marked by a negative last-seen time (-(index + 1)) until the scan is done: neighbour support
+ * always reads a neighbour's state from before the scan, so a scan never supports itself and
+ * the order in which the cells are decided does not matter.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#if !defined(__FLT16_MAX__)
+#error "the grid kernel needs the compiler's _Float16 (the step records are numpy float16)"
+#endif
+
+/* bump with any change of fusec_grid or of the function signatures (checked on load) */
+#define FUSEC_ABI 1
+#define NO_SCAN (-(1 << 30))
+
+typedef struct {
+    /* grid: cell of a site point = ((x, y)·axis - origin) / cell */
+    int64_t nu, nv;
+    double u0_m, v0_m, ua0, ua1, va0, va1, inv_cell;
+    /* rule */
+    double k2, soft_k2, q_m2_per_ns, envelope_tol_m, wall_tol_m;
+    int64_t confirm_scans, support_window_scans, soft_support;
+    int64_t tile_shift, n_tiles_v, halo_cells; /* tiles of 2^tile_shift cells a side */
+    /* state (numpy arrays, one element per cell unless noted) */
+    float *h, *var, *zmin, *zmax, *p_sw, *p_swz;
+    int32_t *count;
+    int64_t *last;
+    uint8_t *p_n;
+    uint16_t *p_count;
+    int32_t *dep_hi;
+    _Float16 *dep_d, *dep_std;
+    const uint8_t *is_band;
+    const int64_t *band_cells; /* sorted */
+    const int32_t *band_ref;   /* reference interior cell of each band cell */
+    int64_t n_band;
+    uint8_t *dirty; /* per tile */
+    /* counters (added to) */
+    int64_t points_fused, points_outside, points_wall, points_pending, cells_relearnt;
+} fusec_grid;
+
+/* one cell's points of the current scan, and its state from before the scan */
+typedef struct {
+    int64_t cell, n, t_max, l0;
+    double sw, swz, swp, z_lo, z_hi, band_z_lo;
+    double h0, P0;
+    int32_t iu, iv, rec_hi;
+    _Float16 rec_d, rec_std; /* converted only when read (a library call without F16C) */
+} acc_t;
+
+typedef struct {
+    int64_t i, cell;
+    int32_t iu, iv;
+} band_pt;
+
+int64_t fusec_abi(void) { return FUSEC_ABI; }
+int64_t fusec_grid_size(void) { return (int64_t)sizeof(fusec_grid); }
+
+static acc_t *cell_acc(fusec_grid *g, acc_t *acc, int64_t *n_acc, int64_t c, int64_t iu, int64_t iv)
+{
+    int64_t l = g->last[c];
+    if (l < 0)
+        return &acc[-l - 1];
+    acc_t *a = &acc[*n_acc];
+    a->cell = c;
+    a->iu = (int32_t)iu;
+    a->iv = (int32_t)iv;
+    a->n = 0;
+    a->t_max = INT64_MIN;
+    a->l0 = l;
+    a->sw = a->swz = a->swp = 0.0;
+    a->z_lo = INFINITY;
+    a->z_hi = -INFINITY;
+    a->band_z_lo = INFINITY;
+    a->h0 = g->h[c];
+    a->P0 = g->var[c];
+    a->rec_hi = g->dep_hi[c];
+    a->rec_d = g->dep_d[c];
+    a->rec_std = g->dep_std[c];
+    g->last[c] = -(++*n_acc);
+    return a;
+}
+
+static inline void add_point(acc_t *a, double z, double var, double vp, int64_t t)
+{
+    double w = 1.0 / var;
+    a->sw += w;
+    a->swz += w * z;
+    a->swp += w * vp;
+    a->n += 1;
+    if (z < a->z_lo) a->z_lo = z;
+    if (z > a->z_hi) a->z_hi = z;
+    if (t > a->t_max) a->t_max = t;
+}
+
+static void mark_dirty(fusec_grid *g, int64_t iu, int64_t iv)
+{
+    int64_t r = g->halo_cells, sh = g->tile_shift;
+    int64_t tu0 = (iu - r > 0 ? iu - r : 0) >> sh, tu1 = (iu + r < g->nu - 1 ? iu + r : g->nu - 1) >> sh;
+    int64_t tv0 = (iv - r > 0 ? iv - r : 0) >> sh, tv1 = (iv + r < g->nv - 1 ? iv + r : g->nv - 1) >> sh;
+    /* the halo is shorter than a tile: its box spans at most 2 x 2 tiles */
+    g->dirty[tu0 * g->n_tiles_v + tv0] = 1;
+    g->dirty[tu0 * g->n_tiles_v + tv1] = 1;
+    g->dirty[tu1 * g->n_tiles_v + tv0] = 1;
+    g->dirty[tu1 * g->n_tiles_v + tv1] = 1;
+}
+
+/* Neighbours (8-neighbourhood, state from before the scan) supporting the step d (variance v)
+ * of a cell with estimate h, variance Pr, last seen l0: a step record of the same step (within
+ * k sigma, same sign) from the last support_window_scans scans, or an estimate updated since
+ * the cell was last seen standing clearly off h by that step. */
+static int support(const fusec_grid *g, const acc_t *acc, int64_t iu, int64_t iv, double d, double v, double h,
+                   double Pr, int64_t l0, int64_t scan)
+{
+    int n = 0;
+    for (int64_t du = -1; du <= 1; du++) {
+        int64_t ju = iu + du;
+        if (ju < 0 || ju >= g->nu)
+            continue;
+        for (int64_t dv = -1; dv <= 1; dv++) {
+            int64_t jv = iv + dv;
+            if ((du == 0 && dv == 0) || jv < 0 || jv >= g->nv)
+                continue;
+            int64_t j = ju * g->nv + jv, lj = g->last[j];
+            const acc_t *a = lj < 0 ? &acc[-lj - 1] : NULL; /* touched by this scan: its state before it */
+            int64_t rhi = a ? a->rec_hi : g->dep_hi[j];
+            if (rhi >= scan - g->support_window_scans) {
+                double rd = (double)(a ? a->rec_d : g->dep_d[j]), rs = (double)(a ? a->rec_std : g->dep_std[j]);
+                double dd = d - rd;
+                if (dd * dd <= g->k2 * (v + rs * rs) && d * rd > 0) {
+                    n++;
+                    continue;
+                }
+            }
+            if (a)
+                lj = a->l0;
+            if (lj > l0) { /* NaN (never seen) fails every test */
+                double hj = a ? a->h0 : g->h[j], Pj = a ? a->P0 : g->var[j];
+                double s = hj - h, dd = d - s;
+                if (s * d > 0 && s * s > g->k2 * (Pr + Pj) && dd * dd <= g->k2 * (v + Pj))
+                    n++;
+            }
+        }
+    }
+    return n;
+}
+
+static inline void record_step(fusec_grid *g, int64_t c, int64_t scan, double d, double v)
+{
+    g->dep_hi[c] = (int32_t)scan;
+    g->dep_d[c] = (_Float16)d;
+    g->dep_std[c] = (_Float16)sqrt(v);
+}
+
+/* the change-acceptance rule for one cell's scan mean (elevation.py docstring) */
+static void decide(fusec_grid *g, const acc_t *acc, const acc_t *a, int64_t scan)
+{
+    int64_t c = a->cell, n = a->n;
+    double m = a->swz / a->sw;
+    double vs = (1.0 + a->swp) / a->sw; /* 1/S + the shared pose variance */
+    double wm = a->sw / (1.0 + a->swp); /* weight of the scan mean */
+    mark_dirty(g, a->iu, a->iv);
+    if (isnan(a->h0)) { /* first sight: the scan mean is the estimate */
+        g->h[c] = (float)m;
+        g->var[c] = (float)vs;
+        g->count[c] = (int32_t)n;
+        g->zmin[c] = (float)a->z_lo;
+        g->zmax[c] = (float)a->z_hi;
+        g->p_n[c] = 0;
+        g->dep_hi[c] = NO_SCAN;
+        g->points_fused += n;
+        return;
+    }
+    double Pref = a->P0;
+    if (g->q_m2_per_ns > 0 && a->l0 > 0) /* random walk since last seen */
+        Pref += g->q_m2_per_ns * fmax((double)(a->t_max - a->l0), 0.0);
+    double dm = m - a->h0, pv = Pref + vs, d2 = dm * dm;
+    int dep = !(d2 <= g->k2 * pv), cand = d2 > g->soft_k2 * pv;
+    if (cand && !dep)
+        dep = support(g, acc, a->iu, a->iv, dm, pv, a->h0, Pref, a->l0, scan) >= g->soft_support;
+    if (!dep) { /* consistent: Kalman update */
+        double Pn = 1.0 / (1.0 / Pref + wm);
+        g->h[c] = (float)(a->h0 + Pn * (wm * dm));
+        g->var[c] = (float)Pn;
+        g->count[c] += (int32_t)n;
+        g->zmin[c] = (float)fmin((double)g->zmin[c], a->z_lo);
+        g->zmax[c] = (float)fmax((double)g->zmax[c], a->z_hi);
+        g->p_n[c] = 0;
+        if (cand) /* a soft step stays on record: support for the neighbours */
+            record_step(g, c, scan, dm, pv);
+        else
+            g->dep_hi[c] = NO_SCAN;
+        g->points_fused += n;
+        return;
+    }
+    record_step(g, c, scan, dm, pv);
+    int sup = support(g, acc, a->iu, a->iv, dm, pv, a->h0, Pref, a->l0, scan) > 0;
+    int64_t pn = g->p_n[c], pcnt = n;
+    double psw = wm, pswz = wm * m;
+    if (pn > 0) {
+        double osw = g->p_sw[c], oswz = g->p_swz[c], dp = m - oswz / osw;
+        if (dp * dp <= g->k2 * (1.0 / osw + 1.0 / wm)) { /* agrees with the pending evidence */
+            psw += osw;
+            pswz += oswz;
+            pcnt += g->p_count[c];
+        } else {
+            pn = 0; /* restart */
+        }
+    }
+    pn += 1;
+    if (pn + sup >= g->confirm_scans) { /* re-learn from the pending evidence alone */
+        g->p_n[c] = 0;
+        g->h[c] = (float)(pswz / psw);
+        g->var[c] = (float)(1.0 / psw);
+        g->count[c] = (int32_t)pcnt;
+        g->zmin[c] = (float)a->z_lo;
+        g->zmax[c] = (float)a->z_hi;
+        g->points_fused += n;
+        g->cells_relearnt += 1;
+    } else {
+        g->p_sw[c] = (float)psw;
+        g->p_swz[c] = (float)pswz;
+        g->p_count[c] = (uint16_t)(pcnt < 65535 ? pcnt : 65535);
+        g->p_n[c] = (uint8_t)(pn < 255 ? pn : 255);
+        g->points_pending += n;
+    }
+}
+
+static int32_t band_ref(const fusec_grid *g, int64_t c)
+{
+    int64_t lo = 0, hi = g->n_band; /* c is a band cell: found */
+    while (hi - lo > 1) {
+        int64_t mid = (lo + hi) / 2;
+        if (g->band_cells[mid] <= c) lo = mid; else hi = mid;
+    }
+    return g->band_ref[lo];
+}
+
+/* Fuse scans k = 0..n_scans-1 (points offs[k]..offs[k+1]-1; scan number scan0 + k): xyz (n, 3)
+ * site metres, var_z, var_pose (NULL: 0), t_ns. Returns the points fused into estimates;
+ * -1 if out of memory (nothing fused). */
+int64_t fusec_fuse(fusec_grid *g, int64_t n_scans, const int64_t *offs, int64_t scan0, const double *xyz,
+                   const double *var_z, const double *var_pose, const int64_t *t_ns)
+{
+    int64_t most = 0;
+    for (int64_t k = 0; k < n_scans; k++)
+        if (offs[k + 1] - offs[k] > most) most = offs[k + 1] - offs[k];
+    acc_t *acc = malloc((size_t)(most > 0 ? most : 1) * sizeof(acc_t));
+    band_pt *band_pts = malloc((size_t)(most > 0 ? most : 1) * sizeof(band_pt));
+    if (!acc || !band_pts) {
+        free(acc);
+        free(band_pts);
+        return -1;
+    }
+    int64_t fused0 = g->points_fused;
+    for (int64_t k = 0; k < n_scans; k++) {
+        int64_t scan = scan0 + k, n_acc = 0, n_band = 0;
+        for (int64_t i = offs[k]; i < offs[k + 1]; i++) {
+            double x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2], v = var_z[i];
+            double fu = (x * g->ua0 + y * g->ua1 - g->u0_m) * g->inv_cell;
+            double fv = (x * g->va0 + y * g->va1 - g->v0_m) * g->inv_cell;
+            if (!(fu >= 0 && fu < (double)g->nu && fv >= 0 && fv < (double)g->nv && v > 0 && v < INFINITY
+                  && isfinite(z))) {
+                g->points_outside++;
+                continue;
+            }
+            int64_t iu = (int64_t)fu, iv = (int64_t)fv, c = iu * g->nv + iv; /* fu, fv >= 0: trunc = floor */
+            if (g->is_band[c]) {
+                band_pts[n_band++] = (band_pt){i, c, (int32_t)iu, (int32_t)iv};
+                continue;
+            }
+            add_point(cell_acc(g, acc, &n_acc, c, iu, iv), z, v, var_pose ? var_pose[i] : 0.0, t_ns[i]);
+        }
+        int64_t n_inner = n_acc;
+        for (int64_t a = 0; a < n_inner; a++)
+            decide(g, acc, &acc[a], scan);
+        if (n_band) {
+            /* wall band: lowest point of the scan per cell first, then the lower envelope */
+            for (int64_t b = 0; b < n_band; b++) {
+                const band_pt *bp = &band_pts[b];
+                acc_t *a = cell_acc(g, acc, &n_acc, bp->cell, bp->iu, bp->iv);
+                double z = xyz[3 * bp->i + 2];
+                if (z < a->band_z_lo) a->band_z_lo = z;
+            }
+            for (int64_t b = 0; b < n_band; b++) {
+                int64_t i = band_pts[b].i, c = band_pts[b].cell;
+                int32_t r = band_ref(g, c);
+                double href = g->h[r], z = xyz[3 * i + 2], v = var_z[i];
+                acc_t *a = &acc[-g->last[c] - 1];
+                /* the reference is unknown: the band takes nothing yet */
+                if (isfinite(href)) {
+                    double lim = a->band_z_lo + g->envelope_tol_m + 3.0 * sqrt(v);
+                    double lim_ref = href + g->wall_tol_m + 3.0 * sqrt(v + (double)g->var[r]);
+                    if (z <= (lim < lim_ref ? lim : lim_ref)) {
+                        add_point(a, z, v, var_pose ? var_pose[i] : 0.0, t_ns[i]);
+                        continue;
+                    }
+                }
+                g->points_wall++;
+            }
+            for (int64_t a = n_inner; a < n_acc; a++)
+                if (acc[a].n > 0)
+                    decide(g, acc, &acc[a], scan);
+        }
+        for (int64_t a = 0; a < n_acc; a++) /* unmark: last seen */
+            g->last[acc[a].cell] = (acc[a].n > 0 && acc[a].t_max > acc[a].l0) ? acc[a].t_max : acc[a].l0;
+    }
+    free(acc);
+    free(band_pts);
+    return g->points_fused - fused0;
+}
+
+/* an importable (empty) extension module: setuptools builds and installs this file as one,
+ * elevation.py loads its C functions with ctypes */
+static struct PyModuleDef fusec_module = {PyModuleDef_HEAD_INIT, "_fusec", "Elevation grid fusion kernel (ctypes).", -1,
+                                          NULL, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__fusec(void) { return PyModule_Create(&fusec_module); }
