@@ -201,7 +201,7 @@ class MappingConfig:
     wall_margin_m: float = _f(0.2, "band inside the walls where only the lower envelope of points counts", lo=0, hi=2)
     wall_tol_m: float = _f(0.15, "wall band: points above the nearest interior cell by more than this are wall", lo=0, hi=2)
     gap_fill_m: float = _f(0.15, "volume: unhit gaps up to about twice this wide are interpolated from neighbours (reported)", lo=0, hi=2)
-    grid_batch_scans: int = _f(16, "scans fused into the grid together (one sort per batch; snapshots flush the batch)", lo=1, hi=64)
+    grid_batch_scans: int = _f(16, "scans fused into the grid together (one kernel call per batch, scan by scan; snapshots flush the batch)", lo=1, hi=64)
     float_var_factor: float = _f(4.0, "RTK-float scans: their pose variance is multiplied by this (down-weighted, not refused)", lo=1, hi=100)
 
 

@@ -21,23 +21,29 @@ is then compared with the estimate, d = (m − h)/sqrt(P + σ_m²):
   following departing scan of the cell that agrees with the pending mean (within k σ) joins
   it; one that does not restarts it; a consistent scan clears it. The cell is re-learnt from
   the pending data alone once ``confirm_scans`` agreeing pieces of evidence are in: its own
-  departing scans, plus **support** from a neighbouring cell (8-neighbourhood) that departed,
-  or was re-learnt, by the same step (within k σ, same sign) in *another* scan (an earlier
-  one no more than ``support_window_scans`` ago, or one of the same batch) — not the same
-  single scan as the cell's own — or whose estimate, updated since the cell was last seen,
-  already stands off the cell's estimate by that step (beyond k σ; a neighbour first seen in
-  the same batch does not count). A moving lidar line sees each 5 cm cell in only one or two
-  scans per pass; with neighbour support a new layer is learnt as a front at each cell's first
-  sight (scan by scan the very first row needs two scans). A single outlier scan (all its
-  cells depart together, in the same scan) and isolated outlier points never touch the
-  estimate; a real change is consistent across points, scans and neighbouring cells.
+  departing scans, plus **support** from a neighbouring cell (8-neighbourhood) whose step
+  record (its latest departure or soft step, cleared by a calm scan) shows the same step
+  (within k σ, same sign) from an earlier scan no more than ``support_window_scans`` ago, or
+  whose estimate, updated since the cell was last seen, already stands off the cell's
+  estimate by that step (beyond k σ). A moving lidar line sees each 5 cm cell in only one or
+  two scans per pass; with neighbour support a new layer is learnt as a front at each cell's
+  first sight (the very first row needs two scans). A single outlier scan (all its cells depart
+  together, in the same scan) and isolated outlier points never touch the estimate; a real
+  change is consistent across points, scans and neighbouring cells.
 * soft departure: k_soft < |d| ≤ k (``soft_k_sigma``, 2.5) with at least ``SOFT_SUPPORT`` (2)
-  neighbours that took the same step in other scans is treated as a departure (learnt): fused,
-  a step just inside a gate widened by the random walk would move the cell only by the Kalman
-  gain and leave it centimetres short until it is seen again.
+  neighbours that took the same step in earlier scans is treated as a departure (learnt):
+  fused, a step just inside a gate widened by the random walk would move the cell only by the
+  Kalman gain and leave it centimetres short until it is seen again. An unsupported soft step
+  is fused and stays on record (support for its neighbours).
 
-Scans are fused per batch (``batch_scans``) without replaying them one by one: see
-``_fuse_groups`` and docs/mapping.md ("Batches") for how the rule above is applied to a batch.
+Scan by scan, in two phases: all cells a scan touches are decided against the grid's state
+from *before* that scan (neighbours' records and estimates included), so a scan can never
+support itself and the order of the cells does not matter. The rule runs in a small C kernel
+(``_fusec.c``, loaded with ctypes, which releases the GIL during the call): per scan it
+reduces the points per cell, decides the interior cells, then applies the wall band's
+envelope (below) against the just-updated interior and decides the band cells. With
+``batch_scans`` > 1 the scans are queued and a batch is fused in one call, still scan by scan:
+the map is the same as fusing every scan on its own (docs/mapping.md, "Fusion kernel").
 
 Wall faces: the lidar sees the inner faces of the concrete walls; points on them land, with
 their horizontal noise, in the interior cells next to the face and would smear wall heights
