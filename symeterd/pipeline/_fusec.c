@@ -1,8 +1,10 @@
 /* Fusion kernel of the elevation grid (symeterd/pipeline/elevation.py; the rule is in that
  * module's docstring, the method in docs/mapping.md, "Fusion kernel").
  *
- * Plain C over the grid's numpy arrays, called through ctypes (which releases the GIL for the
- * call). One call fuses a batch of scans, scan by scan; per scan:
+ * Plain C over the grid's numpy arrays: elevation.py lays out their addresses and the rule's
+ * parameters in a ctypes structure (fusec_grid) and passes its address with the scans' point
+ * arrays (buffer protocol) to fuse(), which releases the GIL while it fuses. One call fuses a
+ * batch of scans, scan by scan; per scan:
  *   1. every valid point into its cell's accumulator (interior cells; wall-band points aside),
  *   2. the interior cells decided, 3. the wall-band points through the lower-envelope rule
  *      against their (just updated) interior reference cells, 4. the band cells decided.
@@ -23,7 +25,7 @@
 #endif
 
 /* bump with any change of fusec_grid or of the function signatures (checked on load) */
-#define FUSEC_ABI 1
+#define FUSEC_ABI 2
 #define NO_SCAN (-(1 << 30))
 
 typedef struct {
@@ -60,15 +62,14 @@ typedef struct {
     _Float16 rec_d, rec_std; /* converted only when read (a library call without F16C) */
 } acc_t;
 
+/* a point's index and cell */
 typedef struct {
     int64_t i, cell;
     int32_t iu, iv;
-} band_pt;
+} cell_pt;
 
-int64_t fusec_abi(void) { return FUSEC_ABI; }
-int64_t fusec_grid_size(void) { return (int64_t)sizeof(fusec_grid); }
 
-static acc_t *cell_acc(fusec_grid *g, acc_t *acc, int64_t *n_acc, int64_t c, int64_t iu, int64_t iv)
+static inline acc_t *cell_acc(fusec_grid *g, acc_t *acc, int64_t *n_acc, int64_t c, int64_t iu, int64_t iv)
 {
     int64_t l = g->last[c];
     if (l < 0)
@@ -248,54 +249,95 @@ static int32_t band_ref(const fusec_grid *g, int64_t c)
     return g->band_ref[lo];
 }
 
-/* Fuse scans k = 0..n_scans-1 (points offs[k]..offs[k+1]-1; scan number scan0 + k): xyz (n, 3)
- * site metres, var_z, var_pose (NULL: 0), t_ns. Returns the points fused into estimates;
- * -1 if out of memory (nothing fused). */
-int64_t fusec_fuse(fusec_grid *g, int64_t n_scans, const int64_t *offs, int64_t scan0, const double *xyz,
-                   const double *var_z, const double *var_pose, const int64_t *t_ns)
+/* one scan's points: xyz (n, 3) site metres, var_z, var_pose (NULL: 0), t_ns */
+typedef struct {
+    int64_t n;
+    const double *xyz, *var_z, *var_pose;
+    const int64_t *t_ns;
+} scan_in;
+
+/* Fuse scans k = 0..n_scans-1 (scan number scan0 + k). Returns the points fused into
+ * estimates; -1 if out of memory (nothing fused). */
+static int64_t fuse_scans(fusec_grid *g, int64_t n_scans, const scan_in *scans, int64_t scan0)
 {
     int64_t most = 0;
     for (int64_t k = 0; k < n_scans; k++)
-        if (offs[k + 1] - offs[k] > most) most = offs[k + 1] - offs[k];
+        if (scans[k].n > most) most = scans[k].n;
     acc_t *acc = malloc((size_t)(most > 0 ? most : 1) * sizeof(acc_t));
-    band_pt *band_pts = malloc((size_t)(most > 0 ? most : 1) * sizeof(band_pt));
-    if (!acc || !band_pts) {
+    cell_pt *cell_pts = malloc((size_t)(most > 0 ? most : 1) * sizeof(cell_pt));
+    cell_pt *cell_of = malloc((size_t)(most > 0 ? most : 1) * sizeof(cell_pt));
+    if (!acc || !cell_pts || !cell_of) {
         free(acc);
-        free(band_pts);
+        free(cell_pts);
+        free(cell_of);
         return -1;
     }
     int64_t fused0 = g->points_fused;
     for (int64_t k = 0; k < n_scans; k++) {
         int64_t scan = scan0 + k, n_acc = 0, n_band = 0;
-        for (int64_t i = offs[k]; i < offs[k + 1]; i++) {
+        /* the grid's constants in locals: the stores through the state pointers below could
+         * otherwise alias them, and the compiler would reload them for every point */
+        const double ua0 = g->ua0, ua1 = g->ua1, va0 = g->va0, va1 = g->va1, u0 = g->u0_m, v0 = g->v0_m;
+        const double inv_cell = g->inv_cell, nu_f = (double)g->nu, nv_f = (double)g->nv;
+        const int64_t nv = g->nv;
+        const uint8_t *is_band = g->is_band;
+        const double *xyz = scans[k].xyz, *var_z = scans[k].var_z, *var_pose = scans[k].var_pose;
+        const int64_t *t_ns = scans[k].t_ns, i0 = 0, i1 = scans[k].n;
+        int64_t outside = 0;
+        /* pass 1: each point's cell (-1: dropped), and the cells' state fetched into the cache
+         * for all points at once (one miss after the other per point costs twice the time) */
+        for (int64_t i = i0; i < i1; i++) {
             double x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2], v = var_z[i];
-            double fu = (x * g->ua0 + y * g->ua1 - g->u0_m) * g->inv_cell;
-            double fv = (x * g->va0 + y * g->va1 - g->v0_m) * g->inv_cell;
-            if (!(fu >= 0 && fu < (double)g->nu && fv >= 0 && fv < (double)g->nv && v > 0 && v < INFINITY
-                  && isfinite(z))) {
-                g->points_outside++;
+            double fu = (x * ua0 + y * ua1 - u0) * inv_cell;
+            double fv = (x * va0 + y * va1 - v0) * inv_cell;
+            if (!(fu >= 0 && fu < nu_f && fv >= 0 && fv < nv_f && v > 0 && v < INFINITY && isfinite(z))) {
+                cell_of[i - i0].cell = -1;
                 continue;
             }
-            int64_t iu = (int64_t)fu, iv = (int64_t)fv, c = iu * g->nv + iv; /* fu, fv >= 0: trunc = floor */
-            if (g->is_band[c]) {
-                band_pts[n_band++] = (band_pt){i, c, (int32_t)iu, (int32_t)iv};
-                continue;
-            }
-            add_point(cell_acc(g, acc, &n_acc, c, iu, iv), z, v, var_pose ? var_pose[i] : 0.0, t_ns[i]);
+            int32_t iu = (int32_t)fu, iv = (int32_t)fv; /* fu, fv >= 0: trunc = floor */
+            int64_t c = iu * nv + iv;
+            cell_of[i - i0] = (cell_pt){i, c, iu, iv};
+            __builtin_prefetch(&g->last[c], 1);
+            __builtin_prefetch(&is_band[c], 0);
+            __builtin_prefetch(&g->h[c], 1);
+            __builtin_prefetch(&g->var[c], 1);
+            __builtin_prefetch(&g->dep_hi[c], 1);
+            __builtin_prefetch(&g->count[c], 1);
+            __builtin_prefetch(&g->zmin[c], 1);
+            __builtin_prefetch(&g->zmax[c], 1);
+            __builtin_prefetch(&g->p_n[c], 1);
+            __builtin_prefetch(&g->dep_d[c], 1);
+            __builtin_prefetch(&g->dep_std[c], 1);
         }
+        /* pass 2: the per-cell sums (wall-band points aside) */
+        for (int64_t i = i0; i < i1; i++) {
+            const cell_pt *pc = &cell_of[i - i0];
+            int64_t c = pc->cell;
+            if (c < 0) {
+                outside++;
+                continue;
+            }
+            if (is_band[c]) {
+                cell_pts[n_band++] = *pc;
+                continue;
+            }
+            add_point(cell_acc(g, acc, &n_acc, c, pc->iu, pc->iv), xyz[3 * i + 2], var_z[i], var_pose ? var_pose[i] : 0.0,
+                      t_ns[i]);
+        }
+        g->points_outside += outside;
         int64_t n_inner = n_acc;
         for (int64_t a = 0; a < n_inner; a++)
             decide(g, acc, &acc[a], scan);
         if (n_band) {
             /* wall band: lowest point of the scan per cell first, then the lower envelope */
             for (int64_t b = 0; b < n_band; b++) {
-                const band_pt *bp = &band_pts[b];
+                const cell_pt *bp = &cell_pts[b];
                 acc_t *a = cell_acc(g, acc, &n_acc, bp->cell, bp->iu, bp->iv);
                 double z = xyz[3 * bp->i + 2];
                 if (z < a->band_z_lo) a->band_z_lo = z;
             }
             for (int64_t b = 0; b < n_band; b++) {
-                int64_t i = band_pts[b].i, c = band_pts[b].cell;
+                int64_t i = cell_pts[b].i, c = cell_pts[b].cell;
                 int32_t r = band_ref(g, c);
                 double href = g->h[r], z = xyz[3 * i + 2], v = var_z[i];
                 acc_t *a = &acc[-g->last[c] - 1];
@@ -318,13 +360,103 @@ int64_t fusec_fuse(fusec_grid *g, int64_t n_scans, const int64_t *offs, int64_t 
             g->last[acc[a].cell] = (acc[a].n > 0 && acc[a].t_max > acc[a].l0) ? acc[a].t_max : acc[a].l0;
     }
     free(acc);
-    free(band_pts);
+    free(cell_pts);
+    free(cell_of);
     return g->points_fused - fused0;
 }
 
-/* an importable (empty) extension module: setuptools builds and installs this file as one,
- * elevation.py loads its C functions with ctypes */
-static struct PyModuleDef fusec_module = {PyModuleDef_HEAD_INIT, "_fusec", "Elevation grid fusion kernel (ctypes).", -1,
-                                          NULL, NULL, NULL, NULL, NULL};
+/* buffer of a C-contiguous array of n_cols (0: 1-d) columns of 8-byte items, kind 'd' or 'i' */
+static int get_array(PyObject *o, Py_buffer *b, char kind, Py_ssize_t n_cols, Py_ssize_t *n_rows)
+{
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        return -1;
+    const char *f = b->format ? b->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@')
+        f++;
+    int ok = b->itemsize == 8 && f[1] == 0 && (kind == 'd' ? f[0] == 'd' : (f[0] == 'l' || f[0] == 'q'))
+             && b->ndim == (n_cols ? 2 : 1) && (!n_cols || b->shape[1] == n_cols)
+             && (*n_rows < 0 || b->shape[0] == *n_rows);
+    if (!ok) {
+        PyBuffer_Release(b);
+        PyErr_SetString(PyExc_TypeError, "points: C-contiguous float64 xyz (n, 3), var_z, var_pose and int64 t_ns (n,)");
+        return -1;
+    }
+    *n_rows = b->shape[0];
+    return 0;
+}
 
-PyMODINIT_FUNC PyInit__fusec(void) { return PyModule_Create(&fusec_module); }
+/* fuse(grid_address, scans, scan0) -> points fused; scans: a list of (xyz, var_z, t_ns, var_pose
+ * or None) numpy arrays. The GIL is released while fusing. */
+static PyObject *py_fuse(PyObject *self, PyObject *args)
+{
+    (void)self;
+    unsigned long long addr;
+    long long scan0;
+    PyObject *list;
+    if (!PyArg_ParseTuple(args, "KO!L", &addr, &PyList_Type, &list, &scan0))
+        return NULL;
+    Py_ssize_t n = PyList_GET_SIZE(list), n_bufs = 0;
+    scan_in *scans = PyMem_Calloc(n ? n : 1, sizeof(scan_in));
+    Py_buffer *bufs = PyMem_Calloc(4 * (n ? n : 1), sizeof(Py_buffer));
+    PyObject *res = NULL;
+    if (!scans || !bufs) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t k = 0; k < n; k++) {
+        PyObject *t = PyList_GET_ITEM(list, k);
+        if (!PyTuple_Check(t) || PyTuple_GET_SIZE(t) != 4) {
+            PyErr_SetString(PyExc_TypeError, "scans: (xyz, var_z, t_ns, var_pose or None) tuples");
+            goto done;
+        }
+        Py_ssize_t rows = -1;
+        if (get_array(PyTuple_GET_ITEM(t, 0), &bufs[n_bufs], 'd', 3, &rows) < 0) goto done;
+        scans[k].xyz = bufs[n_bufs++].buf;
+        if (get_array(PyTuple_GET_ITEM(t, 1), &bufs[n_bufs], 'd', 0, &rows) < 0) goto done;
+        scans[k].var_z = bufs[n_bufs++].buf;
+        if (get_array(PyTuple_GET_ITEM(t, 2), &bufs[n_bufs], 'i', 0, &rows) < 0) goto done;
+        scans[k].t_ns = bufs[n_bufs++].buf;
+        if (PyTuple_GET_ITEM(t, 3) != Py_None) {
+            if (get_array(PyTuple_GET_ITEM(t, 3), &bufs[n_bufs], 'd', 0, &rows) < 0) goto done;
+            scans[k].var_pose = bufs[n_bufs++].buf;
+        }
+        scans[k].n = rows;
+    }
+    int64_t fused;
+    Py_BEGIN_ALLOW_THREADS
+    fused = fuse_scans((fusec_grid *)(uintptr_t)addr, n, scans, scan0);
+    Py_END_ALLOW_THREADS
+    res = fused < 0 ? PyErr_NoMemory() : PyLong_FromLongLong(fused);
+done:
+    for (Py_ssize_t i = 0; i < n_bufs; i++)
+        PyBuffer_Release(&bufs[i]);
+    PyMem_Free(scans);
+    PyMem_Free(bufs);
+    return res;
+}
+
+static PyObject *py_grid_size(PyObject *self, PyObject *args)
+{
+    (void)self;
+    (void)args;
+    return PyLong_FromSize_t(sizeof(fusec_grid));
+}
+
+static PyMethodDef fusec_methods[] = {
+    {"fuse", py_fuse, METH_VARARGS, "fuse(grid_address, scans, scan0) -> points fused (elevation.py)"},
+    {"grid_size", py_grid_size, METH_NOARGS, "sizeof(fusec_grid): checked against elevation.py's ctypes layout"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef fusec_module = {PyModuleDef_HEAD_INIT, "_fusec", "Elevation grid fusion kernel.", -1,
+                                          fusec_methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__fusec(void)
+{
+    PyObject *m = PyModule_Create(&fusec_module);
+    if (m && PyModule_AddIntConstant(m, "ABI", FUSEC_ABI) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

@@ -39,9 +39,11 @@ is then compared with the estimate, d = (m − h)/sqrt(P + σ_m²):
 Scan by scan, in two phases: all cells a scan touches are decided against the grid's state
 from *before* that scan (neighbours' records and estimates included), so a scan can never
 support itself and the order of the cells does not matter. The rule runs in a small C kernel
-(``_fusec.c``, loaded with ctypes, which releases the GIL during the call): per scan it
-reduces the points per cell, decides the interior cells, then applies the wall band's
-envelope (below) against the just-updated interior and decides the band cells. With
+(``_fusec.c``, an extension module: its ``fuse`` reads the state arrays through a ctypes
+structure of their addresses and the scans' point arrays in place, and releases the GIL while
+it fuses; the grid is therefore used by one thread at a time): per scan it reduces the points
+per cell, decides the interior cells, then applies the wall band's envelope (below) against
+the just-updated interior and decides the band cells. With
 ``batch_scans`` > 1 the scans are queued and a batch is fused in one call, still scan by scan:
 the map is the same as fusing every scan on its own (docs/mapping.md, "Fusion kernel").
 
@@ -64,7 +66,7 @@ in the band — a deliberate, bounded bias in a strip whose volume share is smal
 from __future__ import annotations
 
 import ctypes
-import importlib.util
+import importlib
 
 import numpy as np
 
@@ -79,7 +81,7 @@ SOFT_SUPPORT = 2
 TILE_CELLS = 32  # a power of two (the kernel shifts)
 
 _KERNEL_MODULE = __package__ + "._fusec"  # _fusec.c, built by setuptools (pyproject.toml)
-_KERNEL_ABI = 1  # the kernel's FUSEC_ABI
+_KERNEL_ABI = 2  # the kernel's FUSEC_ABI
 
 
 _i, _d, _p = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
@@ -108,26 +110,20 @@ _STATE = (("_h", np.float32), ("_var", np.float32), ("_zmin", np.float32), ("_zm
           ("dirty_tiles", np.bool_))
 _STATE_ATTRS = tuple(a for a, _ in _STATE)
 _STATE_DTYPES = tuple(np.dtype(d) for _, d in _STATE)
+_POINT_DTYPES = (np.float64, np.float64, np.int64, np.float64)  # xyz, var_z, t_ns, var_pose
 
 
-def _load_kernel() -> ctypes.CDLL:
+def _load_kernel():
     """The compiled kernel, or a loud failure: there is no slow fallback to fall back on."""
     fix = "reinstall the package to build it: `make setup`, or `pip install -e .` in the checkout"
-    spec = importlib.util.find_spec(_KERNEL_MODULE)
-    if spec is None or not spec.origin:
-        raise ImportError(f"the elevation grid's compiled kernel {_KERNEL_MODULE} (_fusec.c) is not built: {fix}")
     try:
-        lib = ctypes.CDLL(spec.origin)
-    except OSError as e:
-        raise ImportError(f"the elevation grid's kernel {spec.origin} does not load ({e}): {fix}") from e
-    lib.fusec_abi.restype = lib.fusec_grid_size.restype = ctypes.c_int64
-    if lib.fusec_abi() != _KERNEL_ABI or lib.fusec_grid_size() != ctypes.sizeof(_GridC):
-        raise ImportError(f"the elevation grid's kernel {spec.origin} is stale (built from another _fusec.c): {fix}")
-    lib.fusec_fuse.restype = ctypes.c_int64
-    lib.fusec_fuse.argtypes = [ctypes.POINTER(_GridC), ctypes.c_int64, ctypes.c_void_p, ctypes.c_int64,
-                               ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-    lib.path = spec.origin
-    return lib
+        mod = importlib.import_module(_KERNEL_MODULE)
+    except ImportError as e:
+        raise ImportError(f"the elevation grid's compiled kernel {_KERNEL_MODULE} (_fusec.c) is missing or does not "
+                          f"load ({e}): {fix}") from e
+    if getattr(mod, "ABI", None) != _KERNEL_ABI or mod.grid_size() != ctypes.sizeof(_GridC):
+        raise ImportError(f"the elevation grid's kernel {mod.__file__} is stale (built from another _fusec.c): {fix}")
+    return mod
 
 
 _KERNEL = _load_kernel()
@@ -265,27 +261,14 @@ class ElevationGrid:
         q, self._queue = self._queue, []
         sc0 = self.scans + 1
         self.scans += len(q)
-        if len(q) == 1:
-            p = q[0]
-            xyz, var, t, vp = p.xyz_site, p.var_z, p.t_ns, p.var_pose
-        else:
-            xyz = np.concatenate([p.xyz_site for p in q])
-            var = np.concatenate([p.var_z for p in q])
-            t = np.concatenate([p.t_ns for p in q])
-            vp = (None if all(p.var_pose is None for p in q) else
-                  np.concatenate([np.zeros(len(p)) if p.var_pose is None else p.var_pose for p in q]))
-        xyz = np.ascontiguousarray(xyz, dtype=np.float64)
-        var = np.ascontiguousarray(var, dtype=np.float64)
-        t = np.ascontiguousarray(t, dtype=np.int64)
-        if vp is not None:
-            vp = np.ascontiguousarray(vp, dtype=np.float64)
-        offs = np.zeros(len(q) + 1, dtype=np.int64)
-        np.cumsum([len(p) for p in q], out=offs[1:])
         g = self._bind()
-        fused = _KERNEL.fusec_fuse(ctypes.byref(g), len(q), offs.ctypes.data, sc0, xyz.ctypes.data,
-                                   var.ctypes.data, None if vp is None else vp.ctypes.data, t.ctypes.data)
-        if fused < 0:
-            raise MemoryError("elevation grid kernel: no memory for a batch's cell accumulators")
+        scans = [(p.xyz_site, p.var_z, p.t_ns, p.var_pose) for p in q]
+        try:
+            fused = _KERNEL.fuse(ctypes.addressof(g), scans, sc0)
+        except TypeError:  # not float64/int64 C-contiguous arrays (the kernel reads them in place)
+            scans = [tuple(None if a is None else np.ascontiguousarray(a, dtype=d) for a, d in zip(s, _POINT_DTYPES))
+                     for s in scans]
+            fused = _KERNEL.fuse(ctypes.addressof(g), scans, sc0)
         self.points_fused += g.points_fused
         self.points_outside += g.points_outside
         self.points_wall += g.points_wall

@@ -6,8 +6,8 @@ variances."""
 
 from __future__ import annotations
 
+import importlib
 import importlib.machinery
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -25,18 +25,18 @@ Q = 2e-4  # m²/s random walk
 
 
 def test_the_compiled_kernel_is_in_use(monkeypatch):
-    path = Path(elevation._KERNEL.path)
+    path = Path(elevation._KERNEL.__file__)
     assert path.parent == Path(elevation.__file__).parent  # built into the package by setuptools
     assert any(path.name.endswith(s) for s in importlib.machinery.EXTENSION_SUFFIXES)
-    assert elevation._KERNEL.fusec_abi() == elevation._KERNEL_ABI
+    assert elevation._KERNEL.ABI == elevation._KERNEL_ABI
     calls = []
-    fuse = elevation._KERNEL.fusec_fuse
+    fuse = elevation._KERNEL.fuse
 
-    def spy(*a):
-        calls.append(a[1])  # scans in the call
-        return fuse(*a)
+    def spy(addr, scans, scan0):
+        calls.append(len(scans))
+        return fuse(addr, scans, scan0)
 
-    monkeypatch.setattr(elevation._KERNEL, "fusec_fuse", spy)
+    monkeypatch.setattr(elevation._KERNEL, "fuse", spy)
     e = ElevationGrid(GRID, batch_scans=3)
     xyz = np.array([[*GRID.silo_to_site(np.array([[1.0, 0.0]]))[0], 0.5]])
     for _ in range(3):
@@ -44,10 +44,17 @@ def test_the_compiled_kernel_is_in_use(monkeypatch):
     assert calls == [3]  # the batch, in one call
     iu, iv, _ = GRID.cell_of(np.array([1.0, 0.0]))
     assert e.points_fused == 3 and e.height_at(int(iu), int(iv)) == pytest.approx(0.5)
+    # points of other dtypes or layouts are converted, not refused
+    e.update(Points(np.asfortranarray(xyz), np.array([1e-4], dtype=np.float32), np.array([2], dtype=np.int32)))
+    e.flush()
+    assert e.points_fused == 4 and e.snapshot_arrays()["count"][iu, iv] == 4
 
 
 def test_a_missing_kernel_fails_loudly_naming_the_fix(monkeypatch):
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    def missing(name):
+        raise ModuleNotFoundError(f"No module named {name!r}")
+
+    monkeypatch.setattr(importlib, "import_module", missing)
     with pytest.raises(ImportError, match="reinstall"):
         elevation._load_kernel()
 
