@@ -184,7 +184,7 @@ class ElevationGrid:
         self._count = np.zeros(nc, dtype=np.int32)
         self._zmin = np.full(nc, np.nan, dtype=f32)
         self._zmax = np.full(nc, np.nan, dtype=f32)
-        self._last = np.zeros(nc, dtype=np.int64)
+        self._last = np.zeros(nc, dtype=np.int64)  # >= 0: the kernel marks a scan's cells by negative values
         # pending accumulator (valid where _p_n > 0; the other fields are restarted, not cleared)
         self._p_sw = np.zeros(nc, dtype=f32)
         self._p_swz = np.zeros(nc, dtype=f32)
