@@ -115,7 +115,8 @@ _POINT_DTYPES = (np.float64, np.float64, np.int64, np.float64)  # xyz, var_z, t_
 
 def _load_kernel():
     """The compiled kernel, or a loud failure: there is no slow fallback to fall back on."""
-    fix = "reinstall the package to build it: `make setup`, or `pip install -e .` in the checkout"
+    fix = ("reinstall the package to build it: `make setup`, or `pip install -e .` in the checkout "
+           "(a checkout used through PYTHONPATH: `python tools/build_kernel.py`)")
     try:
         mod = importlib.import_module(_KERNEL_MODULE)
     except ImportError as e:
