@@ -283,14 +283,15 @@ class ElevationGrid:
         g = self._gc
         arrays = [getattr(self, a) for a in _STATE_ATTRS]
         if self._bound is None or any(a is not b for a, b in zip(arrays, self._bound)):
+            nb = self._band_cells.size
+            sizes = {"band_cells": nb, "band_ref_c": nb, "dirty": self.dirty_tiles.size}
             for name, a, dt in zip(_GridC.ARRAYS, arrays, _STATE_DTYPES):
-                if a.dtype != dt or not a.flags.c_contiguous or a.size != (self._band_cells.size if name in
-                                                                              ("band_cells", "band_ref_c") else
-                                                                              self.dirty_tiles.size if name == "dirty"
-                                                                              else self._nc):
+                if a.dtype != dt or not a.flags.c_contiguous or a.size != sizes.get(name, self._nc):
                     raise TypeError(f"elevation grid state {name}: {a.dtype} {a.shape} is not what the kernel reads")
                 setattr(g, name, a.ctypes.data)
             self._bound = arrays
+        if not 0 <= self.dirty_halo_cells < TILE_CELLS:  # the kernel marks at most 2 x 2 tiles a cell
+            raise ValueError(f"dirty_halo_cells {self.dirty_halo_cells}: 0 to {TILE_CELLS - 1}")
         g.halo_cells = int(self.dirty_halo_cells)
         g.points_fused = g.points_outside = g.points_wall = g.points_pending = g.cells_relearnt = 0
         return g
