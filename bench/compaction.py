@@ -6,7 +6,11 @@ on to the tractor's next reversal): the appliance maps the silo with no loads an
 as in the field, where the map is kept between sessions (``--survey-s 0``: a cold start, the
 back of the silo is first seen while forage is laid on it). Then the session starts and the
 scenario's loads are timed from it; loads are entered every 10 simulated seconds (the truth's
-mass brought in since the last entry). Scored at the end, for the session:
+mass brought in since the last entry). After ``--seconds`` of session the driver ends it: no
+further loads are tipped and the tractor finishes its run down the silo (the *closing
+reverse*: to the end of the reverse leg it is on, or of the next one; at most
+``CLOSING_MAX_S``; ``--no-closing-reverse`` skips it). Passes and layers are scored at
+``--seconds``; the density both there (``*_provisional``, mid-packing) and at the session's end:
 
 * ``pass_count_exact_pct``: cells away from tyre edges (truth count equal in the 3x3
   neighbourhood) that anyone drove over (truth or measured > 0), whose count is exact;
@@ -36,8 +40,11 @@ mass brought in since the last entry). Scored at the end, for the session:
   truth) at the last observation before the spreading and at the loose-top observation;
   ``layer_thickness_rmse_m_all_seen``: the previous definition (every interior cell with a
   layer, seen after the spreading ended), for comparison;
-* ``density_error_pct``: measured bulk density (loads / mapped volume gain) against loads /
-  true volume gain of the session;
+* ``density_error_pct``: measured bulk density (loads / mapped volume gain, as the screen
+  shows it) against loads / true volume gain of the session, at its end (after the closing
+  reverse); ``density_provisional`` / ``packed_unseen_m2``: the screen's flag and the area
+  packed since the map last saw it, then; ``density_error_pct_provisional`` and its
+  ``*_provisional`` companions: the same at ``--seconds``, mid-packing;
 * ``update_latency_ms``: p95 of wall time from a pose entering the mapping queue to the
   first published snapshot that includes it; ``poses_mapped`` poses went to the mapper and
   ``update_latency_poses`` of them got a latency (the ones after the last publish get none).
@@ -77,6 +84,10 @@ _Z3 = np.zeros(3)
 #: tipped (the scenario's loads are shifted by it): the field case, where the map is kept
 #: between sessions, so the volume gain and the layers have their base
 SURVEY_S = 30.0
+#: after the session's seconds the tractor finishes its run down the silo (the closing reverse),
+#: at most this long, then this long for the last scans to reach the map
+CLOSING_MAX_S = 60.0
+CLOSING_SETTLE_S = 1.0
 
 
 def _edge_free(truth: np.ndarray) -> np.ndarray:
@@ -104,7 +115,7 @@ def bench_config(scenario: str, seed: int, overrides: dict | None = None) -> tup
 
 async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int = 1, load_every_s: float = 10.0,
               data_dir: str | None = None, dump: str | None = None, overrides: dict | None = None,
-              survey_s: float = SURVEY_S) -> dict:
+              survey_s: float = SURVEY_S, closing_reverse: bool = True) -> dict:
     from symeterd.daemon import Daemon
 
     cfg, names = bench_config(scenario, seed, overrides)
@@ -208,10 +219,59 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                     mass_entered = m
         await asyncio.sleep(0.05)
         await daemon.drain()
+        # mid-packing: the density the screen shows now (provisional while cells packed since
+        # they were last seen hold a surface known to be too high)
+        snap_p = daemon.map_snapshot()
+        fig_p = daemon._session_figures(snap_p) or {}
+        prov = {"loads_kg": loads_kg, "gain_true": truth.volume_m3() - v_truth0, "fig": fig_p}
+        # passes and layers are scored now, at the session's seconds (the scored layer has had
+        # its packing); density also after the closing reverse, below
+        out = score(sim, snap_p, np.array(surf_t), np.array(surf), loads_kg, truth.volume_m3() - v_truth0, fig_p,
+                    puts, pubs, obs, s0)
+        t_closing = t
+        if closing_reverse:
+            # the session ends as the driver ends it: no more loads, and the tractor finishes its
+            # run down the silo (a reverse leg: the forward lidar looks at the lane it just packed)
+            sim.spec = dataclasses.replace(sim.spec, layers=tuple(
+                dataclasses.replace(j, t_start_s=j.t_start_s + 1e6) if j.t_start_s >= t_end and i not in sim._job_delay_s
+                else j for i, j in enumerate(sim.spec.layers)))
+            reversed_ = False
+            while t < t_end + CLOSING_MAX_S:
+                sp = truth.pose_history()["speed_mps"][-1]
+                if sp < -0.05:
+                    reversed_ = True
+                elif reversed_:
+                    break  # the reverse leg is over (standing, turning to forward)
+                t = round(t + 0.1, 1)
+                await runner.run(t)
+                if abs(t - round(t)) < 1e-9:
+                    surf_t.append(t)
+                    surf.append(truth.surface_z_grid())
+                    _ideal_passes(obs, truth, sim.t0_ns + int(round(t * 1e9)))
+            await runner.run(t + CLOSING_SETTLE_S)  # the last scans of the leg reach the map
+            t = t + CLOSING_SETTLE_S
+            surf_t.append(t)
+            surf.append(truth.surface_z_grid())
+            _ideal_passes(obs, truth, sim.t0_ns + int(round(t * 1e9)))
+            m = truth.mass_kg()
+            if m - mass_entered > 1.0:  # a load that was waiting for the tractor to clear its place
+                await daemon.drain()
+                await daemon.add_load(m - mass_entered)
+                loads_kg += m - mass_entered
+                mass_entered = m
+            await asyncio.sleep(0.05)
+            await daemon.drain()
         snap = daemon.map_snapshot()
         fig = daemon._session_figures(snap) or {}
-        out = score(sim, snap, np.array(surf_t), np.array(surf), loads_kg, truth.volume_m3() - v_truth0, fig,
-                    puts, pubs, obs, s0)
+        r = lambda x, d: None if x is None else round(x, d)  # noqa: E731
+        out.update(_density_keys(prov, "_provisional"))
+        out.update(_density_keys({"loads_kg": loads_kg, "gain_true": truth.volume_m3() - v_truth0, "fig": fig}, ""))
+        out.update({"closing_reverse_s": round(t - t_closing, 1), "loads_t": round(loads_kg / 1000.0, 3),
+                    "measured_density_kg_m3": r(fig.get("bulk_density_kg_m3"), 1),
+                    "truth_density_kg_m3": r(loads_kg / (truth.volume_m3() - v_truth0), 1)
+                    if truth.volume_m3() > v_truth0 else None,
+                    "volume_gain_m3": r((snap.compaction or {}).get("volume_gain_m3"), 3),
+                    "truth_gain_m3": r(truth.volume_m3() - v_truth0, 3)})
         out.update({"bench": "compaction", "scenario": scenario, "seed": seed, "sim_seconds": seconds,
                     "survey_s": survey_s, "wall_seconds": round(time.monotonic() - wall0, 1),
                     "cpu_seconds": round(time.process_time() - cpu0, 1), "lidars": names, "machine": f"{platform.machine()} "
@@ -227,13 +287,29 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                      sim_t0_ns=sim.t0_ns, loads_kg=loads_kg, truth_gain=truth.volume_m3() - v_truth0,
                      session_t0_ns=int(daemon._session_t0_ns or 0), last_seen_ns=np.asarray(snap.last_seen_ns),
                      layer_index=np.asarray(snap.layer_index), layer_thickness_m=np.asarray(snap.layer_thickness_m),
-                     settlement_m=np.asarray(snap.settlement_m), truth_passes0=obs.get("passes0", 0))
+                     settlement_m=np.asarray(snap.settlement_m), truth_passes0=obs.get("passes0", 0),
+                     surf_session0=s0, last_pass_ns=np.asarray(snap.last_pass_ns))
             sim.save_truth(str(dump) + ".truth.npz")
         await daemon.stop_session()
         return out
     finally:
         await daemon.shutdown()
         await devices.stop()
+
+
+def _density_keys(p: dict, suffix: str) -> dict:
+    """Density error, mapped and true gain, packed-unseen area and the provisional flag the
+    screen showed, at one moment of the session (``p``: loads, true gain, session figures)."""
+    fig, loads, gain_true = p["fig"], p["loads_kg"], p["gain_true"]
+    meas = fig.get("bulk_density_kg_m3")
+    true = loads / gain_true if loads > 0 and gain_true > 0 else None
+    err = float(100.0 * abs(meas - true) / true) if meas and true else None
+    r = lambda x, d: None if x is None else round(x, d)  # noqa: E731
+    out = {f"density_error_pct{suffix}": r(err, 2), f"density_provisional{suffix}": fig.get("density_provisional"),
+           f"packed_unseen_m2{suffix}": r(fig.get("packed_unseen_m2"), 2)}
+    if suffix:
+        out.update({f"volume_gain_m3{suffix}": r(fig.get("volume_gain_m3"), 3), f"truth_gain_m3{suffix}": r(gain_true, 3)})
+    return out
 
 
 def _job_window_s(sim, i: int) -> tuple[float, float]:
@@ -432,12 +508,22 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--survey-s", type=float, default=SURVEY_S, help="mapping before the session (0: cold start)")
     ap.add_argument("--estimator", choices=("simple", "eskf"), help="[localization] estimator (default: config's)")
+    ap.add_argument("--no-closing-reverse", action="store_true",
+                    help="score at the session's seconds, without the closing reverse")
     ap.add_argument("--dump", help="write poses, published heights and truth to this .npz (debugging)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config change for the run (repeatable), e.g. mapping.tyre_pass_var_m2=0")
     args = ap.parse_args()
-    ov = {"localization": {"estimator": args.estimator}} if args.estimator else None
+    ov: dict = {"localization": {"estimator": args.estimator}} if args.estimator else {}
+    for item in args.set:
+        key, _, val = item.partition("=")
+        sec, _, name = key.partition(".")
+        ov.setdefault(sec, {})[name] = json.loads(val)
+    ov = ov or None
     out = asyncio.run(run(args.seconds, args.scenario, args.seed, dump=args.dump, overrides=ov,
-                          survey_s=args.survey_s))
+                          survey_s=args.survey_s, closing_reverse=not args.no_closing_reverse))
     out["estimator"] = args.estimator or Config().localization.estimator
+    out["config_changes"] = args.set
     out["targets_met"] = targets_met(out)
     print(json.dumps(out))
 

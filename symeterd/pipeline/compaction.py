@@ -856,6 +856,17 @@ class CompactionState:
                 v += float(np.where(ref_n > 0, band_n * (ref_sum / np.maximum(ref_n, 1)), band_sum).sum())
         return v * self.grid.cell_area_m2
 
+    def packed_unseen_m2(self, last_seen_ns: np.ndarray) -> float:
+        """Area (m²) of the silo's cells a tyre passed over this session after the map last saw
+        them (``last_seen_ns``: the elevation grid's layer, 0 = never). Their map surface is the
+        one before that pass, known to be too high (the tyres sank it), so the volume gain over
+        them is too large and a density from it too low: the read-out is provisional while this
+        area is large (docs/compaction.md, "Density: provisional and final")."""
+        ls = np.asarray(last_seen_ns, dtype=np.int64).reshape(-1)
+        lp = self.last_pass_ns
+        n = np.count_nonzero((lp > ls) & (ls > 0) & self._inside)
+        return float(n * self.grid.cell_area_m2)
+
     def loose_volume_m3(self) -> float:
         """Loose (peak) volume of the layers started this session, inside the walls: summed
         away from the wall band and scaled to the full width (the band's "layers" are partly

@@ -719,4 +719,25 @@ class ElevationGrid:
         return float(self._var[iu * self.grid.nv + iv])
 
 
+    # ------------------------------------------------------------------ known disturbances
+
+    def disturb(self, cells: np.ndarray, var_add_m2: float) -> None:
+        """A known disturbance of cells (flat indices): a tyre has just passed over them and the
+        surface sank by an unknown amount. Their height variance grows by ``var_add_m2``, so the
+        next scans are fused with a large gain and the estimate re-learns the sunk surface
+        within a scan or two, where the long history of a well-seen cell would hold it near the
+        old height. Unobserved cells (NaN) stay unobserved; only the variance is touched.
+        Scans still queued for the batch were taken before the pass (they wait for the poses
+        that cover them); they rarely see a cell under a tyre (the tractor's body hides it), and
+        one that does fuses its pre-pass height with the larger gain too."""
+        if var_add_m2 <= 0:
+            return
+        c = np.asarray(cells, dtype=np.int64).reshape(-1)
+        if c.size == 0:
+            return
+        v = self._var[c]
+        self._var[c] = np.where(np.isfinite(v), v + np.float32(var_add_m2), v)
+
+
+
 __all__ = ["ElevationGrid", "TILE_CELLS"]

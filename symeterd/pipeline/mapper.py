@@ -151,6 +151,8 @@ class Mapper:
         if pose.fix == FixType.RTK_FLOAT:
             self._float_t.append(int(pose.t_ns))
         self.passes.update(pose)
+        if self.passes.last_new_cells.size:  # a tyre sank these cells: let the next scans re-learn them
+            self.elevation.disturb(self.passes.last_new_cells, self.cfg.mapping.tyre_pass_var_m2)
         self.compaction.on_pose(int(pose.t_ns), self.passes.last_moved, self.passes.last_new_cells)
         self._flush(out)
 
@@ -291,6 +293,7 @@ class Mapper:
         self.compaction.on_surface(a["height_m"], self._newest_ns, dirty_tiles=dirty)
         comp = self.compaction.arrays()
         summary = self.compaction.summary(self._newest_ns)
+        summary["packed_unseen_m2"] = self.compaction.packed_unseen_m2(a["last_seen_ns"])
         self._seq += 1
         arrays = {
             "height_m": a["height_m"],  # float32 copies (the grid's storage)

@@ -310,3 +310,40 @@ def test_a_packed_layer_that_sinks_below_the_removed_share_stays_a_layer():
     assert (packed.layer_passes[c] == 5).all()
     # the same surfaces without a tyre pass: the forage was carried away, not packed
     assert (unpassed.layer_index[c] == 0).all() and unpassed.layers_removed == c.size
+
+
+def test_packed_unseen_area_counts_cells_passed_after_their_last_sight():
+    cs = CompactionState(GRID, CompactionConfig())
+    c = cells_in(2.0, 4.0)
+    cs.on_surface(flat(1.0), 0)
+    seen = np.full(NC, 5 * S, dtype=np.int64)
+    seen[cells_in(8.0, 9.0)] = 0  # never seen: not counted (no surface to be stale)
+    assert cs.packed_unseen_m2(seen) == 0.0
+    cs.on_pose(7 * S, True, c)  # a pass after the last sight: the mapped surface is the one before it
+    assert cs.packed_unseen_m2(seen) == pytest.approx(c.size * GRID.cell_area_m2)
+    seen[c[:4]] = 8 * S  # the lidar saw four of them again
+    assert cs.packed_unseen_m2(seen) == pytest.approx((c.size - 4) * GRID.cell_area_m2)
+    cs.reset_session(9 * S)  # passes are per session
+    assert cs.packed_unseen_m2(seen) == 0.0
+
+
+def test_mapper_disturbs_the_cells_a_pass_goes_over_and_reports_packed_unseen():
+    from dataclasses import replace
+
+    from tests.unit.test_pipeline_mapper import CFG, pose
+
+    for var_add in (0.0, 4e-3):
+        cfg = replace(CFG, mapping=replace(CFG.mapping, tyre_pass_var_m2=var_add))
+        m = Mapper(cfg)
+        m.elevation._h[:] = 1.0  # a mapped surface (as if seen), well known
+        m.elevation._var[:] = 1e-5
+        m.elevation._last[:] = 1
+        for k in range(300):
+            m.update(pose(k * 10_000_000, u=1.0 + 0.014 * k, speed=1.4))
+        snap = m.snapshot()
+        passed = snap.passes > 0
+        assert passed.sum() > 10
+        np.testing.assert_allclose(snap.variance_m2[passed], 1e-5 + var_add, rtol=1e-4)
+        np.testing.assert_allclose(snap.variance_m2[~passed], 1e-5, rtol=1e-4)
+        # every passed cell was packed after its (only) sight
+        assert snap.compaction["packed_unseen_m2"] == pytest.approx(passed.sum() * m.grid.cell_area_m2)

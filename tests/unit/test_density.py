@@ -78,3 +78,14 @@ def test_session_figures_by_hand():
     g = d.session_figures(loads_kg=30_000.0, volume_gain_m3=45.0, dm_fraction=0.35, packing_s=1800.0, elapsed_s=3600.0,
                           tractor_kg=12_000.0, mean_layer_m=0.15, mean_height_m=2.0, model={"a": 100, "b": 0.01, "c": 5})
     assert g["model_dm_density_kg_m3"] == pytest.approx(100 + 0.01 * g["packing_factor"] + 10)
+
+
+def test_density_is_provisional_while_packed_cells_are_unseen():
+    kw = dict(loads_kg=30_000.0, volume_gain_m3=45.0, dm_fraction=0.35, packing_s=1800.0, elapsed_s=3600.0,
+              tractor_kg=12_000.0, mean_layer_m=0.15, mean_height_m=2.0)
+    f = d.session_figures(**kw, packed_unseen_m2=12.5, final_max_unseen_m2=2.0)
+    assert f["density_provisional"] is True and f["packed_unseen_m2"] == 12.5
+    g = d.session_figures(**kw, packed_unseen_m2=1.5, final_max_unseen_m2=2.0)
+    assert g["density_provisional"] is False
+    assert g["bulk_density_kg_m3"] == f["bulk_density_kg_m3"]  # the flag qualifies the figure, it does not change it
+    assert d.session_figures(**kw)["density_provisional"] is True  # unknown area: not final

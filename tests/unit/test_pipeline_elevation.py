@@ -333,3 +333,57 @@ def test_an_outlier_scan_over_the_edge_of_the_known_area_does_not_support_itself
     a = e.snapshot_arrays()
     assert np.max(np.abs(a["height_m"][cells(*known)] - 1.0)) < 0.01
     assert np.all(np.abs(a["height_m"][cells(2.0, 3.0, -1.0, 1.0)] - 1.30) < 0.03)  # new cells: first sight
+
+
+def _pose_scan(z, t_ns, area=(1.0, 3.0, -1.0, 1.0), var_range=1e-4, var_pose=4e-4) -> Points:
+    """One scan of a flat patch at height z, its variance dominated by the (shared) pose part."""
+    p = patch_points(*area, z, 0.0, per_cell=4, t_ns=t_ns)
+    n = len(p)
+    return Points(p.xyz_site, np.full(n, var_range + var_pose), p.t_ns, var_pose=np.full(n, var_pose))
+
+
+def test_a_disturbed_cell_relearns_a_sink_an_undisturbed_one_ignores_an_outlier():
+    # a well-seen surface (40 scans, P ~ 1e-5): a 3 cm step is inside the 3-sigma gate (the
+    # scan's sigma ~2.1 cm is the pose's) and, fused as consistent, would move the estimate by
+    # only ~2 %. A tyre pass is a known disturbance: disturb() inflates the variance of the
+    # cells it swept, so the next scans re-learn the sunk surface; the others keep their precision.
+    e = ElevationGrid(GRID, process_noise_m2_per_s=0.0)
+    for k in range(40):
+        e.update(_pose_scan(1.0, 10 + k))
+    a = e.snapshot_arrays()
+    sel_d, sel_u = cells(1.0, 2.0, -1.0, 1.0), cells(2.0, 3.0, -1.0, 1.0)
+    assert np.all(a["variance_m2"][sel_d] < 2e-5)
+    d_flat = np.ravel_multi_index(np.meshgrid(*[np.ravel(x) for x in sel_d], indexing="ij"), (GRID.nu, GRID.nv)).ravel()
+    e.disturb(d_flat, 4e-3)
+    a = e.snapshot_arrays()
+    np.testing.assert_allclose(a["variance_m2"][sel_d], a["variance_m2"][sel_u] + 4e-3, rtol=1e-5)
+    # the tyres sank the disturbed half by 3 cm; the other half sees a +3 cm outlier scan (a
+    # pose error inside the gate), then the surface as before
+    e.update(_pose_scan(0.97, 100, area=(1.0, 2.0, -1.0, 1.0)))
+    e.update(_pose_scan(1.03, 100, area=(2.0, 3.0, -1.0, 1.0)))
+    e.update(_pose_scan(0.97, 101, area=(1.0, 2.0, -1.0, 1.0)))
+    e.update(_pose_scan(1.0, 101, area=(2.0, 3.0, -1.0, 1.0)))
+    a = e.snapshot_arrays()
+    assert np.all(np.abs(a["height_m"][sel_d] - 0.97) < 0.004)  # re-learnt within two scans
+    assert np.all(np.abs(a["height_m"][sel_u] - 1.0) < 0.002)  # the outlier barely moved it
+    assert e.cells_relearnt == 0  # both were consistent scans: the gain did it, not a re-learn
+    # without the disturbance the same sink is followed by a few millimetres only
+    f = ElevationGrid(GRID, process_noise_m2_per_s=0.0)
+    for k in range(40):
+        f.update(_pose_scan(1.0, 10 + k))
+    f.update(_pose_scan(0.97, 100))
+    f.update(_pose_scan(0.97, 101))
+    assert np.all(f.snapshot_arrays()["height_m"][sel_d] > 0.995)
+
+
+def test_disturb_leaves_unobserved_cells_unobserved_and_ignores_zero():
+    e = ElevationGrid(GRID)
+    e.update(_pose_scan(1.0, 10))
+    v0 = e.snapshot_arrays()["variance_m2"].copy()
+    e.disturb(np.arange(GRID.nu * GRID.nv), 0.0)
+    np.testing.assert_array_equal(e.snapshot_arrays()["variance_m2"], v0)
+    e.disturb(np.arange(GRID.nu * GRID.nv), 1e-3)
+    a = e.snapshot_arrays()
+    seen = np.isfinite(v0)
+    np.testing.assert_allclose(a["variance_m2"][seen], v0[seen] + 1e-3, rtol=1e-5)
+    assert np.all(np.isnan(a["variance_m2"][~seen])) and np.all(np.isnan(a["height_m"][~seen]))
