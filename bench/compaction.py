@@ -10,7 +10,7 @@ mass brought in since the last entry). After ``--seconds`` of session the driver
 further loads are tipped and the tractor finishes its run down the silo (the *closing
 reverse*: to the end of the reverse leg it is on, or of the next one; at most
 ``CLOSING_MAX_S``; ``--no-closing-reverse`` skips it). Passes and layers are scored at
-``--seconds``; the density both there (``*_provisional``, mid-packing) and at the session's end:
+``--seconds``; the density both there (``*_mid_packing``) and at the session's end:
 
 * ``pass_count_exact_pct``: cells away from tyre edges (truth count equal in the 3x3
   neighbourhood) that anyone drove over (truth or measured > 0), whose count is exact;
@@ -43,8 +43,8 @@ reverse*: to the end of the reverse leg it is on, or of the next one; at most
 * ``density_error_pct``: measured bulk density (loads / mapped volume gain, as the screen
   shows it) against loads / true volume gain of the session, at its end (after the closing
   reverse); ``density_provisional`` / ``packed_unseen_m2``: the screen's flag and the area
-  packed since the map last saw it, then; ``density_error_pct_provisional`` and its
-  ``*_provisional`` companions: the same at ``--seconds``, mid-packing;
+  packed since the map last saw it, then; ``density_error_pct_mid_packing`` and its
+  ``*_mid_packing`` companions: the same at ``--seconds``, mid-packing;
 * ``update_latency_ms``: p95 of wall time from a pose entering the mapping queue to the
   first published snapshot that includes it; ``poses_mapped`` poses went to the mapper and
   ``update_latency_poses`` of them got a latency (the ones after the last publish get none).
@@ -264,7 +264,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
         snap = daemon.map_snapshot()
         fig = daemon._session_figures(snap) or {}
         r = lambda x, d: None if x is None else round(x, d)  # noqa: E731
-        out.update(_density_keys(prov, "_provisional"))
+        out.update(_density_keys(prov, "_mid_packing"))
         out.update(_density_keys({"loads_kg": loads_kg, "gain_true": truth.volume_m3() - v_truth0, "fig": fig}, ""))
         out.update({"closing_reverse_s": round(t - t_closing, 1), "loads_t": round(loads_kg / 1000.0, 3),
                     "measured_density_kg_m3": r(fig.get("bulk_density_kg_m3"), 1),

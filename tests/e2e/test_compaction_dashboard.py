@@ -3,6 +3,7 @@ advised maximum) and the driver must see the alert, acknowledge it, and enter a 
 
 from __future__ import annotations
 
+import re
 import sqlite3
 import time
 
@@ -64,6 +65,20 @@ def test_thick_layer_alert_ack_and_load_entry(thick_demo, new_context):
     expect(page.get_by_test_id("input-message")).to_contain_text("DM 35 %")
     page.get_by_test_id("inputs-close").click()
     expect(page.get_by_test_id("loads-total")).to_contain_text("12.5 t", timeout=5_000)
+    # the measured density says whether it is final or provisional (cells packed since the
+    # lidar last saw them), as the API's session figures do
+    state = page.get_by_test_id("density-state")
+    expect(state).to_have_text(re.compile(r"^(PROVISIONAL: \d+ m² packed since seen \(drive back facing it\)|final)$"),
+                               timeout=10_000)
+    deadline = time.monotonic() + 15
+    while True:
+        f = _get_json(base + "/api/status")["compaction"]["figures"]
+        shown = state.inner_text()
+        if f["bulk_density_kg_m3"] and f["packed_unseen_m2"] is not None and \
+                shown.startswith("PROVISIONAL") == bool(f["density_provisional"]):
+            break
+        assert time.monotonic() < deadline, f"screen {shown!r} vs API {f}"
+        time.sleep(0.2)
     conn = sqlite3.connect(db)
 
     def stored() -> bool:  # the daemon writes events to SQLite in batches: poll for them

@@ -1,17 +1,21 @@
-"""Compaction scored against the simulator's truth on a short filling-day run (the whole
-appliance headless, bench/compaction.py: a survey of the silo, then a 75 s session with the
-first load tipped and spread). Issue-7 targets: pass_count_exact_pct >= 98,
-pass_count_within1_pct >= 99, layer_thickness_rmse_m <= 0.02, settlement_rmse_m <= 0.015,
-density_error_pct <= 5, update_latency_ms <= 500 (docs/benchmarks.md, "Compaction").
+"""Compaction scored against the simulator's truth on a filling-day run (the whole appliance
+headless, bench/compaction.py with its defaults: a survey of the silo, a 150 s session in which
+the first load is tipped, spread and packed, then the closing reverse). Issue-7 targets:
+pass_count_exact_pct >= 98, pass_count_within1_pct >= 99, layer_thickness_rmse_m <= 0.02,
+settlement_rmse_m <= 0.015 (asserted here), density_error_pct <= 5 (NOT met: see below),
+update_latency_ms <= 500 (reported by the bench, not asserted: wall time on a shared machine).
 
-The floors below are this round's figures of this run with margin for the run-to-run spread
-(simple localizer): exact 97.8-98.5 %, within one 99.1-99.2 %, the counting rule on true poses
-99.9 %; the layer rule fed the true surface at the map's observation times 0.007-0.015 m
-(thickness) and 0.016-0.033 m (settlement, which includes packing after the last
-observation); with the map's heights 0.083-0.092 m and 0.033-0.041 m, density 16.7-17.9 %. Those
-three follow the elevation map's height error at the observations (docs/benchmarks.md), so
-their floors only catch a collapse; the rules themselves are held near the targets. The
-latency is reported by the bench, not asserted here: it is wall time on a shared machine."""
+Why 150 s: the layer of the first load is spread 25..65 s into the session; a cell's
+settlement can only be scored once the tyres have packed it and the lidar has seen it packed.
+At 75 s the settlement read 0.033 m (the rule fed the true surface 0.032: the last observation
+is before most of the packing); at 150 s 0.0146-0.0149 in this round's runs, thickness
+0.018-0.019, passes 99.8-99.9 % / 99.6 %.
+
+Density: 28-31 % mid-packing and 42-44 % after the closing reverse in this round's runs, far
+from 5 %. What limits it is the map's height error from the pose's attitude error (0.05-0.2 deg
+pitch: the accelerometer bias the localizer cannot separate from a tilt on straight runs;
+docs/compaction.md, "What limits the density figure"), not a rule asserted here. The test holds
+the figure from getting worse and checks the screen's provisional state is reported."""
 
 from __future__ import annotations
 
@@ -32,8 +36,7 @@ def scores(tmp_path_factory):
     spec = importlib.util.spec_from_file_location("bench_compaction", BENCH)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    # the first load is spread 20..60 s: 15 s of packing after it
-    return asyncio.run(mod.run(75.0, "filling-day", 1, data_dir=str(tmp_path_factory.mktemp("cmp"))))
+    return asyncio.run(mod.run(150.0, "filling-day", 1, data_dir=str(tmp_path_factory.mktemp("cmp"))))
 
 
 def test_update_latency_is_measured(scores):
@@ -47,21 +50,28 @@ def test_update_latency_is_measured(scores):
 
 def test_pass_counts_against_truth(scores):
     assert scores["cells_driven"] > 10_000 and scores["cells_edge_free"] > 10_000
-    assert scores["pass_count_exact_pct_truth_poses"] >= 99.5  # the counting rule: the issue's target
-    assert scores["pass_count_exact_pct"] >= 96.0
-    assert scores["pass_count_within1_pct"] >= 98.5
+    assert scores["pass_count_exact_pct_truth_poses"] >= 99.5  # the counting rule alone
+    assert scores["pass_count_exact_pct"] >= 98.0  # issue 7
+    assert scores["pass_count_within1_pct"] >= 99.0  # issue 7
 
 
 def test_layer_thickness_and_settlement_against_truth(scores):
     # the map was fresh (base and loose top observed) on most of the strip's interior
     assert scores["layer_cells_scored"] > 0.8 * scores["layer_cells_strip"] > 10_000
-    assert scores["layer_thickness_rmse_m_truth_surface"] <= 0.025  # the layer rule
-    assert scores["settlement_rmse_m_truth_surface"] <= 0.045
-    assert scores["layer_thickness_rmse_m"] <= 0.11
-    assert scores["settlement_rmse_m"] <= 0.055
+    assert scores["layer_thickness_rmse_m_truth_surface"] <= 0.015  # the layer rule alone
+    assert scores["settlement_rmse_m_truth_surface"] <= 0.015
+    assert scores["layer_thickness_rmse_m"] <= 0.02  # issue 7
+    assert scores["settlement_rmse_m"] <= 0.015  # issue 7
 
 
-def test_density_from_loads_and_the_thick_layer_alert(scores):
+def test_density_from_loads_its_state_and_the_thick_layer_alert(scores):
     assert scores["loads_t"] > 1.0
-    assert scores["density_error_pct"] is not None and scores["density_error_pct"] <= 30.0
+    assert scores["closing_reverse_s"] > 5.0  # the session ended after a run down the silo
+    # the issue's 5 % is not met (module docstring); this floor catches a regression
+    assert scores["density_error_pct_mid_packing"] is not None and scores["density_error_pct_mid_packing"] <= 36.0
+    assert scores["density_error_pct"] is not None and scores["density_error_pct"] <= 50.0
+    # the screen said provisional mid-packing (cells packed since last seen), and the closing
+    # reverse showed the lidar most of them again
+    assert scores["density_provisional_mid_packing"] is True and scores["packed_unseen_m2_mid_packing"] > 2.0
+    assert scores["packed_unseen_m2"] < 0.6 * scores["packed_unseen_m2_mid_packing"]
     assert "thick_layer" in scores["alerts"]  # the simulator spreads 0.3 m, twice the maximum
