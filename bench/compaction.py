@@ -43,7 +43,7 @@ reverse*: to the end of the reverse leg it is on, or of the next one; at most
 * ``density_error_pct``: measured bulk density (loads / mapped volume gain, as the screen
   shows it) against loads / true volume gain of the session, at its end (after the closing
   reverse); ``density_provisional`` / ``packed_unseen_m2``: the screen's flag and the area
-  packed since the map last saw it, then; ``density_error_pct_mid_packing`` and its
+  packed since the map last saw it, then (``packed_never_seen_m2``: packed, never seen); ``density_error_pct_mid_packing`` and its
   ``*_mid_packing`` companions: the same at ``--seconds``, mid-packing;
 * ``update_latency_ms``: p95 of wall time from a pose entering the mapping queue to the
   first published snapshot that includes it; ``poses_mapped`` poses went to the mapper and
@@ -306,7 +306,8 @@ def _density_keys(p: dict, suffix: str) -> dict:
     err = float(100.0 * abs(meas - true) / true) if meas and true else None
     r = lambda x, d: None if x is None else round(x, d)  # noqa: E731
     out = {f"density_error_pct{suffix}": r(err, 2), f"density_provisional{suffix}": fig.get("density_provisional"),
-           f"packed_unseen_m2{suffix}": r(fig.get("packed_unseen_m2"), 2)}
+           f"packed_unseen_m2{suffix}": r(fig.get("packed_unseen_m2"), 2),
+           f"packed_never_seen_m2{suffix}": r(fig.get("packed_never_seen_m2"), 2)}
     if suffix:
         out.update({f"volume_gain_m3{suffix}": r(fig.get("volume_gain_m3"), 3), f"truth_gain_m3{suffix}": r(gain_true, 3)})
     return out

@@ -392,7 +392,7 @@ class Daemon:
             tractor_kg=self.cfg.tractor.mass_kg + self.inputs["ballast_kg"], mean_layer_m=c.get("mean_layer_thickness_m"),
             mean_height_m=snap.volume.volume_m3 / obs if obs > 0 else None,
             solids_density_kg_m3=self.cfg.compaction.solids_density_kg_m3, model=self.model,
-            packed_unseen_m2=c.get("packed_unseen_m2"),
+            packed_unseen_m2=c.get("packed_unseen_m2"), packed_never_seen_m2=c.get("packed_never_seen_m2"),
             final_max_unseen_m2=self.cfg.compaction.density_final_max_unseen_m2)
 
     def compaction_status(self, snap: MapSnapshot | None) -> dict | None:

@@ -138,9 +138,10 @@ function renderCompaction(c, inputs) {
     ? `${fmt(f.bulk_density_kg_m3, 0)} kg/m³ · ${fmt(f.dm_density_kg_m3, 0)} DM` : "enter loads";
   // provisional while cells packed since the lidar last saw them hold a too-high surface
   const prov = f.bulk_density_kg_m3 && f.density_provisional;
+  const never = f.packed_never_seen_m2 >= 0.5 ? ` · ${fmt(f.packed_never_seen_m2, 0)} m² packed, never seen` : "";
   $("dens-state").textContent = !f.bulk_density_kg_m3 ? ""
-    : prov ? `PROVISIONAL: ${fmt(f.packed_unseen_m2 || 0, 0)} m² packed since seen (drive back facing it)`
-    : "final";
+    : (prov ? `PROVISIONAL: ${fmt(f.packed_unseen_m2 || 0, 0)} m² packed since seen (drive back facing it)`
+      : "final") + never;
   $("dens-state").className = prov ? "dens-state provisional" : "dens-state";
   $("dens-model").textContent = c && c.model
     ? (f.model_dm_density_kg_m3 ? `${fmt(f.model_dm_density_kg_m3, 0)} kg DM/m³ (${c.model.source})` : "–")

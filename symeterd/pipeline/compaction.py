@@ -867,6 +867,14 @@ class CompactionState:
         n = np.count_nonzero((lp > ls) & (ls > 0) & self._inside)
         return float(n * self.grid.cell_area_m2)
 
+    def packed_never_seen_m2(self, last_seen_ns: np.ndarray) -> float:
+        """Area (m²) of the silo's cells a tyre passed over this session that the map has never
+        seen: their sinking is not in the volume gain at all (the lidar's blind zone, e.g. the
+        foot of the ramp at the open end)."""
+        ls = np.asarray(last_seen_ns, dtype=np.int64).reshape(-1)
+        n = np.count_nonzero((self.last_pass_ns > 0) & (ls == 0) & self._inside)
+        return float(n * self.grid.cell_area_m2)
+
     def loose_volume_m3(self) -> float:
         """Loose (peak) volume of the layers started this session, inside the walls: summed
         away from the wall band and scaled to the full width (the band's "layers" are partly

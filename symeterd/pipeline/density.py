@@ -114,7 +114,8 @@ def calibrate(samples: list[tuple[float, float, float]]) -> Calibration | None:
 def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: float, packing_s: float,
                     elapsed_s: float, tractor_kg: float, mean_layer_m: float | None, mean_height_m: float | None,
                     solids_density_kg_m3: float = 1500.0, model: dict | None = None,
-                    packed_unseen_m2: float | None = None, final_max_unseen_m2: float = 2.0) -> dict:
+                    packed_unseen_m2: float | None = None, final_max_unseen_m2: float = 2.0,
+                    packed_never_seen_m2: float | None = None) -> dict:
     """Per-session figures (JSON-ready; None where an input is missing).
 
     * ``packing_h_per_t``: packing time (tractor moving on the silo) per fresh tonne delivered;
@@ -124,7 +125,9 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
     * ``packed_unseen_m2``: area packed since the map last saw it (its mapped surface is too
       high, the gain too large, the density too low); ``density_provisional`` while it exceeds
       ``final_max_unseen_m2`` (or is unknown): the measured density is then a provisional
-      figure, and final once the driver has let the lidar see the packed surface again.
+      figure, and final once the driver has let the lidar see the packed surface again;
+    * ``packed_never_seen_m2``: area packed this session that the map has never seen (its
+      sinking is missing from the gain whatever the driver does; reported, not in the flag).
     """
     t = loads_kg / 1000.0
     rate_t_h = t / (elapsed_s / 3600.0) if elapsed_s > 0 and t > 0 else None
@@ -144,6 +147,7 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
         "packing_factor": pf, "model_dm_density_kg_m3": None,
         "packed_unseen_m2": packed_unseen_m2,
         "density_provisional": packed_unseen_m2 is None or packed_unseen_m2 > final_max_unseen_m2,
+        "packed_never_seen_m2": packed_never_seen_m2,
     }
     if model is not None and pf is not None:
         out["model_dm_density_kg_m3"] = model_density(pf, mean_height_m or 0.0, model["a"], model["b"], model["c"])

@@ -294,6 +294,7 @@ class Mapper:
         comp = self.compaction.arrays()
         summary = self.compaction.summary(self._newest_ns)
         summary["packed_unseen_m2"] = self.compaction.packed_unseen_m2(a["last_seen_ns"])
+        summary["packed_never_seen_m2"] = self.compaction.packed_never_seen_m2(a["last_seen_ns"])
         self._seq += 1
         arrays = {
             "height_m": a["height_m"],  # float32 copies (the grid's storage)

@@ -68,7 +68,8 @@ def test_thick_layer_alert_ack_and_load_entry(thick_demo, new_context):
     # the measured density says whether it is final or provisional (cells packed since the
     # lidar last saw them), as the API's session figures do
     state = page.get_by_test_id("density-state")
-    expect(state).to_have_text(re.compile(r"^(PROVISIONAL: \d+ m² packed since seen \(drive back facing it\)|final)$"),
+    expect(state).to_have_text(re.compile(r"^(PROVISIONAL: \d+ m² packed since seen \(drive back facing it\)|final)"
+                                          r"( · \d+ m² packed, never seen)?$"),
                                timeout=10_000)
     deadline = time.monotonic() + 15
     while True:

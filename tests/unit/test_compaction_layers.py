@@ -323,6 +323,11 @@ def test_packed_unseen_area_counts_cells_passed_after_their_last_sight():
     assert cs.packed_unseen_m2(seen) == pytest.approx(c.size * GRID.cell_area_m2)
     seen[c[:4]] = 8 * S  # the lidar saw four of them again
     assert cs.packed_unseen_m2(seen) == pytest.approx((c.size - 4) * GRID.cell_area_m2)
+    assert cs.packed_never_seen_m2(seen) == 0.0
+    never = cells_in(8.0, 9.0)
+    cs.on_pose(8 * S, True, never)  # packed where the map has never looked: reported apart
+    assert cs.packed_never_seen_m2(seen) == pytest.approx(never.size * GRID.cell_area_m2)
+    assert cs.packed_unseen_m2(seen) == pytest.approx((c.size - 4) * GRID.cell_area_m2)
     cs.reset_session(9 * S)  # passes are per session
     assert cs.packed_unseen_m2(seen) == 0.0
 
