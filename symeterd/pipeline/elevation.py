@@ -36,11 +36,6 @@ is then compared with the estimate, d = (m − h)/sqrt(P + σ_m²):
   a step just inside a gate widened by the random walk would move the cell only by the Kalman
   gain and leave it centimetres short until it is seen again.
 
-Known disturbances (:meth:`ElevationGrid.disturb`): the mapper raises the variance of the
-cells a tyre has just passed over (``tyre_pass_var_m2``), so the next scans re-learn the surface
-the tyres sank, which a long-seen cell would otherwise follow only by a small Kalman gain
-(docs/compaction.md, "A tyre pass is a known disturbance").
-
 Scans are fused per batch (``batch_scans``) without replaying them one by one: see
 ``_fuse_groups`` and docs/mapping.md ("Batches") for how the rule above is applied to a batch.
 
@@ -723,7 +718,6 @@ class ElevationGrid:
         self.flush()
         return float(self._var[iu * self.grid.nv + iv])
 
-
     # ------------------------------------------------------------------ known disturbances
 
     def disturb(self, cells: np.ndarray, var_add_m2: float) -> None:
@@ -742,7 +736,6 @@ class ElevationGrid:
             return
         v = self._var[c]
         self._var[c] = np.where(np.isfinite(v), v + np.float32(var_add_m2), v)
-
 
 
 __all__ = ["ElevationGrid", "TILE_CELLS"]
