@@ -165,6 +165,41 @@ static inline void record_step(fusec_grid *g, int64_t c, int64_t scan, double d,
     g->dep_std[c] = (_Float16)sqrt(v);
 }
 
+/* The cell (iu, iv) has just re-learnt a step d (variance v) in this scan: neighbours holding
+ * pending evidence of the same step from an earlier scan (their step record) now have a second
+ * piece from another scan, this one, and are re-learnt from their pending evidence too. Without
+ * it a cell seen in one scan only (the first row of a layer front, whose next row is seen in the
+ * next scan) would hold its step pending until it is seen again, maybe only after the tyres
+ * packed it. Neighbours touched by this scan are decided by their own scan mean instead. */
+static void confirm_neighbours(fusec_grid *g, int64_t iu, int64_t iv, double d, double v, int64_t scan)
+{
+    for (int64_t du = -1; du <= 1; du++) {
+        int64_t ju = iu + du;
+        if (ju < 0 || ju >= g->nu)
+            continue;
+        for (int64_t dv = -1; dv <= 1; dv++) {
+            int64_t jv = iv + dv;
+            if ((du == 0 && dv == 0) || jv < 0 || jv >= g->nv)
+                continue;
+            int64_t j = ju * g->nv + jv;
+            if (g->last[j] < 0 || g->p_n[j] == 0 || g->dep_hi[j] < scan - g->support_window_scans
+                || g->dep_hi[j] >= scan)
+                continue;
+            double rd = (double)g->dep_d[j], rs = (double)g->dep_std[j], dd = d - rd;
+            if (!(dd * dd <= g->k2 * (v + rs * rs) && d * rd > 0) || g->p_n[j] + 1 < g->confirm_scans)
+                continue;
+            double h = (double)g->p_swz[j] / (double)g->p_sw[j];
+            g->h[j] = (float)h;
+            g->var[j] = 1.0f / g->p_sw[j];
+            g->count[j] = (int32_t)g->p_count[j];
+            g->zmin[j] = g->zmax[j] = (float)h; /* the pending evidence keeps no min/max */
+            g->p_n[j] = 0;
+            g->cells_relearnt += 1;
+            mark_dirty(g, ju, jv);
+        }
+    }
+}
+
 /* the change-acceptance rule for one cell's scan mean (elevation.py docstring) */
 static void decide(fusec_grid *g, const acc_t *acc, const acc_t *a, int64_t scan)
 {
@@ -230,6 +265,7 @@ static void decide(fusec_grid *g, const acc_t *acc, const acc_t *a, int64_t scan
         g->zmax[c] = (float)a->z_hi;
         g->points_fused += n;
         g->cells_relearnt += 1;
+        confirm_neighbours(g, a->iu, a->iv, dm, pv, scan);
     } else {
         g->p_sw[c] = (float)psw;
         g->p_swz[c] = (float)pswz;

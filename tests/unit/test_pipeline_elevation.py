@@ -214,7 +214,8 @@ def test_process_noise_lets_a_long_observed_cell_follow_a_small_drop():
 
 def test_neighbour_support_learns_a_moving_front_at_first_sight():
     """Scans that each see a new row (a moving lidar line): after the first row, a 10 cm rise
-    is learnt at each cell's first departing scan because the previous row departed alike."""
+    is learnt at each cell's first departing scan because the previous row departed alike; the
+    first row, seen in one scan only, is learnt when the second row (another scan) confirms it."""
     e = ElevationGrid(GRID)
     rng = np.random.default_rng(8)
     for _ in range(5):
@@ -225,7 +226,8 @@ def test_neighbour_support_learns_a_moving_front_at_first_sight():
         e.update(patch_points(u0, u0 + c, -1.0, 1.0, 1.10, 0.01, rng=rng))
     h = e.snapshot_arrays()["height_m"][cells(1.0 + c, 2.0, -1.0, 1.0)]
     assert np.mean(np.abs(h - 1.10) < 0.02) > 0.95
-    assert np.all(np.abs(e.snapshot_arrays()["height_m"][cells(1.0, 1.0 + c, -1.0, 1.0)] - 1.0) < 0.02)
+    first = e.snapshot_arrays()["height_m"][cells(1.0, 1.0 + c, -1.0, 1.0)]
+    assert np.mean(np.abs(first - 1.10) < 0.02) > 0.95
 
 
 def test_pose_variance_is_not_averaged_down_within_a_scan():
