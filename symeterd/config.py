@@ -269,7 +269,7 @@ class LocalizationConfig:
     imu_tilt_std_deg: float = _f(0.5, "1-sigma of the IMU's roll/pitch output as a measurement", lo=0.001, hi=30)
     imu_heading_std_deg: float = _f(3.0, "1-sigma of the IMU's (magnetic) heading as a measurement", lo=0.001, hi=180)
     gnss_chi2_gate: float = _f(16.27, "chi-square gate of a 3-D GNSS position innovation (16.27 = 99.9 %)", lo=1, hi=1000)
-    gnss_confirm_count: int = _f(10, "consecutive consistent rejected fixes that confirm a persistent offset", lo=2, hi=1000)
+    gnss_confirm_count: int = _f(50, "consecutive consistent rejected fixes that confirm a persistent offset (50 = 5 s at 10 Hz: longer than a wrong RTK fix episode, 1-4 s)", lo=2, hi=1000)
     gnss_error_corr_s: float = _f(10.0, "correlation time of RTK float / DGPS / single position errors: their variance is inflated by 2 x this / fix interval (a wandering solution is not white noise); 0 = treat as white", lo=0, hi=600)
     gnss_max_age_s: float = _f(0.5, "fixes older than this relative to the IMU are dropped", lo=0.01, hi=10)
     nhc_std_mps: float = _f(0.05, "non-holonomic constraint 1-sigma (lateral/vertical speed of the rear axle); 0 = off", lo=0, hi=10)

@@ -125,6 +125,21 @@ def test_single_jump_rejected_persistent_offset_accepted():
     np.testing.assert_allclose(ps[-1].position_m, p0 + [0.3, 0.2, 0.0], atol=0.03)  # re-anchored
 
 
+def test_wrong_fix_lasting_seconds_is_not_followed():
+    """A wrong RTK fix (1.2 m off for 3 s, fix type unchanged) with the default confirmation:
+    rejected throughout, not taken for a persistent offset (a 30 min run once followed four
+    such episodes with confirmation at 1 s, 1.4 m off for seconds)."""
+    m = mounts()
+    est = EskfLocalizer(m, SITE, loc=LocalizationConfig())
+    p0 = np.array([0.0, 0.0, 0.0])
+    wrong = lambda t: np.array([0.0, 1.2, 0.0]) if 10.0 <= t < 13.0 else np.zeros(3)  # noqa: E731
+    out = drive(est, m, 20.0, lambda t: p0, offset=wrong)
+    assert est.counters["gnss_jumps"] >= 25
+    assert "gnss_offset_accepted" not in kinds(out)
+    ps = [p for p in poses(out) if p.t_ns * 1e-9 > 5.0]
+    assert max(np.linalg.norm(p.position_m - p0) for p in ps) < 0.03
+
+
 def test_pure_rotation_follows_the_gyro():
     m = mounts(imu=MountConfig(x_m=0.0, z_m=1.2))
     est = EskfLocalizer(m, SITE, loc=LocalizationConfig(fuse_imu_orientation=False, nhc_std_mps=0.0))
