@@ -135,7 +135,8 @@ function renderCompaction(c, inputs) {
   $("cov-target").textContent = c && c.coverage_target !== null && c.coverage_target !== undefined
     ? `${Math.round(c.coverage_target * 100)} %` : "–";
   $("dens-meas").textContent = f.bulk_density_kg_m3
-    ? `${fmt(f.bulk_density_kg_m3, 0)} kg/m³ · ${fmt(f.dm_density_kg_m3, 0)} DM` : "enter loads";
+    ? `${fmt(f.bulk_density_kg_m3, 0)}${f.bulk_density_std_kg_m3 ? ` ± ${fmt(f.bulk_density_std_kg_m3, 0)}` : ""} kg/m³ · ${fmt(f.dm_density_kg_m3, 0)} DM`
+    : "enter loads";
   // provisional while cells packed since the lidar last saw them hold a too-high surface
   const prov = f.bulk_density_kg_m3 && f.density_provisional;
   const never = f.packed_never_seen_m2 >= 0.5 ? ` · ${fmt(f.packed_never_seen_m2, 0)} m² packed, never seen` : "";

@@ -278,6 +278,9 @@ ADVICE_NONE = 0  # never observed
 ADVICE_DONE = 1  # current layer has the target passes
 ADVICE_NEEDS_PASSES = 2  # fewer passes than the target on the current layer
 ALERT_WALL_BAND_M = 0.3  # no alerts from cells this close to an inner wall face
+#: a cell's surface moved by more than this since first seen in the session counts in the
+#: gain area (the density's systematic uncertainty scales with it; ~2 sigma of a fused height)
+GAIN_AREA_MIN_M = 0.02
 ADVICE_TOO_THICK = 3  # current loose layer thicker than the maximum and not yet packed to target
 ADVICE_LABELS = {ADVICE_NONE: "no data", ADVICE_DONE: "done", ADVICE_NEEDS_PASSES: "needs passes",
                  ADVICE_TOO_THICK: "layer too thick"}
@@ -655,8 +658,8 @@ class CompactionState:
     (TI_SEEN, TI_DONE, TI_NEEDS, TI_THICK, TI_CUR_N, TI_CUR_PASSES, TI_TH_N, TI_LI_MAX, TI_AL_N, TI_AL_U,
      TI_AL_V, TI_STALE_LAST, TI_FRESH_START) = range(13)
     N_TILE_INT = 13
-    TF_TH_SUM, TF_LOOSE, TF_AL_MAX, TF_GAIN = range(4)
-    N_TILE_FLOAT = 4
+    TF_TH_SUM, TF_LOOSE, TF_AL_MAX, TF_GAIN, TF_GAIN_AREA = range(5)
+    N_TILE_FLOAT = 5
     LAYER_NAMES = ("layer_thickness_m", "settlement_m", "layer_passes", "advice", "layer_index", "last_pass_ns")
 
     def _refresh(self) -> None:
@@ -733,6 +736,8 @@ class CompactionState:
         gain = self.height[c].astype(np.float64) - self.session_base[c]
         ok = ins & np.isfinite(gain) & ~self._band_col[iv]
         F[self.TF_GAIN] = np.where(ok, gain, 0.0)
+        with np.errstate(invalid="ignore"):
+            F[self.TF_GAIN_AREA] = ok & (np.abs(gain) > GAIN_AREA_MIN_M)
         sf = np.add.reduceat(F, starts, axis=1)
         sf[self.TF_AL_MAX] = np.maximum.reduceat(F[self.TF_AL_MAX], starts)
         self._tile_f[:, tiles] = sf
@@ -846,6 +851,16 @@ class CompactionState:
             b = gain[:, band]
             gain[:, band] = np.where(np.isfinite(b) & np.isfinite(mean)[:, None], mean[:, None], b)
         return float(np.nansum(gain) * self.grid.cell_area_m2)
+
+    def gain_area_m2(self) -> float:
+        """Area (m²) whose mapped surface moved by more than ``GAIN_AREA_MIN_M`` since first seen
+        in the session (inside the walls, off the wall band): where the map's height error at
+        the session's start and now need not cancel in the volume gain (full pass)."""
+        ok = self._inside & np.isfinite(self.session_base) & np.isfinite(self.height)
+        ok &= ~self._band_col[np.arange(self.grid.nu * self.grid.nv) % self.grid.nv]
+        with np.errstate(invalid="ignore"):
+            moved = ok & (np.abs(self.height.astype(np.float64) - self.session_base) > GAIN_AREA_MIN_M)
+        return float(np.count_nonzero(moved)) * self.grid.cell_area_m2
 
     def _volume_gain_kept(self) -> float:
         """:meth:`volume_gain_m3` from the per-tile and per-row sums."""
@@ -996,6 +1011,7 @@ class CompactionState:
             "mean_th": float(tf[self.TF_TH_SUM].sum() / n_th) if n_th else None,
             "layers_max": int(ti[self.TI_LI_MAX].max()) if n_seen else 0,
             "volume_gain_m3": self._volume_gain_kept(),
+            "gain_area_m2": float(tf[self.TF_GAIN_AREA].sum()) * self.grid.cell_area_m2,
             "loose_volume_m3": (float(tf[self.TF_LOOSE].sum()) + self._loose_closed_session)
             * self.grid.cell_area_m2 * self._band_scale,
             "most_in_need": self._most_in_need_from(*self._blk_sum, self._blk, 5),
@@ -1016,7 +1032,8 @@ class CompactionState:
             "cur_n": int(cur.size), "cur_passes": int(cur.sum()),
             "mean_th": float(np.nanmean(th)) if th.size and np.isfinite(th).any() else None,
             "layers_max": int(self.layer_index.max()) if n_seen else 0,
-            "volume_gain_m3": self.volume_gain_m3(), "loose_volume_m3": self.loose_volume_m3(),
+            "volume_gain_m3": self.volume_gain_m3(), "gain_area_m2": self.gain_area_m2(),
+            "loose_volume_m3": self.loose_volume_m3(),
             "most_in_need": self.most_in_need(), "alerts": self.alerts(t_ns),
         }
         return self._summary_dict(fig)
@@ -1038,6 +1055,7 @@ class CompactionState:
             "mean_layer_thickness_m": f["mean_th"],
             "layers_max": f["layers_max"],
             "volume_gain_m3": f["volume_gain_m3"],
+            "gain_area_m2": f["gain_area_m2"],
             "loose_volume_m3": f["loose_volume_m3"],
             "packing_s": self.packing_s,
             "most_in_need": f["most_in_need"],

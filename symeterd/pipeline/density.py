@@ -115,7 +115,8 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
                     elapsed_s: float, tractor_kg: float, mean_layer_m: float | None, mean_height_m: float | None,
                     solids_density_kg_m3: float = 1500.0, model: dict | None = None,
                     packed_unseen_m2: float | None = None, final_max_unseen_m2: float = 2.0,
-                    packed_never_seen_m2: float | None = None) -> dict:
+                    packed_never_seen_m2: float | None = None, gain_area_m2: float | None = None,
+                    height_sys_m: float = 0.0) -> dict:
     """Per-session figures (JSON-ready; None where an input is missing).
 
     * ``packing_h_per_t``: packing time (tractor moving on the silo) per fresh tonne delivered;
@@ -127,7 +128,12 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
       ``final_max_unseen_m2`` (or is unknown): the measured density is then a provisional
       figure, and final once the driver has let the lidar see the packed surface again;
     * ``packed_never_seen_m2``: area packed this session that the map has never seen (its
-      sinking is missing from the gain whatever the driver does; reported, not in the flag).
+      sinking is missing from the gain whatever the driver does; reported, not in the flag);
+    * ``volume_gain_std_m3`` = ``height_sys_m`` × ``gain_area_m2``: the gain's uncertainty from
+      the map's systematic height error, which cancels where the surface did not move but not
+      on the area that did (there the start and end surfaces were seen from other ranges);
+      ``bulk_density_std_kg_m3`` = ρ · σ_ΔV / ΔV (first order) and ``density_std_pct``. One
+      load on a few hundred m² reads tens of % uncertain; a day's loads a few %.
     """
     t = loads_kg / 1000.0
     rate_t_h = t / (elapsed_s / 3600.0) if elapsed_s > 0 and t > 0 else None
@@ -148,7 +154,14 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
         "packed_unseen_m2": packed_unseen_m2,
         "density_provisional": packed_unseen_m2 is None or packed_unseen_m2 > final_max_unseen_m2,
         "packed_never_seen_m2": packed_never_seen_m2,
+        "volume_gain_std_m3": None, "bulk_density_std_kg_m3": None, "density_std_pct": None,
     }
+    if gain_area_m2 is not None and height_sys_m > 0:
+        s = height_sys_m * gain_area_m2
+        out["volume_gain_std_m3"] = s
+        if bulk is not None and volume_gain_m3 > 0:
+            out["density_std_pct"] = 100.0 * s / volume_gain_m3
+            out["bulk_density_std_kg_m3"] = bulk * s / volume_gain_m3
     if model is not None and pf is not None:
         out["model_dm_density_kg_m3"] = model_density(pf, mean_height_m or 0.0, model["a"], model["b"], model["c"])
     return out

@@ -89,3 +89,15 @@ def test_density_is_provisional_while_packed_cells_are_unseen():
     assert g["density_provisional"] is False
     assert g["bulk_density_kg_m3"] == f["bulk_density_kg_m3"]  # the flag qualifies the figure, it does not change it
     assert d.session_figures(**kw)["density_provisional"] is True  # unknown area: not final
+
+
+def test_density_uncertainty_from_the_moved_area_by_hand():
+    """1 cm of systematic height error over the 300 m² whose surface moved: ±3 m³ on a 45 m³
+    gain, ±6.7 % of the density; no moved area given: no uncertainty claimed."""
+    kw = dict(loads_kg=30_000.0, volume_gain_m3=45.0, dm_fraction=0.35, packing_s=1800.0, elapsed_s=3600.0,
+              tractor_kg=12_000.0, mean_layer_m=0.15, mean_height_m=2.0)
+    f = d.session_figures(**kw, gain_area_m2=300.0, height_sys_m=0.01)
+    assert f["volume_gain_std_m3"] == pytest.approx(3.0)
+    assert f["density_std_pct"] == pytest.approx(100.0 * 3.0 / 45.0)
+    assert f["bulk_density_std_kg_m3"] == pytest.approx(666.6667 * 3.0 / 45.0, rel=1e-6)
+    assert d.session_figures(**kw)["bulk_density_std_kg_m3"] is None
