@@ -429,7 +429,10 @@ def score(sim, snap, surf_t, surf, loads_kg, truth_gain_m3, fig, puts, pubs, obs
         "map_error_now_on_those_m": r(lay["no_layer_err"], 4),
         "layer_cells_strip": lay["n_strip"], "layer_cells_scored": lay["n"], "layer_cells_all_seen": lay["n_all"],
         "loads_t": round(loads_kg / 1000.0, 3), "measured_density_kg_m3": r(meas_rho, 1),
-        "truth_density_kg_m3": r(true_rho, 1), "volume_gain_m3": r(gain, 3), "truth_gain_m3": r(truth_gain_m3, 3),
+        "truth_density_kg_m3": r(true_rho, 1),
+        "density_std_pct": r(fig.get("density_std_pct"), 2),  # the product's stated uncertainty
+        "gain_area_m2": r((snap.compaction or {}).get("gain_area_m2"), 1),
+        "volume_gain_m3": r(gain, 3), "truth_gain_m3": r(truth_gain_m3, 3),
         "coverage_target": r((snap.compaction or {}).get("coverage_target"), 4),
         "max_passes_truth": int(truth_p.max()), "max_passes_measured": int(meas_p.max()),
         "poses_mapped": len(puts), "update_latency_poses": len(lats),
