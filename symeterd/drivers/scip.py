@@ -18,6 +18,7 @@ Wire facts are in ``../shared/PROTOCOLS.md`` §1; section numbers below refer to
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
@@ -132,18 +133,27 @@ def decode_array(chars: bytes, width: int) -> np.ndarray:
     ``chars`` is the data of a block with every line's sum already removed, joined, so
     values that straddle two lines (§1.4) decode correctly.
     """
-    a = np.frombuffer(chars, dtype=np.uint8)
-    if a.size % width:
-        raise ScipError(f"{a.size} data characters is not a multiple of {width}")
-    d = a - np.uint8(SUM_BASE)  # uint8 arithmetic wraps: bytes below 0x30 become >= 0xD0
-    if d.size and d.max() > 63:
+    if not isinstance(chars, (bytes, bytearray)):
+        chars = bytes(chars)
+    if len(chars) % width:
+        raise ScipError(f"{len(chars)} data characters is not a multiple of {width}")
+    if chars.translate(None, _DATA_CHARS):  # what is left after deleting every valid character
         raise ScipError("data contains bytes outside the SCIP character range 0x30..0x6F")
-    d = d.reshape(-1, width)
-    out = d[:, 0].astype(np.int64)
-    for k in range(1, width):  # Horner over the columns: a few whole-array ops per scan
-        out <<= 6
-        out |= d[:, k]
-    return out
+    # bytes.translate subtracts the 0x30 offset at C speed; one integer product per group
+    # (its 6-bit digits times 64^k) is the whole Horner sum in one numpy call
+    d = np.frombuffer(chars.translate(_MINUS_BASE), dtype=np.uint8).reshape(-1, width)
+    return d @ _digit_weights(width)
+
+
+_DATA_CHARS = bytes(range(SUM_BASE, SUM_BASE + 64))
+_MINUS_BASE = bytes((b - SUM_BASE) & 0xFF for b in range(256))
+
+
+@functools.lru_cache(maxsize=8)
+def _digit_weights(width: int) -> np.ndarray:
+    w = np.int64(1) << _shifts(width)
+    w.flags.writeable = False
+    return w
 
 
 # --------------------------------------------------------------------------------------
@@ -340,6 +350,8 @@ class ScipReply:
     status: str
     data: tuple[bytes, ...]
     raw: bytes  # the block as received, incl. its final empty line
+    #: ``b"".join(data[1:])`` when the reader already built it (scan blocks), for decode_scan
+    values_chars: bytes | None = field(default=None, repr=False)
 
     @property
     def command(self) -> Command | None:
@@ -384,9 +396,14 @@ class ScipReader:
         if last >= 0:  # every complete line at once: one split instead of a find + copy per line
             lines = bytes(buf[:last]).split(b"\n")
             del buf[:last + 1]
-            on_line = self._on_line
-            for line in lines:
-                on_line(line, out)
+            # whole blocks at once: the runs of lines between empty lines (one C-level scan
+            # for the empty ones instead of a method call per line)
+            a = 0
+            for e in [i for i, line in enumerate(lines) if not line]:
+                self._on_lines(lines[a:e], True, out)
+                a = e + 1
+            if a < len(lines):
+                self._on_lines(lines[a:], False, out)
         if len(buf) > MAX_LINE_BYTES:
             # no LF in sight: this cannot be SCIP; discard and wait for the next boundary
             self.oversize += 1
@@ -395,23 +412,23 @@ class ScipReader:
             self._skipping = True
         return out
 
-    def _on_line(self, line: bytes, out: list[ScipReply]) -> None:
-        if not line:
-            if self._skipping:
-                self._skipping = False
-            elif self._lines:
-                reply = self._finish(self._lines)
+    def _on_lines(self, run: list[bytes], ended: bool, out: list[ScipReply]) -> None:
+        """Non-empty lines ``run``, followed by an empty line when ``ended`` (a block's end)."""
+        if not self._skipping:
+            lines = self._lines + run if self._lines else run
+            if len(lines) > MAX_BLOCK_LINES:
+                self.malformed += 1
+                self._skipping = True  # drop the rest of it up to the next empty line
+                lines = []
+            elif ended and lines:
+                reply = self._finish(lines)
                 if reply is not None:
                     out.append(reply)
+                lines = []
+            self._lines = lines
+        if ended:
+            self._skipping = False
             self._lines = []
-            return
-        if self._skipping:
-            return
-        self._lines.append(line)
-        if len(self._lines) > MAX_BLOCK_LINES:
-            self.malformed += 1
-            self._lines = []
-            self._skipping = True
 
     def _finish(self, lines: list[bytes]) -> ScipReply | None:
         if len(lines) < 2 or len(lines[1]) != 3:
@@ -427,6 +444,7 @@ class ScipReader:
         cmd = find_command(lines[0])
         kv = cmd is not None and cmd.name in KV_COMMANDS
         data = []
+        values = None
         if kv:
             for line in lines[2:]:
                 payload = verify_line(line, kv=True)
@@ -435,27 +453,50 @@ class ScipReader:
                     return None
                 data.append(payload)
         elif len(lines) > 2:
-            if not _sums_ok(lines[2:]):
+            ok, values = _check_sums(lines[2:])
+            if not ok:
                 self.bad_checksum += 1
                 return None
             data = [line[:-1] for line in lines[2:]]
         self.blocks += 1
         raw = b"\n".join(lines) + b"\n\n"
-        return ScipReply(lines[0], status.decode("ascii"), tuple(data), raw)
+        return ScipReply(lines[0], status.decode("ascii"), tuple(data), raw, values)
 
 
 def _sums_ok(lines: list[bytes]) -> bool:
     """Every line's last byte is the sum of the others (:func:`verify_line`, ``kv=False``),
-    checked over all lines of a block at once: one join and one segmented sum instead of a
-    Python ``sum`` per line (~50 lines per scan block)."""
+    checked over all lines of a block at once instead of a Python ``sum`` per line (~50 lines
+    per scan block)."""
+    return _check_sums(lines)[0]
+
+
+def _check_sums(lines: list[bytes]) -> tuple[bool, bytes | None]:
+    """(:func:`_sums_ok`, the payloads of ``lines[1:]`` joined or None when not built).
+
+    Scan blocks are full lines of 64 characters + sum between a short first and last line
+    (§1.4): the full ones are checked as one (lines, 65) array, which also gives their joined
+    payloads with one copy; any other layout by a segmented sum over the joined lines."""
+    full = lines[1:-1]
+    if full and set(map(len, full)) == _FULL_LINE:
+        j = b"".join(full)
+        m = np.frombuffer(j, dtype=np.uint8).reshape(-1, LINE_PAYLOAD + 1)
+        # uint8 sums wrap modulo 256, which keeps the low 6 bits the sum character needs
+        s = m[:, :LINE_PAYLOAD].sum(axis=1, dtype=np.uint8).tobytes().translate(_SUM_CHAR)
+        if s != j[LINE_PAYLOAD::LINE_PAYLOAD + 1] or verify_line(lines[0]) is None or verify_line(lines[-1]) is None:
+            return False, None
+        return True, m[:, :LINE_PAYLOAD].tobytes() + lines[-1][:-1]
     lens = np.fromiter(map(len, lines), dtype=np.int64, count=len(lines))
     if lens.min() < 2:
-        return False
+        return False, None
     a = np.frombuffer(b"".join(lines), dtype=np.uint8)
     ends = np.cumsum(lens)
     last = a[ends - 1].astype(np.int64)
     total = np.add.reduceat(a, ends - lens, dtype=np.int64)  # a line's bytes incl. its sum
-    return bool(np.array_equal(((total - last) & 0x3F) + SUM_BASE, last))
+    return bool(np.array_equal(((total - last) & 0x3F) + SUM_BASE, last)), None
+
+
+_FULL_LINE = {LINE_PAYLOAD + 1}
+_SUM_CHAR = bytes((b & 0x3F) + SUM_BASE for b in range(256))  # byte sum mod 256 -> its sum character
 
 
 # --------------------------------------------------------------------------------------
@@ -488,7 +529,8 @@ def decode_scan(reply: ScipReply) -> ScanData:
     if not reply.data or len(reply.data[0]) != 4:
         raise ScipError(f"{cmd.name} block without a 4-char timestamp line")
     width, has_intensity = DATA_ENCODING[cmd.name]
-    values = decode_array(b"".join(reply.data[1:]), width)
+    chars = reply.values_chars if reply.values_chars is not None else b"".join(reply.data[1:])
+    values = decode_array(chars, width)
     intensity = None
     if has_intensity:
         if values.size % 2:

@@ -271,15 +271,20 @@ def scans_to_points(
         r[k] = scans[i].range_m
     t0 = np.array([scans[i].t_ns for i in todo], dtype=np.int64)
     bdt = np.array([scans[i].beam_dt_ns for i in todo], dtype=np.float64)
+    finite = np.isfinite(r)
     with np.errstate(invalid="ignore"):
-        keep = np.isfinite(r) & (r >= min_range_m) & (r <= max_range_m)
+        keep = finite & (r >= min_range_m)
+        keep &= r <= max_range_m
     n_dust = np.zeros(S, dtype=np.int64)
     if dust_jump_m > 0 and n >= 3:
         f = np.full((S, n + 2), np.inf)
-        np.copyto(f[:, 1:-1], r, where=np.isfinite(r))
+        np.copyto(f[:, 1:-1], r, where=finite)
         c = f[:, 1:-1]
+        # a kept return is finite, so "nearer than both neighbours" needs no test of c itself
         with np.errstate(invalid="ignore"):
-            dust = (c < np.inf) & (f[:, :-2] - c > dust_jump_m) & (f[:, 2:] - c > dust_jump_m) & keep
+            dust = np.subtract(f[:, :-2], c) > dust_jump_m
+            dust &= np.subtract(f[:, 2:], c) > dust_jump_m
+            dust &= keep
         n_dust = np.count_nonzero(dust, axis=1)
         keep &= ~dust
     n_keep = np.count_nonzero(keep, axis=1)
@@ -289,10 +294,12 @@ def scans_to_points(
     if not has.any():
         return out
     live = np.flatnonzero(has)
-    keep, n_keep, t0, bdt, n_dust = keep[live], n_keep[live], t0[live], bdt[live], n_dust[live]
+    all_live = live.size == S
+    if not all_live:
+        keep, r, t0, bdt, n_dust = keep[live], r[live], t0[live], bdt[live], n_dust[live]
     S = live.size
     sid, idx = np.nonzero(keep)  # row-major: per scan, beams in order
-    rr = r[live][sid, idx]
+    rr = r[keep]
     lo = np.argmax(keep, axis=1)
     hi = n - 1 - np.argmax(keep[:, ::-1], axis=1)
     # knots of each scan as in _sample_knots: lo, lo + KNOT_BEAMS, ... (< hi), then hi
@@ -307,11 +314,17 @@ def scans_to_points(
     R_VL, t_L = _mount_transform(mount)
     dT = _beam_dirs_t(R_VL.tobytes(), n, s0.angle0_rad, s0.angle_step_rad)
     dx, dy, dz = dT[0][idx], dT[1][idx], dT[2][idx]
-    vx, vy, vz = t_L[0] + rr * dx, t_L[1] + rr * dy, t_L[2] + rr * dz
+    vx, vy, vz = rr * dx, rr * dy, rr * dz
+    vx += t_L[0]
+    vy += t_L[1]
+    vz += t_L[2]
     n_body = np.zeros(S, dtype=np.int64)
     if body is not None and body.half_width_m > 0:
-        on_body = ((vx >= body.x_min_m) & (vx <= body.x_max_m) & (np.abs(vy) <= body.half_width_m)
-                   & (vz >= body.z_min_m) & (vz <= body.z_max_m))
+        on_body = vx >= body.x_min_m
+        on_body &= vx <= body.x_max_m
+        on_body &= np.abs(vy) <= body.half_width_m
+        on_body &= vz >= body.z_min_m
+        on_body &= vz <= body.z_max_m
         if on_body.any():
             n_body = np.bincount(sid[on_body], minlength=S)
             k = ~on_body
@@ -323,39 +336,61 @@ def scans_to_points(
     # knot table as rows: position 0-2, rotation 3-11 (row-major), up std 12, roll/pitch std 13-14
     DT = np.concatenate([smp.position_m.T, smp.rotation.reshape(-1, 9).T, smp.pos_std_m[:, 2:3].T,
                          smp.att_std_rad[:, 0:2].T])
-    m_p = m[sid]
-    single = m_p == 1
-    lo_p = lo[sid]
-    off_p = off[sid]
-    j = np.minimum((idx - lo_p) // KNOT_BEAMS, np.maximum(m_p - 2, 0)) + off_p
-    j1 = np.minimum(j + 1, kb.size - 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        fr = np.where(single, 0.0, (idx - kb[j]) / (kb[j1] - kb[j]))
-    # knot-to-next-knot steps once per knot, not per point (the same differences, so the same
-    # result as a + f (b - a) per point); a zero step after the last knot
-    step = np.zeros_like(DT)
-    np.subtract(DT[:, 1:], DT[:, :-1], out=step[:, :-1])
+    # a beam's pose is knot j's plus (beam − knot beam) times the knot's slope to knot j + 1
+    # (as scan_to_points' a + f (b − a), to rounding); the last knot of a scan has slope 0,
+    # so a one-knot scan (its beam is that knot) gets that knot's pose exactly
+    K = kb.size
+    last = off + m - 1
+    span = np.ones(K)
+    np.subtract(kb[1:], kb[:-1], out=span[:-1], casting="unsafe")
+    span[last] = 1.0
+    slope = np.zeros_like(DT)
+    np.subtract(DT[:, 1:], DT[:, :-1], out=slope[:, :-1])
+    slope /= span
+    slope[:, last] = 0.0
+    j = idx - lo[sid]
+    j //= KNOT_BEAMS
+    j = np.minimum(j, np.maximum(m - 2, 0)[sid])
+    j += off[sid]
+    u = (idx - kb[j]).astype(np.float64)
     V = np.take(DT, j, axis=1)
-    V += fr * np.take(step, j, axis=1)
-    if single.any():
-        V[:, single] = DT[:, j[single]]  # one knot: that pose for every beam (exact, as scan_to_points)
+    W = np.take(slope, j, axis=1)
+    W *= u
+    V += W
     R00, R01, R02, R10, R11, R12, R20, R21, R22 = V[3:12]
-    lx = R00 * vx + R01 * vy + R02 * vz  # s = R_SV p_V
-    ly = R10 * vx + R11 * vy + R12 * vz
-    lz = R20 * vx + R21 * vy + R22 * vz
+    lx = R00 * vx  # s = R_SV p_V
+    lx += R01 * vy
+    lx += R02 * vz
+    ly = R10 * vx
+    ly += R11 * vy
+    ly += R12 * vz
+    lz = R20 * vx
+    lz += R21 * vy
+    lz += R22 * vz
     xyz = np.empty((rr.size, 3))
     np.add(V[0], lx, out=xyz[:, 0])
     np.add(V[1], ly, out=xyz[:, 1])
     np.add(V[2], lz, out=xyz[:, 2])
-    d_z = R20 * dx + R21 * dy + R22 * dz
-    sig_r = noise.std(rr)
-    var_pose = V[12] ** 2
-    var_pose = var_pose + (V[13] * (R00 * ly - R10 * lx)) ** 2
-    var_pose = var_pose + (V[14] * (R01 * ly - R11 * lx)) ** 2
-    var = (sig_r * d_z) ** 2 + var_pose
-    t = t0[sid] + np.round(bdt[sid] * idx).astype(np.int64)
-    pos_up = V[12]
-    att_max = np.maximum(V[13], V[14])
+    d_z = R20 * dx
+    d_z += R21 * dy
+    d_z += R22 * dz
+    d_z *= noise.std(rr)
+    var_pose = np.square(V[12])
+    g = R00 * ly
+    g -= R10 * lx
+    g *= V[13]
+    var_pose += np.square(g, out=g)
+    g = R01 * ly
+    g -= R11 * lx
+    g *= V[14]
+    var_pose += np.square(g, out=g)
+    var = np.square(d_z, out=d_z)
+    var += var_pose
+    if np.all(bdt == bdt[0]):  # one beam period: each beam's time offset once, not per point
+        t = _beam_offsets_ns(float(bdt[0]), n)[idx]
+        t += t0[sid]
+    else:
+        t = t0[sid] + np.round(bdt[sid] * idx).astype(np.int64)
     cnt = np.bincount(sid, minlength=S)
     ends = np.cumsum(cnt)
     starts = ends - cnt
@@ -363,20 +398,28 @@ def scans_to_points(
     up = np.zeros(S)
     att = np.zeros(S)
     if nz.any():
-        up[nz] = np.maximum.reduceat(pos_up, starts[nz])
-        att[nz] = np.maximum.reduceat(att_max, starts[nz])
-    for k in range(S):
-        i = todo[int(live[k])]
-        if not ok_scan[k]:
+        up[nz] = np.maximum.reduceat(V[12], starts[nz])
+        att[nz] = np.maximum.reduceat(np.maximum(V[13], V[14]), starts[nz])
+    todo_live = [todo[k] for k in live.tolist()]
+    for i, ok, c_, a_, b_, u_, at_, nd, nb in zip(todo_live, ok_scan.tolist(), cnt.tolist(), starts.tolist(),
+                                                ends.tolist(), up.tolist(), att.tolist(), n_dust.tolist(),
+                                                n_body.tolist()):
+        if not ok:
             out[i] = None  # a gap in the history inside the scan
-        elif not cnt[k]:
-            out[i] = Points(np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64), n_dust=int(n_dust[k]),
-                            n_body=int(n_body[k]))
+        elif not c_:
+            out[i] = Points(np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64), n_dust=nd, n_body=nb)
         else:
-            a_, b_ = int(starts[k]), int(ends[k])
-            out[i] = Points(xyz[a_:b_], var[a_:b_], t[a_:b_], var_pose=var_pose[a_:b_], pose_std_up_m=float(up[k]),
-                            pose_att_std_rad=float(att[k]), n_dust=int(n_dust[k]), n_body=int(n_body[k]))
+            out[i] = Points(xyz[a_:b_], var[a_:b_], t[a_:b_], var_pose=var_pose[a_:b_], pose_std_up_m=u_,
+                            pose_att_std_rad=at_, n_dust=nd, n_body=nb)
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _beam_offsets_ns(beam_dt_ns: float, n: int) -> np.ndarray:
+    """Time of each beam after the first, rounded to ns as :func:`scan_to_points` does."""
+    o = np.round(beam_dt_ns * np.arange(n)).astype(np.int64)
+    o.flags.writeable = False
+    return o
 
 
 def naive_scan_to_points(scan: LidarScan, pose_position_m: np.ndarray, pose_rotation: np.ndarray, mount: MountConfig,
