@@ -344,17 +344,24 @@ def scans_to_points(
     span = np.ones(K)
     np.subtract(kb[1:], kb[:-1], out=span[:-1], casting="unsafe")
     span[last] = 1.0
-    slope = np.zeros_like(DT)
+    C = DT.shape[0]
+    table = np.zeros((2 * C + 1, K))  # [knot values; slopes; knot beam]: one gather for all
+    table[:C] = DT
+    table[2 * C] = kb
+    slope = table[C:2 * C]
     np.subtract(DT[:, 1:], DT[:, :-1], out=slope[:, :-1])
     slope /= span
     slope[:, last] = 0.0
-    j = idx - lo[sid]
+    # points are in scan order and beams ascending, so a scan's (or a knot's) points are one
+    # run: per-scan and per-knot values spread by np.repeat, several times faster than a gather
+    cnt = np.bincount(sid, minlength=S)
+    j = idx - np.repeat(lo, cnt)
     j //= KNOT_BEAMS
-    j = np.minimum(j, np.maximum(m - 2, 0)[sid])
-    j += off[sid]
-    u = (idx - kb[j]).astype(np.float64)
-    V = np.take(DT, j, axis=1)
-    W = np.take(slope, j, axis=1)
+    np.minimum(j, np.repeat(np.maximum(m - 2, 0), cnt), out=j)
+    j += np.repeat(off, cnt)
+    VW = np.repeat(table, np.bincount(j, minlength=K), axis=1)
+    V, W = VW[:C], VW[C:2 * C]
+    u = np.subtract(idx, VW[2 * C])
     W *= u
     V += W
     R00, R01, R02, R10, R11, R12, R20, R21, R22 = V[3:12]
@@ -388,10 +395,9 @@ def scans_to_points(
     var += var_pose
     if np.all(bdt == bdt[0]):  # one beam period: each beam's time offset once, not per point
         t = _beam_offsets_ns(float(bdt[0]), n)[idx]
-        t += t0[sid]
+        t += np.repeat(t0, cnt)
     else:
-        t = t0[sid] + np.round(bdt[sid] * idx).astype(np.int64)
-    cnt = np.bincount(sid, minlength=S)
+        t = np.repeat(t0, cnt) + np.round(np.repeat(bdt, cnt) * idx).astype(np.int64)
     ends = np.cumsum(cnt)
     starts = ends - cnt
     nz = cnt > 0
