@@ -296,10 +296,13 @@ def scans_to_points(
     live = np.flatnonzero(has)
     all_live = live.size == S
     if not all_live:
-        keep, r, t0, bdt, n_dust = keep[live], r[live], t0[live], bdt[live], n_dust[live]
+        keep, r, t0, bdt, n_dust, n_keep = keep[live], r[live], t0[live], bdt[live], n_dust[live], n_keep[live]
     S = live.size
-    sid, idx = np.nonzero(keep)  # row-major: per scan, beams in order
-    rr = r[keep]
+    # row-major: per scan, beams in order (np.nonzero of a 2-D mask is several times slower)
+    flat = np.flatnonzero(keep)
+    rr = r.reshape(-1)[flat]
+    sid = np.repeat(np.arange(S), n_keep)
+    idx = flat - np.repeat(np.arange(0, S * n, n), n_keep)
     lo = np.argmax(keep, axis=1)
     hi = n - 1 - np.argmax(keep[:, ::-1], axis=1)
     # knots of each scan as in _sample_knots: lo, lo + KNOT_BEAMS, ... (< hi), then hi
