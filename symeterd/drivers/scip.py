@@ -139,10 +139,14 @@ def decode_array(chars: bytes, width: int) -> np.ndarray:
         raise ScipError(f"{len(chars)} data characters is not a multiple of {width}")
     if chars.translate(None, _DATA_CHARS):  # what is left after deleting every valid character
         raise ScipError("data contains bytes outside the SCIP character range 0x30..0x6F")
-    # bytes.translate subtracts the 0x30 offset at C speed; one integer product per group
-    # (its 6-bit digits times 64^k) is the whole Horner sum in one numpy call
+    # bytes.translate subtracts the 0x30 offset at C speed; the Horner sum is one product of
+    # the 6-bit digits with 64^k. Up to 4 characters (< 2^24) every product and partial sum is
+    # an integer that float32 holds exactly, so the (BLAS) float32 product is exact and fastest
     d = np.frombuffer(chars.translate(_MINUS_BASE), dtype=np.uint8).reshape(-1, width)
-    return d @ _digit_weights(width)
+    w = _digit_weights(width)
+    if width <= 4:
+        return (d.astype(np.float32) @ w).astype(np.int64)
+    return d @ w
 
 
 _DATA_CHARS = bytes(range(SUM_BASE, SUM_BASE + 64))
@@ -152,6 +156,8 @@ _MINUS_BASE = bytes((b - SUM_BASE) & 0xFF for b in range(256))
 @functools.lru_cache(maxsize=8)
 def _digit_weights(width: int) -> np.ndarray:
     w = np.int64(1) << _shifts(width)
+    if width <= 4:
+        w = w.astype(np.float32)
     w.flags.writeable = False
     return w
 
