@@ -295,3 +295,69 @@ def test_batched_conversion_equals_scan_by_scan():
     assert kinds == {"none", 0, 1, 2, "dust", "body"}  # every path was taken
     other = next(i for i, s in enumerate(scans) if s.n_beams == 721)
     assert len(got[other]) > 0  # the other geometry was converted
+
+
+def test_recorded_scan_set_through_scip_equals_scan_by_scan():
+    """A recorded scan set of the simulator (a tractor driving and turning on the heap, its
+    truth poses with roll/pitch uncertainty) through the whole chain the mapper sees: SCIP
+    blocks fed in random chunks, decoded, converted per batch of 16. The ranges must come back
+    exactly as measured, and every batched point, time and variance must be what the per-scan
+    path gives to 1e-9 m (m²) — the batch's vectorisation must not change the numbers."""
+    from symeterd.config import Config
+    from symeterd.drivers import scip
+    from symeterd.sim.measurements import SimLidarScan
+    from symeterd.sim.scenario import Simulation
+    from symeterd.sim.sensors import LidarModel
+
+    cfg = Config()
+    sim = Simulation(cfg, 3, scenario="filling-day")
+    t_end = sim.t0_ns + 2_000_000_000
+    recorded = [m for m in sim.step_until(t_end) if isinstance(m, SimLidarScan)]
+    ts = np.arange(sim.t0_ns, t_end + 1, 10 * MS)
+    k = sim.tractor.kinematics(sim.sim_s(ts))
+    hist = PoseHistory()
+    for i, t in enumerate(ts):
+        s = (t - sim.t0_ns) * 1e-9
+        hist.add(Pose(int(t), k["pos_enu"][i], geo.matrix_to_quat(k["rot"][i]), k["vel_enu"][i],
+                      np.array([0.01, 0.01, 0.015 + 0.01 * s]), np.array([2e-3 * (1 + s), 3e-3, 5e-3]),
+                      FixType.RTK_FIXED))
+    assert len(recorded) >= 60
+    echo = scip.md(0, 1080).rstrip(b"\n")
+    stream = b"".join(scip.encode_scan_block(echo, i * 25, m.range_mm) for i, m in enumerate(recorded))
+    rng = np.random.default_rng(5)
+    reader, replies, pos = scip.ScipReader(), [], 0
+    while pos < len(stream):
+        step = int(rng.integers(1, 9000))
+        replies += reader.feed(stream[pos:pos + step])
+        pos += step
+    assert len(replies) == len(recorded) and reader.dropped == 0
+    beam_dt = LidarModel.SCAN_PERIOD_NS / LidarModel.STEPS_PER_REV
+    scans = []
+    for m, reply in zip(recorded, replies):
+        mm = scip.decode_scan(reply).ranges
+        np.testing.assert_array_equal(mm, m.range_mm)
+        r = mm.astype(np.float32) * np.float32(1e-3)
+        r[(mm < LidarModel.DMIN_MM) | (mm > 30000)] = np.nan
+        scans.append(LidarScan(int(m.t_ns), "lidar", 0, r, ANGLE0, STEP, beam_dt))
+    body = BodyMask.from_config(cfg.mapping)
+    mount = cfg.mounts.lidar
+    got = []
+    for i in range(0, len(scans), 16):
+        got += scans_to_points(scans[i:i + 16], hist, mount, 0.1, 30.0, body=body, dust_jump_m=cfg.mapping.dust_jump_m)
+    ref = [scan_to_points(s, hist, mount, 0.1, 30.0, body=body, dust_jump_m=cfg.mapping.dust_jump_m) for s in scans]
+    n_pts = 0
+    for a, b in zip(ref, got):
+        assert (a is None) == (b is None)
+        if a is None:
+            continue
+        assert (len(a), a.n_dust, a.n_body) == (len(b), b.n_dust, b.n_body)
+        n_pts += len(a)
+        np.testing.assert_array_equal(b.t_ns, a.t_ns)
+        np.testing.assert_allclose(b.xyz_site, a.xyz_site, rtol=0, atol=1e-9)
+        if len(a):
+            np.testing.assert_allclose(b.var_z, a.var_z, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(b.var_pose, a.var_pose, rtol=0, atol=1e-9)
+            assert b.pose_std_up_m == pytest.approx(a.pose_std_up_m, abs=1e-12)
+            assert b.pose_att_std_rad == pytest.approx(a.pose_att_std_rad, abs=1e-12)
+    assert n_pts > 20_000, n_pts
+    assert sum(p.n_dust for p in got if p) > 0  # the dust path was taken too

@@ -386,3 +386,42 @@ def test_block_sum_check_agrees_with_verify_line_line_by_line():
         block = b"MD0000108001000\n99b\n" + b"\n".join(lines) + b"\n\n"
         reader = scip.ScipReader()
         assert len(reader.feed(block)) == int(want) and reader.bad_checksum == int(not want)
+
+
+def test_block_sum_check_of_full_lines_agrees_with_verify_line():
+    """The array check of a scan block's full 64-character lines (§1.4) must say what
+    verify_line says of every line: one wrong sum anywhere (first, a full one, the last), a sum
+    off by 64, a full line one byte short or long, a line without payload; and the payload it
+    joins on the way must be the lines' data joined."""
+    rng = np.random.default_rng(11)
+    for case in range(600):
+        n_full = int(rng.integers(1, 20))
+        lines = [scip.with_sum(bytes(rng.integers(0x30, 0x70, 4, dtype=np.uint8)))]
+        lines += [scip.with_sum(bytes(rng.integers(0x30, 0x70, 64, dtype=np.uint8))) for _ in range(n_full)]
+        lines.append(scip.with_sum(bytes(rng.integers(0x30, 0x70, int(rng.integers(1, 65)), dtype=np.uint8))))
+        kind = case % 6
+        k = int(rng.integers(0, len(lines)))
+        line = lines[k]
+        if kind == 1:  # a wrong sum character, or the right one + 64 (same low 6 bits)
+            lines[k] = line[:-1] + bytes(((line[-1] + int(rng.integers(1, 64)) - 0x30) % 64 + 0x30 + 64 * (case % 12 == 1),))
+        elif kind == 2:  # one data byte changed: the sum no longer matches
+            i = int(rng.integers(0, len(line) - 1))
+            lines[k] = line[:i] + bytes(((line[i] - 0x30 + int(rng.integers(1, 64))) % 64 + 0x30,)) + line[i + 1:]
+        elif kind == 3 and 0 < k < len(lines) - 1:  # a full line a byte short, its sum still right
+            lines[k] = scip.with_sum(line[:63])
+        elif kind == 4 and 0 < k < len(lines) - 1:  # a byte long
+            lines[k] = scip.with_sum(line[:-1] + b"0")
+        elif kind == 5:
+            lines[-1] = b"0"  # no payload: a lone character is no line (verify_line: None)
+        want = all(scip.verify_line(line) is not None for line in lines)
+        ok, joined = scip._check_sums(lines)
+        assert ok == want == scip._sums_ok(lines)
+        if joined is not None:
+            assert joined == b"".join(line[:-1] for line in lines[1:])
+        block = b"MD0000108001000\n99b\n" + b"\n".join(lines) + b"\n\n"
+        reader = scip.ScipReader()
+        got = reader.feed(block)
+        assert len(got) == int(want) and reader.bad_checksum == int(not want)
+        if want:
+            assert got[0].data == tuple(line[:-1] for line in lines)
+    assert scip._check_sums([scip.with_sum(b"0000")] + [scip.with_sum(b"1" * 64)] * 3 + [scip.with_sum(b"22")])[1] is not None
