@@ -354,14 +354,21 @@ class ScipReply:
 
     echo: bytes
     status: str
-    data: tuple[bytes, ...]
     raw: bytes  # the block as received, incl. its final empty line
-    #: ``b"".join(data[1:])`` when the reader already built it (scan blocks), for decode_scan
+    #: ``b"".join(data[1:])`` and ``data[0]`` when the reader already built them (scan
+    #: blocks), so decode_scan needs no per-line payloads
     values_chars: bytes | None = field(default=None, repr=False)
+    first_chars: bytes | None = field(default=None, repr=False)
 
     @property
     def command(self) -> Command | None:
         return find_command(self.echo)
+
+    @functools.cached_property
+    def data(self) -> tuple[bytes, ...]:
+        """The payloads (sums removed) of the lines after the status line, built from ``raw``
+        when first asked for (the reader checked every sum already)."""
+        return tuple(line[:-1] for line in self.raw.split(LF)[2:-2])
 
 
 class ScipReader:
@@ -449,24 +456,20 @@ class ScipReader:
             return None
         cmd = find_command(lines[0])
         kv = cmd is not None and cmd.name in KV_COMMANDS
-        data = []
         values = None
         if kv:
             for line in lines[2:]:
-                payload = verify_line(line, kv=True)
-                if payload is None:
+                if verify_line(line, kv=True) is None:
                     self.bad_checksum += 1
                     return None
-                data.append(payload)
         elif len(lines) > 2:
             ok, values = _check_sums(lines[2:])
             if not ok:
                 self.bad_checksum += 1
                 return None
-            data = [line[:-1] for line in lines[2:]]
         self.blocks += 1
         raw = b"\n".join(lines) + b"\n\n"
-        return ScipReply(lines[0], status.decode("ascii"), tuple(data), raw, values)
+        return ScipReply(lines[0], status.decode("ascii"), raw, values, None if values is None else lines[2][:-1])
 
 
 def _sums_ok(lines: list[bytes]) -> bool:
@@ -532,10 +535,15 @@ def decode_scan(reply: ScipReply) -> ScanData:
     expected_status = STATUS_DATA if cmd.name.startswith("M") else STATUS_OK
     if reply.status != expected_status:
         raise ScipError(f"{cmd.name} block with status {reply.status}")
-    if not reply.data or len(reply.data[0]) != 4:
+    if reply.values_chars is not None:  # the reader's joined payloads (no per-line copies)
+        first, chars = reply.first_chars, reply.values_chars
+    elif reply.data:
+        first, chars = reply.data[0], b"".join(reply.data[1:])
+    else:
+        first = chars = b""
+    if len(first) != 4:
         raise ScipError(f"{cmd.name} block without a 4-char timestamp line")
     width, has_intensity = DATA_ENCODING[cmd.name]
-    chars = reply.values_chars if reply.values_chars is not None else b"".join(reply.data[1:])
     values = decode_array(chars, width)
     intensity = None
     if has_intensity:
@@ -543,7 +551,7 @@ def decode_scan(reply: ScipReply) -> ScanData:
             raise ScipError(f"{cmd.name} block with an odd number of values")
         values, intensity = values[0::2], values[1::2]
     remaining = cmd.params.get("count", 0)
-    return ScanData(cmd, remaining, decode_int(reply.data[0]), values, intensity)
+    return ScanData(cmd, remaining, decode_int(first), values, intensity)
 
 
 def expected_values(start: int, end: int, cluster: int) -> int:
