@@ -27,7 +27,9 @@ is then compared with the estimate, d = (m − h)/sqrt(P + σ_m²):
   whose estimate, updated since the cell was last seen, already stands off the cell's
   estimate by that step (beyond k σ). A moving lidar line sees each 5 cm cell in only one or
   two scans per pass; with neighbour support a new layer is learnt as a front at each cell's
-  first sight (the very first row needs two scans). A single outlier scan (all its cells depart
+  first sight; the very first row, seen in one scan, is re-learnt when a neighbour re-learns
+  the same step with its support in a later scan (support counts both ways: two cells, two
+  scans, one step — ``confirm_neighbours`` in the kernel). A single outlier scan (all its cells depart
   together, in the same scan) and isolated outlier points never touch the estimate; a real
   change is consistent across points, scans and neighbouring cells.
 * soft departure: k_soft < |d| ≤ k (``soft_k_sigma``, 2.5) with at least ``SOFT_SUPPORT`` (2)
