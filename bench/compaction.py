@@ -49,6 +49,9 @@ reverse*: to the end of the reverse leg it is on, or of the next one; at most
   first published snapshot that includes it; ``poses_mapped`` poses went to the mapper and
   ``update_latency_poses`` of them got a latency (the ones after the last publish get none).
 
+``--truth-pose tilt|up|tilt_up|all`` (diagnostic): the mapper gets the localizer's poses with
+those parts replaced by the simulator's truth — the density's error budget (docs/compaction.md).
+
 Last line of output: one JSON object.
 """
 
@@ -67,6 +70,7 @@ from pathlib import Path
 
 import numpy as np
 
+from symeterd import geo
 from symeterd.config import Config
 from symeterd.messages import FixType, Pose
 from symeterd.pipeline.compaction import ALERT_WALL_BAND_M, CompactionState, PassCounter
@@ -113,9 +117,42 @@ def bench_config(scenario: str, seed: int, overrides: dict | None = None) -> tup
     return cfg, [name for name, _, _ in cfg.lidars()]
 
 
+TRUTH_POSE_PARTS = ("none", "tilt", "up", "tilt_up", "all")
+
+
+def _truth_pose(p: Pose, truth, part: str, cache: dict) -> Pose:
+    """``p`` with parts replaced by the simulator's truth at its time (diagnostic, the error
+    budget of docs/compaction.md): ``tilt`` roll and pitch (the pose's heading kept), ``up`` the
+    height, ``all`` the whole pose. ``cache`` holds the truth's pose history (a copy, taken
+    again only when a pose is newer than it)."""
+    if part == "none" or not np.all(np.isfinite(p.position_m)):
+        return p
+    if "h" not in cache or cache["h"]["t_ns"].size == 0 or p.t_ns > cache["h"]["t_ns"][-1]:
+        cache["h"] = truth.pose_history()
+    h = cache["h"]
+    t = h["t_ns"]
+    if t.size < 2 or not t[0] <= p.t_ns <= t[-1]:
+        return p
+    i = int(np.clip(np.searchsorted(t, p.t_ns), 1, t.size - 1))
+    a = (p.t_ns - t[i - 1]) / (t[i] - t[i - 1])
+    pos = (1 - a) * h["pos_enu"][i - 1] + a * h["pos_enu"][i]
+    q0, q1 = h["quat_wxyz"][i - 1], h["quat_wxyz"][i]
+    q = (1 - a) * q0 + a * (q1 if np.dot(q0, q1) >= 0 else -q1)
+    q = q / np.linalg.norm(q)
+    if part == "all":
+        return dataclasses.replace(p, position_m=pos, quat_wxyz=q)
+    new_pos, new_q = np.array(p.position_m, dtype=float), p.quat_wxyz
+    if part in ("tilt", "tilt_up"):  # truth roll/pitch under the pose's own heading
+        roll, pitch, _ = geo.quat_to_euler(q)
+        new_q = geo.euler_to_quat(roll, pitch, geo.quat_to_euler(p.quat_wxyz)[2])
+    if part in ("up", "tilt_up"):
+        new_pos[2] = pos[2]
+    return dataclasses.replace(p, position_m=new_pos, quat_wxyz=new_q)
+
+
 async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int = 1, load_every_s: float = 10.0,
               data_dir: str | None = None, dump: str | None = None, overrides: dict | None = None,
-              survey_s: float = SURVEY_S, closing_reverse: bool = True) -> dict:
+              survey_s: float = SURVEY_S, closing_reverse: bool = True, truth_pose: str = "none") -> dict:
     from symeterd.daemon import Daemon
 
     cfg, names = bench_config(scenario, seed, overrides)
@@ -135,8 +172,12 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
     poses: list[Pose] = []
     heights: list[tuple[int, np.ndarray]] = []
     put0 = daemon.map_queue.put
+    sim_box: list = []  # the simulation, once made (for --truth-pose)
+    truth_cache: dict = {}
 
     def put(item):
+        if isinstance(item, Pose) and truth_pose != "none" and sim_box:
+            item = _truth_pose(item, sim_box[0].truth, truth_pose, truth_cache)
         if isinstance(item, Pose):
             puts.append((time.perf_counter(), int(item.t_ns)))
             if dump:
@@ -164,6 +205,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
     try:
         await _wait_streaming(daemon, clock)
         sim = Simulation(dcfg, seed=seed, t0_ns=clock.now_ns())
+        sim_box.append(sim)
         jobs0 = sim.spec.layers
         if survey_s > 0:  # no loads while surveying (they are re-timed at the session start)
             sim.spec = dataclasses.replace(sim.spec, layers=tuple(
@@ -517,6 +559,8 @@ def main() -> None:
     ap.add_argument("--dump", help="write poses, published heights and truth to this .npz (debugging)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config change for the run (repeatable), e.g. mapping.tyre_pass_var_m2=0")
+    ap.add_argument("--truth-pose", choices=TRUTH_POSE_PARTS, default="none",
+                    help="diagnostic: the mapper gets poses with these parts from the simulator's truth")
     args = ap.parse_args()
     ov: dict = {"localization": {"estimator": args.estimator}} if args.estimator else {}
     for item in args.set:
@@ -525,8 +569,10 @@ def main() -> None:
         ov.setdefault(sec, {})[name] = json.loads(val)
     ov = ov or None
     out = asyncio.run(run(args.seconds, args.scenario, args.seed, dump=args.dump, overrides=ov,
-                          survey_s=args.survey_s, closing_reverse=not args.no_closing_reverse))
+                          survey_s=args.survey_s, closing_reverse=not args.no_closing_reverse,
+                          truth_pose=args.truth_pose))
     out["estimator"] = args.estimator or Config().localization.estimator
+    out["truth_pose"] = args.truth_pose
     out["config_changes"] = args.set
     out["targets_met"] = targets_met(out)
     print(json.dumps(out))

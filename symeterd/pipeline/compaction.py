@@ -104,7 +104,21 @@ class PassCounter:
             [patch_length_m / 2, tractor.rear_tyre_width_m / 2], [patch_length_m / 2, tractor.rear_tyre_width_m / 2],
         ])
         self._half_track = max(tractor.front_track_m, tractor.rear_track_m) / 2
+        # the rear tyres' contact line: no length along the motion (a cell is crossed once;
+        # the sweep's sub-steps are half a cell), the tyre's width across
+        self._contact_half = np.array([[0.0, tractor.front_tyre_width_m / 2]] * 2 + [[0.0, tractor.rear_tyre_width_m / 2]] * 2)
         self.reset()
+
+    _FRONT, _REAR = (0, 1), (2, 3)  # indices of the front and rear tyres in ``_tyres``
+
+    def _ground_plane_z(self, cells: np.ndarray, origin: np.ndarray, quat: np.ndarray) -> np.ndarray:
+        """Height of the vehicle's ground plane (z = 0 in the vehicle frame) at cell centres."""
+        g = self.grid
+        iu, iv = np.divmod(cells, g.nv)
+        uv = np.stack([g.u0_m + (iu + 0.5) * g.cell_m, g.v0_m + (iv + 0.5) * g.cell_m], axis=-1)
+        xy = g.silo_to_site(uv)
+        n = geo.quat_to_matrix(quat)[:, 2]  # the vehicle's up axis in the site frame
+        return origin[2] - (n[0] * (xy[:, 0] - origin[0]) + n[1] * (xy[:, 1] - origin[1])) / n[2]
 
     def reset(self) -> None:
         """New session: no passes, forget the last pose."""
@@ -118,14 +132,31 @@ class PassCounter:
         self._last_heading = 0.0
         self.jumps = 0
         self.last_new_cells = np.zeros(0, dtype=np.int64)  # flat cells that got a pass in the last update
+        # cells the rear tyres' contact line crossed in the last update, and the height of the
+        # tractor's ground plane there (see :meth:`update`)
+        self.last_contact_cells = np.zeros(0, dtype=np.int64)
+        self.last_contact_z = np.zeros(0)
+        self.last_contact_front = np.zeros(0, dtype=bool)  # ... under a front tyre (the swinging axle)
         self.last_moved = False  # the last update was processed as motion
         self.heading_bias_rad = 0.0  # course over ground - pose heading (estimated, see _corrected)
         self.heading_bias_n = 0  # course measurements behind it
         self._cog_anchor: list | None = None  # chord start, previous xy and heading, ∫, path
 
     def update(self, pose: Pose) -> int:
-        """Process one pose; returns the number of cells that got a new pass."""
+        """Process one pose; returns the number of cells that got a new pass.
+
+        Also sets ``last_contact_cells`` / ``last_contact_z``: the cells whose centre a tyre's
+        contact line (its axle line across the tyre's width) crossed since the previous pose,
+        each once per crossing, and the height of the tractor's ground plane at their centres
+        (the plane through the pose's origin, the rear-axle centre on the ground, square to the
+        pose's up axis). The rear axle is rigid with the body, so that plane is where the rear
+        tyres stand: the packed surface under them. The front axle swings about its centre, which
+        is on the plane: a front tyre stands off it by the swing (``last_contact_front`` marks
+        those cells; the mapper gives them a larger variance)."""
         self.last_new_cells = np.zeros(0, dtype=np.int64)
+        self.last_contact_cells = np.zeros(0, dtype=np.int64)
+        self.last_contact_z = np.zeros(0)
+        self.last_contact_front = np.zeros(0, dtype=bool)
         self.last_moved = False
         p = np.asarray(pose.position_m, dtype=float)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(pose.quat_wxyz))):
@@ -161,6 +192,14 @@ class PassCounter:
         self.odometer_m += travel
         self.last_moved = True
         cells = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel)
+        q = np.asarray(pose.quat_wxyz, dtype=float)
+        rear = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel, self._REAR, self._contact_half[2:])
+        front = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel, self._FRONT, self._contact_half[:2])
+        front = np.setdiff1d(front, rear, assume_unique=True)
+        if rear.size or front.size:
+            self.last_contact_cells = np.concatenate([rear, front])
+            self.last_contact_z = self._ground_plane_z(self.last_contact_cells, p, q)
+            self.last_contact_front = np.concatenate([np.zeros(rear.size, bool), np.ones(front.size, bool)])
         self._last_xy, self._last_heading = xy, hd
         if cells.size == 0:
             return 0
@@ -225,12 +264,19 @@ class PassCounter:
         xy = a - np.array([cb * rl[0] - sb * rl[1], sb * rl[0] + cb * rl[1]])
         return xy, _wrap(hd + b)
 
-    def _swept_cells(self, xy0: np.ndarray, h0: float, xy1: np.ndarray, turn: float, travel: float) -> np.ndarray:
-        """Flat indices of cells whose centre lies under any tyre patch along the step."""
+    def _swept_cells(self, xy0: np.ndarray, h0: float, xy1: np.ndarray, turn: float, travel: float,
+                     tyres: tuple[int, ...] = (0, 1, 2, 3), half: np.ndarray | None = None) -> np.ndarray:
+        """Flat indices of cells whose centre lies under any of ``tyres``' patches (half
+        sizes ``half``, default the patches') along the step."""
         g = self.grid
         c = g.cell_m
+        half = self._half[list(tyres)] if half is None else half
         n_sub = max(1, int(math.ceil(travel / (0.5 * min(c, self.patch_length_m)))))
-        f = np.linspace(0.0, 1.0, n_sub + 1)
+        line = bool(np.all(half[:, 0] == 0))
+        # a patch: its positions at both ends and between; a line (no length): the middles of
+        # n_sub equal pieces of the step, each covering its piece (half-open, so consecutive
+        # steps and pieces do not both take a cell)
+        f = (np.arange(n_sub) + 0.5) / n_sub if line else np.linspace(0.0, 1.0, n_sub + 1)
         pos = xy0[None, :] + f[:, None] * (xy1 - xy0)[None, :]  # (S, 2) site
         hd = h0 + f * turn  # (S,)
         ch, sh = np.cos(hd), np.sin(hd)
@@ -242,8 +288,10 @@ class PassCounter:
         a = hd - g.yaw_rad  # patch heading in the silo frame
         ca, sa = np.cos(a), np.sin(a)
         out = []
-        for k in range(4):
-            ha, hb = self._half[k]
+        for j, k in enumerate(tyres):
+            ha, hb = half[j]
+            if line:
+                ha = 0.5 * travel / n_sub
             rad = math.hypot(ha, hb)
             lo = uv[:, k, :].min(axis=0) - rad
             hi = uv[:, k, :].max(axis=0) + rad
@@ -262,7 +310,12 @@ class PassCounter:
             dv = cv - uv[None, :, k, 1]
             along = du * ca + dv * sa
             across = -du * sa + dv * ca
-            hit = ((np.abs(along) <= ha) & (np.abs(across) <= hb)).any(axis=1)
+            if line:  # (-ha, ha] along the motion (reversing: the motion is -x)
+                along = along * (1.0 if (xy1 - xy0) @ np.array([ch[0], sh[0]]) >= 0 else -1.0)
+                in_along = (along > -ha) & (along <= ha)
+            else:
+                in_along = np.abs(along) <= ha
+            hit = (in_along & (np.abs(across) <= hb)).any(axis=1)
             if hit.any():
                 out.append((IU.ravel() * g.nv + IV.ravel())[hit])
         if not out:

@@ -209,6 +209,8 @@ class ElevationGrid:
         self.points_wall = 0
         self.points_pending = 0
         self.cells_relearnt = 0
+        self.contact_cells = 0  # tyre-contact heights fused (observe_contacts)
+        self.contact_steps = 0  # ... of which departed from the estimate beyond the gate (taken)
 
     @property
     def nbytes(self) -> int:
@@ -341,6 +343,45 @@ class ElevationGrid:
             return
         v = self._var[c]
         self._var[c] = np.where(np.isfinite(v), v + np.float32(var_add_m2), v)
+
+    def observe_contacts(self, cells: np.ndarray, z_m: np.ndarray, var_m2, t_ns: int) -> int:
+        """Heights measured by the tractor's tyres (flat cell indices, heights, variances:
+        one for all or one per cell): the surface they stand on just after their pass. One observation
+        per cell and crossing, fused like a scan's cell mean but without the change gate: the
+        tyre is on that surface, so a departure is a change taken at once (the pose's height
+        error, shared by the cells, is in ``var_m2``). A never-seen cell takes the height (the
+        lidar's blind zone, e.g. the foot of the ramp, gets its sinking). A pending change is
+        dropped (the scans behind it saw the surface before this pass). Returns the cells set."""
+        c = np.asarray(cells, dtype=np.int64).reshape(-1)
+        z = np.asarray(z_m, dtype=np.float64).reshape(-1)
+        R = np.broadcast_to(np.asarray(var_m2, dtype=np.float64), z.shape)
+        ok = np.isfinite(z) & np.isfinite(R) & (R > 0)
+        c, z, var_m2 = c[ok], z[ok], R[ok]
+        if c.size == 0:
+            return 0
+        self.flush()  # the queued scans were taken before this pass
+        h = self._h[c].astype(np.float64)
+        P = self._var[c].astype(np.float64)
+        seen = np.isfinite(h) & np.isfinite(P)
+        gate = seen & ((z - h) ** 2 <= self.k_sigma ** 2 * (P + var_m2))
+        Pn = np.where(gate, 1.0 / (1.0 / np.where(seen, P, 1.0) + 1.0 / var_m2), var_m2)
+        hn = np.where(gate, Pn * (np.where(seen, h, 0.0) / np.where(seen, P, 1.0) + z / var_m2), z)
+        self._h[c] = hn.astype(np.float32)
+        self._var[c] = Pn.astype(np.float32)
+        self._last[c] = int(t_ns)
+        self._p_n[c] = 0
+        self._dep_hi[c] = _NO_SCAN
+        self.contact_cells += int(c.size)
+        self.contact_steps += int(np.count_nonzero(~gate & seen))
+        g = self.grid
+        iu, iv = np.divmod(c, g.nv)
+        halo = self.dirty_halo_cells
+        for du in (-halo, halo):
+            for dv in (-halo, halo):
+                tu = np.clip(iu + du, 0, g.nu - 1) // TILE_CELLS
+                tv = np.clip(iv + dv, 0, g.nv - 1) // TILE_CELLS
+                self.dirty_tiles[tu, tv] = True
+        return int(c.size)
 
 
 __all__ = ["ElevationGrid", "TILE_CELLS"]

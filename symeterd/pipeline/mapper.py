@@ -88,7 +88,8 @@ class Mapper:
         self.counters: dict[str, int] = {k: 0 for k in (
             "poses", "poses_low_fix", "poses_out_of_order", "scans", "scans_fused", "scans_dropped_no_pose",
             "scans_dropped_overflow", "scans_unknown_lidar", "points_fused", "points_outside_grid",
-            "points_wall", "cells_relearnt", "scans_refused_pose", "points_dust", "points_body", "scans_fused_float")}
+            "points_wall", "cells_relearnt", "scans_refused_pose", "points_dust", "points_body", "scans_fused_float",
+            "contact_cells")}
 
     def set_floor(self, floor: FloorModel) -> None:
         """The floor the volume is measured from (a stored empty-silo survey, or the plane)."""
@@ -151,8 +152,16 @@ class Mapper:
         if pose.fix == FixType.RTK_FLOAT:
             self._float_t.append(int(pose.t_ns))
         self.passes.update(pose)
+        mc = self.cfg.mapping
         if self.passes.last_new_cells.size:  # a tyre sank these cells: let the next scans re-learn them
-            self.elevation.disturb(self.passes.last_new_cells, self.cfg.mapping.tyre_pass_var_m2)
+            self.elevation.disturb(self.passes.last_new_cells, mc.tyre_pass_var_m2)
+        if mc.tyre_contact and self.passes.last_contact_cells.size and pose.fix >= FixType.RTK_FIXED:
+            up = float(pose.pos_std_m[2]) if np.isfinite(pose.pos_std_m[2]) else np.inf
+            if up <= mc.max_pose_std_up_m:  # the rear tyres stand on the surface the pose says
+                pc = self.passes
+                var = up * up + np.where(pc.last_contact_front, mc.tyre_contact_front_std_m, mc.tyre_contact_std_m) ** 2
+                n = self.elevation.observe_contacts(pc.last_contact_cells, pc.last_contact_z, var, int(pose.t_ns))
+                self.counters["contact_cells"] += n
         self.compaction.on_pose(int(pose.t_ns), self.passes.last_moved, self.passes.last_new_cells)
         self._flush(out)
 

@@ -338,7 +338,7 @@ def test_mapper_disturbs_the_cells_a_pass_goes_over_and_reports_packed_unseen():
     from tests.unit.test_pipeline_mapper import CFG, pose
 
     for var_add in (0.0, 4e-3):
-        cfg = replace(CFG, mapping=replace(CFG.mapping, tyre_pass_var_m2=var_add))
+        cfg = replace(CFG, mapping=replace(CFG.mapping, tyre_pass_var_m2=var_add, tyre_contact=False))
         m = Mapper(cfg)
         m.elevation._h[:] = 1.0  # a mapped surface (as if seen), well known
         m.elevation._var[:] = 1e-5
