@@ -113,7 +113,8 @@ def _scored_job(spec, seconds: float, survey_s: float):
 def bench_config(scenario: str, seed: int, overrides: dict | None = None) -> tuple[Config, list[str]]:
     """The run's config with the scenario's config changes (two-lidars fits ``[lidar2]``: the
     daemon and the fake devices get it too, not the simulator alone) and its lidars' names."""
-    cfg = scenario_config(Config().replace(sim={"scenario": scenario, "seed": seed}, **(overrides or {})))
+    ov = dict(overrides or {})
+    cfg = scenario_config(Config().replace(sim={"scenario": scenario, "seed": seed, **ov.pop("sim", {})}, **ov))
     return cfg, [name for name, _, _ in cfg.lidars()]
 
 
@@ -348,6 +349,7 @@ def _density_keys(p: dict, suffix: str) -> dict:
     err = float(100.0 * abs(meas - true) / true) if meas and true else None
     r = lambda x, d: None if x is None else round(x, d)  # noqa: E731
     out = {f"density_error_pct{suffix}": r(err, 2), f"density_provisional{suffix}": fig.get("density_provisional"),
+           f"tilt_settled{suffix}": fig.get("tilt_settled"),
            f"packed_unseen_m2{suffix}": r(fig.get("packed_unseen_m2"), 2),
            f"packed_never_seen_m2{suffix}": r(fig.get("packed_never_seen_m2"), 2)}
     if suffix:

@@ -394,7 +394,8 @@ class Daemon:
             solids_density_kg_m3=self.cfg.compaction.solids_density_kg_m3, model=self.model,
             packed_unseen_m2=c.get("packed_unseen_m2"), packed_never_seen_m2=c.get("packed_never_seen_m2"),
             final_max_unseen_m2=self.cfg.compaction.density_final_max_unseen_m2,
-            gain_area_m2=c.get("gain_area_m2"), height_sys_m=self.cfg.compaction.density_height_sys_m)
+            gain_area_m2=c.get("gain_area_m2"), height_sys_m=self.cfg.compaction.density_height_sys_m,
+            tilt_settled=self.localizer.tilt_settled() if hasattr(self.localizer, "tilt_settled") else None)
 
     def compaction_status(self, snap: MapSnapshot | None) -> dict | None:
         if snap is None or snap.compaction is None:

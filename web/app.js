@@ -140,9 +140,11 @@ function renderCompaction(c, inputs) {
   // provisional while cells packed since the lidar last saw them hold a too-high surface
   const prov = f.bulk_density_kg_m3 && f.density_provisional;
   const never = f.packed_never_seen_m2 >= 0.5 ? ` · ${fmt(f.packed_never_seen_m2, 0)} m² packed, never seen` : "";
+  // ... or while the localizer's tilt has not settled (no full turn yet)
+  const why = f.tilt_settled === false ? "tilt not settled (drive one full turn)"
+    : `${fmt(f.packed_unseen_m2 || 0, 0)} m² packed since seen (drive back facing it)`;
   $("dens-state").textContent = !f.bulk_density_kg_m3 ? ""
-    : (prov ? `PROVISIONAL: ${fmt(f.packed_unseen_m2 || 0, 0)} m² packed since seen (drive back facing it)`
-      : "final") + never;
+    : (prov ? `PROVISIONAL: ${why}` : "final") + never;
   $("dens-state").className = prov ? "dens-state provisional" : "dens-state";
   $("dens-model").textContent = c && c.model
     ? (f.model_dm_density_kg_m3 ? `${fmt(f.model_dm_density_kg_m3, 0)} kg DM/m³ (${c.model.source})` : "–")

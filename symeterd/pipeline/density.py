@@ -116,7 +116,7 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
                     solids_density_kg_m3: float = 1500.0, model: dict | None = None,
                     packed_unseen_m2: float | None = None, final_max_unseen_m2: float = 2.0,
                     packed_never_seen_m2: float | None = None, gain_area_m2: float | None = None,
-                    height_sys_m: float = 0.0) -> dict:
+                    height_sys_m: float = 0.0, tilt_settled: bool | None = None) -> dict:
     """Per-session figures (JSON-ready; None where an input is missing).
 
     * ``packing_h_per_t``: packing time (tractor moving on the silo) per fresh tonne delivered;
@@ -127,6 +127,9 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
       high, the gain too large, the density too low); ``density_provisional`` while it exceeds
       ``final_max_unseen_m2`` (or is unknown): the measured density is then a provisional
       figure, and final once the driver has let the lidar see the packed surface again;
+    * ``tilt_settled`` (the localizer's, None: unknown): False also makes the density provisional
+      — the accelerometer bias is not learnt, the heights far ahead carry its tilt and the start
+      and end surfaces, seen from other ranges, do not cancel (docs/compaction.md);
     * ``packed_never_seen_m2``: area packed this session that the map has never seen (its
       sinking is missing from the gain whatever the driver does; reported, not in the flag);
     * ``volume_gain_std_m3`` = ``height_sys_m`` × ``gain_area_m2``: the gain's uncertainty from
@@ -152,7 +155,9 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
         "mass_fresh_t": t, "mass_dm_t": t * dm_fraction,
         "packing_factor": pf, "model_dm_density_kg_m3": None,
         "packed_unseen_m2": packed_unseen_m2,
-        "density_provisional": packed_unseen_m2 is None or packed_unseen_m2 > final_max_unseen_m2,
+        "density_provisional": packed_unseen_m2 is None or packed_unseen_m2 > final_max_unseen_m2
+        or tilt_settled is False,
+        "tilt_settled": tilt_settled,
         "packed_never_seen_m2": packed_never_seen_m2,
         "volume_gain_std_m3": None, "bulk_density_std_kg_m3": None, "density_std_pct": None,
     }

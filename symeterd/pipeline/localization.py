@@ -631,6 +631,7 @@ class EskfLocalizer:
         self.q = np.array([1.0, 0.0, 0.0, 0.0])
         self.bg = np.zeros(3)
         self.ba = np.zeros(3)
+        self._tilt_settled_said: bool | None = None  # the last tilt state an event reported
         self.lever = self._l_cfg - self._r_imu  # IMU point -> antenna, vehicle frame
         self.P = np.zeros((n, n))
         self._Phi = np.eye(n)
@@ -678,17 +679,43 @@ class EskfLocalizer:
             self._q_imu_cache = geo.quat_normalize(_qmul(np.array(self._q_imu_raw), self._q_m_conj))
         return self._q_imu_cache
 
+    def tilt_settled(self) -> bool | None:
+        """Whether the accelerometer bias is known well enough along the vehicle's x and y
+        (1-sigma ≤ ``tilt_settled_acc_bias_std_mps2``): the roll/pitch error it leaves is about
+        that / g. On straight runs the bias and a tilt look alike; a heading change of ~180° or
+        more (a turn) tells them apart, the filter's covariance says when (docs/localization.md,
+        "Tilt settled"). None before the filter runs."""
+        if not self._initialised:
+            return None
+        sd = math.sqrt(max(float(max(self.P[IBA, IBA], self.P[IBA + 1, IBA + 1])), 0.0))
+        return sd <= self.cfg.tilt_settled_acc_bias_std_mps2
+
+    def _check_tilt(self, t: int, out: list) -> None:
+        settled = self.tilt_settled()
+        if settled is None or settled == self._tilt_settled_said:
+            return
+        if settled:
+            self._ev.always(t, "tilt_settled", Severity.INFO,
+                            "Tilt settled: the IMU's accelerometer bias is learnt; heights far ahead are trustworthy", out)
+        else:
+            self._ev.always(t, "tilt_unsettled", Severity.WARNING,
+                            "Tilt not settled: drive one full turn (a circle on the apron) so the IMU's accelerometer "
+                            "bias is learnt; until then heights 10 m ahead can be 2 cm off and the density is provisional",
+                            out)
+        self._tilt_settled_said = settled
+
     def status(self) -> dict:
         st = "tracking" if self._initialised and not self._in_outage else (
             "dead_reckoning" if self._initialised else ("levelled" if self._att_ready else "waiting"))
         out = {"state": st, "ok": self._initialised and not self._in_outage, "fix": self._fix_type.label,
-               "counters": dict(self.counters)}
+               "counters": dict(self.counters), "tilt_settled": self.tilt_settled()}
         if self._initialised:
             sd = np.sqrt(np.maximum(np.diag(self.P), 0.0))
             out["pos_std_m"] = [round(float(x), 4) for x in sd[0:3]]
             out["att_std_deg"] = [round(math.degrees(float(x)), 3) for x in sd[6:9]]
             out["gyro_bias_dps"] = [round(math.degrees(float(x)), 4) for x in self.bg]
             out["acc_bias_mps2"] = [round(float(x), 4) for x in self.ba]
+            out["acc_bias_std_mps2"] = [round(float(x), 4) for x in sd[IBA:IBA + 3]]
             if self.n > 15:
                 out["lever_arm_m"] = [round(float(x), 4) for x in self.lever + self._r_imu]
                 out["lever_arm_std_m"] = [round(float(x), 4) for x in sd[15:18]]
@@ -1233,6 +1260,7 @@ class EskfLocalizer:
             return
         self._rejects = []
         self.counters["gnss_used"] += 1
+        self._check_tilt(t, out)
         self._nis_recent.append(nis)
         if len(self._nis_recent) > 100:
             del self._nis_recent[0]

@@ -54,7 +54,7 @@ import numpy as np
 from ..geo import SiloGrid
 from .measurements import SimGnssEpoch, SimImuSample, SimLidarScan
 from .sensors import GnssModel, ImuModel, LidarModel
-from .tractor import Tractor, WaypointPlan, named_plan
+from .tractor import LeadInPlan, Tractor, WaypointPlan, named_plan
 from .truth import Truth, TyreTraversal
 from .world import HEAP_TOE_U_M, RAMP_SLOPE, SiloWorld
 
@@ -263,6 +263,8 @@ class Simulation:
         speed = (spec.speed_kmh if spec.speed_kmh is not None else cfg.sim.speed_kmh) / 3.6
         plan = (WaypointPlan(spec.waypoints) if spec.waypoints
                 else named_plan(spec.plan, self.grid, cfg.tractor, speed, lane_margin_m=spec.lane_margin_m))
+        if cfg.sim.apron_turn_radius_m > 0:
+            plan = LeadInPlan(plan, cfg.sim.apron_turn_radius_m, speed)
         self.tractor = Tractor(cfg, self.world, r_tractor, plan=plan, standstill_s=spec.standstill_s)
         rngs = {"lidar": r_lidar, "lidar2": r_lidar2}
         self.lidars = [LidarModel(cfg, rngs[n], name=n) for n, _, _ in cfg.lidars()]

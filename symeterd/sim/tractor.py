@@ -235,6 +235,32 @@ class WaypointPlan:
                 i = 0
 
 
+class LeadInPlan:
+    """A full circle of radius ``radius_m`` on the apron (counter-clockwise, centred
+    ``radius_m + 3.5`` m in front of the open end), then a straight run to ``plan``'s start,
+    then ``plan``: the tractor comes in from the yard. Starts at the circle's bottom heading +u."""
+
+    SEGMENTS = 16
+
+    def __init__(self, plan, radius_m: float, speed_mps: float):
+        self.plan = plan
+        self.speed = float(speed_mps)
+        r = float(radius_m)
+        self.centre = (-(r + 3.5), 0.0)
+        cu, cv = self.centre
+        phi = np.linspace(0.0, 2 * math.pi, self.SEGMENTS + 1)
+        self.circle = np.column_stack([cu + r * np.sin(phi), cv - r * np.cos(phi)])
+        self.u_start, self.v_start = float(self.circle[0, 0]), float(self.circle[0, 1])
+
+    def legs(self):
+        h = self.SEGMENTS // 2  # two half circles: a leg's polyline must not close on itself
+        yield Leg(self.circle[: h + 1], +1, self.speed)
+        yield Leg(self.circle[h:], +1, self.speed)
+        yield Leg(np.array([self.circle[-1], [self.plan.u_start, float(getattr(self.plan, "v_start", 0.0))]]), +1,
+                  self.speed)
+        yield from self.plan.legs()
+
+
 def named_plan(name: str, grid: SiloGrid, tractor_cfg, speed_mps: float, *, lane_margin_m: float = 0.35):
     """Named drive patterns: ``packing`` (back and forth up and down the heap on lanes across
     the width, reversing down), ``survey`` (the same lanes 2.4 m apart: a quick pass to map

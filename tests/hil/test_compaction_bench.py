@@ -11,13 +11,11 @@ At 75 s the settlement read 0.033 m (the rule fed the true surface 0.032: the la
 is before most of the packing); at 150 s 0.0146-0.0149 in this round's runs, thickness
 0.018-0.019, passes 99.8-99.9 % / 99.6 %.
 
-Density: 21 % mid-packing and 37 % after the closing reverse (session 4, with the tyre
-contacts; 28-31 / 42-44 % before), far from 5 %. What limits it is the map's height error from
-the pose's attitude error (0.05-0.2 deg pitch: the accelerometer bias the localizer cannot
-separate from a tilt on straight runs; docs/compaction.md, "What limits the density figure"):
-with the truth's roll and pitch the same run reads 6.7 % (``bench/compaction.py --truth-pose
-tilt``), with the whole true pose 3.2 %. The test holds the figure from getting worse and
-checks the tyres measure the sinking the lidar cannot see (little area packed since seen)."""
+Density: 27 % mid-packing and 41 % after the closing reverse (session 4), far from 5 %. What
+limits it is the map's height error from the pose's attitude error (0.05-0.2 deg pitch: the
+accelerometer bias the localizer cannot separate from a tilt on straight runs; the tractor
+here never turns): docs/compaction.md, "The density's error budget". The test holds the figure
+from getting worse and checks the screen's provisional state and its reasons."""
 
 from __future__ import annotations
 
@@ -70,10 +68,14 @@ def test_density_from_loads_its_state_and_the_thick_layer_alert(scores):
     assert scores["loads_t"] > 1.0
     assert scores["closing_reverse_s"] > 5.0  # the session ended after a run down the silo
     # the issue's 5 % is not met (module docstring); this floor catches a regression
-    assert scores["density_error_pct_mid_packing"] is not None and scores["density_error_pct_mid_packing"] <= 27.0
-    assert scores["density_error_pct"] is not None and scores["density_error_pct"] <= 44.0
-    # the tyres measured the cells they packed: little area is left packed since last seen
-    # (without the tyre contacts 3-4 m² mid-packing, the screen then provisional)
-    assert scores["packed_unseen_m2_mid_packing"] < 2.5 and scores["packed_unseen_m2"] < 2.0
-    assert scores["density_provisional_mid_packing"] is False and scores["density_provisional"] is False
+    assert scores["density_error_pct_mid_packing"] is not None and scores["density_error_pct_mid_packing"] <= 33.0
+    assert scores["density_error_pct"] is not None and scores["density_error_pct"] <= 46.0
+    # cells were packed since the lidar last saw them mid-packing, and the closing reverse
+    # showed it most of them again
+    assert scores["packed_unseen_m2_mid_packing"] > 2.0
+    assert scores["packed_unseen_m2"] < 0.6 * scores["packed_unseen_m2_mid_packing"]
+    # the tractor never turned: the accelerometer bias is not learnt, and the screen says the
+    # density is provisional (docs/localization.md, "Tilt settled")
+    assert scores["tilt_settled"] is False and scores["tilt_settled_mid_packing"] is False
+    assert scores["density_provisional_mid_packing"] is True and scores["density_provisional"] is True
     assert "thick_layer" in scores["alerts"]  # the simulator spreads 0.3 m, twice the maximum

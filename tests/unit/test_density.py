@@ -101,3 +101,13 @@ def test_density_uncertainty_from_the_moved_area_by_hand():
     assert f["density_std_pct"] == pytest.approx(100.0 * 3.0 / 45.0)
     assert f["bulk_density_std_kg_m3"] == pytest.approx(666.6667 * 3.0 / 45.0, rel=1e-6)
     assert d.session_figures(**kw)["bulk_density_std_kg_m3"] is None
+
+
+def test_density_is_provisional_while_the_tilt_has_not_settled():
+    kw = dict(loads_kg=6000.0, volume_gain_m3=10.0, dm_fraction=0.35, packing_s=600.0, elapsed_s=900.0,
+              tractor_kg=12000.0, mean_layer_m=0.2, mean_height_m=2.0, packed_unseen_m2=0.5)
+    assert d.session_figures(**kw)["density_provisional"] is False  # unknown (simple localizer): not held
+    assert d.session_figures(**kw, tilt_settled=True)["density_provisional"] is False
+    f = d.session_figures(**kw, tilt_settled=False)
+    assert f["density_provisional"] is True and f["tilt_settled"] is False
+    assert f["bulk_density_kg_m3"] == pytest.approx(600.0)  # the figure itself is not altered

@@ -49,3 +49,24 @@ def test_every_injected_jump_rejected(scores):
     assert scores["jumps_injected"] == len(JUMPS_AT_S)
     assert scores["jumps_rejected"] == scores["jumps_injected"]
     assert scores["counters"]["gnss_offsets_accepted"] == 0  # single epochs are not "persistent"
+
+
+def test_tilt_settles_after_a_full_turn_and_not_on_straight_runs():
+    """The accelerometer bias (the simulator's MTi-28A: 0.02 m/s² per axis) is learnt only when
+    the heading turns: the filling day's straight runs leave its sigma above the threshold, a
+    circle on the apron before them brings it below, with the estimate near the truth."""
+    from symeterd.pipeline.localization import make_localizer
+    from symeterd.sim.scenario import Simulation
+
+    out = {}
+    for radius in (0.0, 4.5):
+        cfg = Config().replace(sim={"apron_turn_radius_m": radius})
+        est = make_localizer(cfg)
+        run(cfg, scenario="filling-day", duration_s=45.0, seed=1, outage_at_s=None, jumps_at_s=(), estimator=est)
+        sim = Simulation(cfg, seed=1, scenario="filling-day")
+        sim.step_until(sim.t0_ns + 45_000_000_000)
+        out[radius] = (est.tilt_settled(), est.status(), sim.imu.acc_bias)
+    assert out[0.0][0] is False and out[4.5][0] is True
+    st, truth = out[4.5][1], out[4.5][2]
+    assert max(st["acc_bias_std_mps2"][:2]) <= 0.01 < min(out[0.0][1]["acc_bias_std_mps2"][:2])
+    assert abs(st["acc_bias_mps2"][0] - truth[0]) < 0.006 and abs(st["acc_bias_mps2"][1] - truth[1]) < 0.006

@@ -104,7 +104,9 @@ def test_mapper_takes_the_sinking_under_the_tyres_from_the_pose():
 
     from symeterd.pipeline.mapper import Mapper
 
-    m = Mapper(MCFG)
+    from dataclasses import replace
+
+    m = Mapper(replace(MCFG, mapping=replace(MCFG.mapping, tyre_contact=True)))
     m.elevation._h[:] = 0.05
     m.elevation._var[:] = 1e-5
     m.elevation._last[:] = 1

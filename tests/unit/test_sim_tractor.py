@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from symeterd import geo
 from symeterd.config import Config
 from symeterd.sim.tractor import Tractor, ackermann_inner_outer, ackermann_wheel_angles, turn_radius_m
 from symeterd.sim.world import RAMP_SLOPE, SiloWorld
@@ -124,3 +125,21 @@ def test_batched_steps_equal_single_steps_also_across_world_edits():
         runs.append(tr._hist[: tr._n].copy())
     np.testing.assert_array_equal(runs[0][:, 0], runs[1][:, 0])
     np.testing.assert_allclose(runs[0], runs[1], rtol=0, atol=1e-12)
+
+
+def test_apron_turn_drives_a_full_circle_before_the_plan():
+    """sim.apron_turn_radius_m: the tractor comes in from the yard — a full circle on the apron
+    (heading through 360 deg, clear of the silo), then the plan from its start."""
+    from symeterd.sim.scenario import Simulation
+
+    cfg = Config().replace(sim={"scenario": "filling-day", "seed": 1, "apron_turn_radius_m": 4.5})
+    sim = Simulation(cfg, seed=1)
+    sim.step_until(sim.t0_ns + 55_000_000_000)
+    h = sim.truth.pose_history()
+    uv = sim.grid.site_to_silo(h["pos_enu"])
+    t = (h["t_ns"] - sim.t0_ns) * 1e-9
+    circle = t < 20.0
+    assert uv[circle, 0].max() < -2.9 and uv[circle, 0].min() > -13.1  # on the apron
+    yaw = np.unwrap([geo.quat_to_euler(q)[2] for q in h["quat_wxyz"]])
+    assert yaw.max() - yaw.min() > np.radians(330)  # turned (nearly) all the way round
+    assert uv[-1, 0] > -2.0  # then into the silo along the plan
