@@ -37,8 +37,15 @@ def test_thick_layer_alert_ack_and_load_entry(thick_demo, new_context):
     expect(alert).to_be_visible(timeout=50_000)
     expect(alert).to_contain_text("Layer too thick")
     page.screenshot(path=str(db.parent / "alert.png"))
-    box = alert.get_by_test_id("alert-ack").bounding_box()
-    assert box["height"] >= 56 and box["width"] >= 120  # a gloved finger hits it
+    # the alert's row is re-drawn when its message changes (the area grows while the layer is
+    # spread): measure the button of a row that stays put for the call
+    box = None
+    for _ in range(50):
+        box = alert.get_by_test_id("alert-ack").bounding_box()
+        if box is not None:
+            break
+        page.wait_for_timeout(100)
+    assert box is not None and box["height"] >= 56 and box["width"] >= 120  # a gloved finger hits it
     alert.get_by_test_id("alert-ack").click()
     expect(alert).to_be_hidden(timeout=5_000)
     acked = [a for a in _get_json(base + "/api/status")["alerts"] if a["kind"] == "thick_layer"]
@@ -66,11 +73,15 @@ def test_thick_layer_alert_ack_and_load_entry(thick_demo, new_context):
     page.get_by_test_id("inputs-close").click()
     expect(page.get_by_test_id("loads-total")).to_contain_text("12.5 t", timeout=5_000)
     # the measured density says whether it is final or provisional (cells packed since the
-    # lidar last saw them), as the API's session figures do
+    # lidar last saw them, or the tilt not settled: this demo's tractor never turns), as the
+    # API's session figures do
     state = page.get_by_test_id("density-state")
-    expect(state).to_have_text(re.compile(r"^(PROVISIONAL: \d+ m² packed since seen \(drive back facing it\)|final)"
+    expect(state).to_have_text(re.compile(r"^(PROVISIONAL: (\d+ m² packed since seen \(drive back facing it\)|"
+                                          r"tilt not settled \(drive one full turn\))|final)"
                                           r"( · \d+ m² packed, never seen)?$"),
                                timeout=10_000)
+    assert _get_json(base + "/api/status")["compaction"]["figures"]["tilt_settled"] is False
+    expect(state).to_contain_text("tilt not settled")
     deadline = time.monotonic() + 15
     while True:
         f = _get_json(base + "/api/status")["compaction"]["figures"]
