@@ -79,8 +79,10 @@ class PassCounter:
         cog_baseline_m: float = 1.5,
         cog_gain: float = 0.3,
         cog_max_std_m: float = 0.08,
+        contacts: bool = False,
     ):
         self.grid = grid
+        self.contacts = bool(contacts)  # also find the tyres' contact cells (update's docstring)
         self.tractor = tractor
         self.patch_length_m = float(patch_length_m)
         self.same_pass_gap_m = float(same_pass_gap_m if same_pass_gap_m is not None else tractor.wheelbase_m + 1.0)
@@ -104,8 +106,8 @@ class PassCounter:
             [patch_length_m / 2, tractor.rear_tyre_width_m / 2], [patch_length_m / 2, tractor.rear_tyre_width_m / 2],
         ])
         self._half_track = max(tractor.front_track_m, tractor.rear_track_m) / 2
-        # the rear tyres' contact line: no length along the motion (a cell is crossed once;
-        # the sweep's sub-steps are half a cell), the tyre's width across
+        # the tyres' contact lines: no length along the motion (a cell is crossed once), the
+        # tyre's width across
         self._contact_half = np.array([[0.0, tractor.front_tyre_width_m / 2]] * 2 + [[0.0, tractor.rear_tyre_width_m / 2]] * 2)
         self.reset()
 
@@ -132,8 +134,8 @@ class PassCounter:
         self._last_heading = 0.0
         self.jumps = 0
         self.last_new_cells = np.zeros(0, dtype=np.int64)  # flat cells that got a pass in the last update
-        # cells the rear tyres' contact line crossed in the last update, and the height of the
-        # tractor's ground plane there (see :meth:`update`)
+        # cells the tyres' contact lines crossed in the last update (with ``contacts``), and the
+        # height of the tractor's ground plane there (see :meth:`update`)
         self.last_contact_cells = np.zeros(0, dtype=np.int64)
         self.last_contact_z = np.zeros(0)
         self.last_contact_front = np.zeros(0, dtype=bool)  # ... under a front tyre (the swinging axle)
@@ -145,7 +147,7 @@ class PassCounter:
     def update(self, pose: Pose) -> int:
         """Process one pose; returns the number of cells that got a new pass.
 
-        Also sets ``last_contact_cells`` / ``last_contact_z``: the cells whose centre a tyre's
+        With ``contacts``, also sets ``last_contact_cells`` / ``last_contact_z``: the cells whose centre a tyre's
         contact line (its axle line across the tyre's width) crossed since the previous pose,
         each once per crossing, and the height of the tractor's ground plane at their centres
         (the plane through the pose's origin, the rear-axle centre on the ground, square to the
@@ -192,14 +194,8 @@ class PassCounter:
         self.odometer_m += travel
         self.last_moved = True
         cells = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel)
-        q = np.asarray(pose.quat_wxyz, dtype=float)
-        rear = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel, self._REAR, self._contact_half[2:])
-        front = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel, self._FRONT, self._contact_half[:2])
-        front = np.setdiff1d(front, rear, assume_unique=True)
-        if rear.size or front.size:
-            self.last_contact_cells = np.concatenate([rear, front])
-            self.last_contact_z = self._ground_plane_z(self.last_contact_cells, p, q)
-            self.last_contact_front = np.concatenate([np.zeros(rear.size, bool), np.ones(front.size, bool)])
+        if self.contacts:
+            self._find_contacts(xy, turn, travel, p, np.asarray(pose.quat_wxyz, dtype=float))
         self._last_xy, self._last_heading = xy, hd
         if cells.size == 0:
             return 0
@@ -212,6 +208,15 @@ class PassCounter:
         self._trav_last[cells] = self.traversal
         self.last_new_cells = nc
         return int(nc.size)
+
+    def _find_contacts(self, xy: np.ndarray, turn: float, travel: float, p: np.ndarray, q: np.ndarray) -> None:
+        rear = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel, self._REAR, self._contact_half[2:])
+        front = self._swept_cells(self._last_xy, self._last_heading, xy, turn, travel, self._FRONT, self._contact_half[:2])
+        front = np.setdiff1d(front, rear, assume_unique=True)
+        if rear.size or front.size:
+            self.last_contact_cells = np.concatenate([rear, front])
+            self.last_contact_z = self._ground_plane_z(self.last_contact_cells, p, q)
+            self.last_contact_front = np.concatenate([np.zeros(rear.size, bool), np.ones(front.size, bool)])
 
     def _corrected(self, p: np.ndarray, q: np.ndarray, precise: bool = True) -> tuple[np.ndarray, float]:
         """Rear-axle centre (site xy) and heading for the tyre patches.

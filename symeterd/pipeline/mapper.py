@@ -74,7 +74,8 @@ class Mapper:
         self._session_all_dirty = True
         self._pose_var_sum = 0.0  # Σ over fused scans of their mean vertical pose variance
         gl = cfg.mounts.gnss  # the pass counter re-bases the IMU heading on the course over ground
-        self.passes = PassCounter(self.grid, cfg.tractor, gnss_lever_m=(gl.x_m, gl.y_m, gl.z_m))
+        self.passes = PassCounter(self.grid, cfg.tractor, gnss_lever_m=(gl.x_m, gl.y_m, gl.z_m),
+                                  contacts=mc.tyre_contact)
         self.compaction = CompactionState(self.grid, cfg.compaction)
         self._pending: collections.deque[LidarScan] = collections.deque(maxlen=max_pending_scans)
         # scans the history covers, converted to points together (one numpy pass per batch, as

@@ -38,7 +38,7 @@ def _drive(pc: PassCounter, u0: float, u1: float, **kw) -> tuple[list, list, lis
 
 
 def test_rear_contact_line_crosses_each_cell_once_and_reads_the_ground_plane():
-    pc = PassCounter(GRID, CFG.tractor)
+    pc = PassCounter(GRID, CFG.tractor, contacts=True)
     roll = math.radians(2.0)
     cells, z, front = _drive(pc, 4.0, 9.0, z=0.5, roll=roll)
     c = np.concatenate(cells)
@@ -63,7 +63,7 @@ def test_rear_contact_line_crosses_each_cell_once_and_reads_the_ground_plane():
 
 
 def test_standing_tractor_reports_no_contacts():
-    pc = PassCounter(GRID, CFG.tractor)
+    pc = PassCounter(GRID, CFG.tractor, contacts=True)
     for k in range(50):
         pc.update(_pose(k * 10_000_000, 5.0, speed=0.0))
         assert pc.last_contact_cells.size == 0
