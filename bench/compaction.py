@@ -202,6 +202,8 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
     daemon._publish = publish
 
     wall0, cpu0 = time.monotonic(), time.process_time()
+    if dump:
+        daemon.mapper.contact_cal.record = []
     await daemon.start()
     try:
         await _wait_streaming(daemon, clock)
@@ -319,7 +321,10 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                     "survey_s": survey_s, "wall_seconds": round(time.monotonic() - wall0, 1),
                     "cpu_seconds": round(time.process_time() - cpu0, 1), "lidars": names, "machine": f"{platform.machine()} "
                     f"{platform.processor() or ''} {os.cpu_count()} cpu".strip(),
-                    "alerts": [a["kind"] for a in daemon.alert_status(snap)]})
+                    "alerts": [a["kind"] for a in daemon.alert_status(snap)],
+                    "tyre_contact": daemon.mapper.status()["tyre_contact"],
+                    "map_budget_m3": _map_budget(sim, snap, obs, s0, daemon.mapper),
+                    "contact_counters": {k: v for k, v in daemon.mapper.counters.items() if k.startswith("contact")}})
         if dump:  # raw material for replaying PassCounter / CompactionState offline
             ok = [p for p in poses if np.all(np.isfinite(p.position_m))]
             np.savez(dump, pose_t_ns=np.array([p.t_ns for p in ok]), pose_pos=np.array([p.position_m for p in ok]),
@@ -331,13 +336,59 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                      session_t0_ns=int(daemon._session_t0_ns or 0), last_seen_ns=np.asarray(snap.last_seen_ns),
                      layer_index=np.asarray(snap.layer_index), layer_thickness_m=np.asarray(snap.layer_thickness_m),
                      settlement_m=np.asarray(snap.settlement_m), truth_passes0=obs.get("passes0", 0),
-                     surf_session0=s0, last_pass_ns=np.asarray(snap.last_pass_ns))
+                     surf_session0=s0, last_pass_ns=np.asarray(snap.last_pass_ns),
+                     grid_p_n=daemon.mapper.elevation._p_n.copy(), grid_p_count=daemon.mapper.elevation._p_count.copy(),
+                     grid_count=daemon.mapper.elevation._count.copy(), grid_dep_hi=daemon.mapper.elevation._dep_hi.copy(),
+                     grid_var=daemon.mapper.elevation._var.copy(), grid_scans=daemon.mapper.elevation.scans,
+                     **_contact_record(daemon.mapper.contact_cal.record))
             sim.save_truth(str(dump) + ".truth.npz")
         await daemon.stop_session()
         return out
     finally:
         await daemon.shutdown()
         await devices.stop()
+
+
+def _map_budget(sim, snap, obs: dict, s0: np.ndarray, mapper) -> dict:
+    """Where the volume gain's error sits (diagnostic, m³ over the cells inside the walls that
+    the map holds): ``end`` = Σ(map − truth) now, split into ``end_vs_last_seen`` (the map
+    against the truth when the cell was last seen or touched by a tyre) and ``change_unseen``
+    (the truth's change since); ``base`` = Σ(map − truth) at the session's start. The gain's
+    error is end − base. ``by_u_band``: the same per 4 m of the silo's length."""
+    g = sim.grid
+    a = g.cell_area_m2
+    inside = g.inside_mask().reshape(-1)
+    h = np.asarray(snap.height_m, dtype=float).reshape(-1)
+    T = sim.truth.surface_z_grid().reshape(-1).astype(float)
+    cur = obs["cur"].reshape(-1).astype(float)
+    b = getattr(mapper, "_session_base_h", None)
+    b = np.full_like(h, np.nan) if b is None else np.asarray(b, dtype=float).reshape(-1)
+    s0 = np.asarray(s0, dtype=float).reshape(-1)
+    m = inside & np.isfinite(h) & np.isfinite(cur)
+    mb = inside & np.isfinite(b)
+    u = np.repeat(g.u0_m + (np.arange(g.nu) + 0.5) * g.cell_m, g.nv)
+
+    def terms(sel: np.ndarray) -> dict:
+        r = lambda x: round(float(x), 3)  # noqa: E731
+        return {"end": r(np.sum((h - T)[m & sel]) * a), "end_vs_last_seen": r(np.sum((h - cur)[m & sel]) * a),
+                "change_unseen": r(np.sum((cur - T)[m & sel]) * a), "base": r(np.sum((b - s0)[mb & sel]) * a)}
+
+    out = terms(np.ones_like(m))
+    lo = np.floor(u.min() / 4.0) * 4.0
+    out["by_u_band"] = {f"{k:.0f}..{k + 4:.0f}": terms((u >= k) & (u < k + 4)) for k in np.arange(lo, u.max(), 4.0)
+                        if np.any(inside & (u >= k) & (u < k + 4))}
+    return out
+
+
+def _contact_record(rec: list | None) -> dict:
+    """The tyre contacts' offset samples (ContactCalibration.record) as flat arrays."""
+    if not rec:
+        return {}
+    n = [len(r[2]) for r in rec]
+    return {"cal_t_contact_ns": np.concatenate([r[0] for r in rec]),
+            "cal_t_seen_ns": np.repeat([r[1] for r in rec], n), "cal_cells": np.concatenate([r[2] for r in rec]),
+            "cal_z": np.concatenate([r[3] for r in rec]), "cal_r": np.concatenate([r[4] for r in rec]),
+            "cal_front": np.concatenate([r[5] for r in rec])}
 
 
 def _density_keys(p: dict, suffix: str) -> dict:

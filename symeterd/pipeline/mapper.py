@@ -22,6 +22,7 @@ from .compaction import CompactionState, PassCounter
 from .elevation import TILE_CELLS, ElevationGrid
 from .localization import PoseHistory
 from .scan_points import BodyMask, scans_to_points
+from .tyre_contact import AXLES, ContactCalibration
 from .volume import FloorModel, TiledVolume, gap_halo
 
 
@@ -76,6 +77,10 @@ class Mapper:
         gl = cfg.mounts.gnss  # the pass counter re-bases the IMU heading on the course over ground
         self.passes = PassCounter(self.grid, cfg.tractor, gnss_lever_m=(gl.x_m, gl.y_m, gl.z_m),
                                   contacts=mc.tyre_contact)
+        # the tyres' height offset against the lidar (fused only once learnt)
+        self._contact_announced = [False, False]
+        self.contact_cal = ContactCalibration(self.grid, min_cells=mc.tyre_contact_calibration_cells,
+                                              window_cells=mc.tyre_contact_window_cells, gate_m=mc.tyre_contact_gate_m)
         self.compaction = CompactionState(self.grid, cfg.compaction)
         self._pending: collections.deque[LidarScan] = collections.deque(maxlen=max_pending_scans)
         # scans the history covers, converted to points together (one numpy pass per batch, as
@@ -90,7 +95,7 @@ class Mapper:
             "poses", "poses_low_fix", "poses_out_of_order", "scans", "scans_fused", "scans_dropped_no_pose",
             "scans_dropped_overflow", "scans_unknown_lidar", "points_fused", "points_outside_grid",
             "points_wall", "cells_relearnt", "scans_refused_pose", "points_dust", "points_body", "scans_fused_float",
-            "contact_cells")}
+            "contact_cells", "contact_cells_uncalibrated", "contact_samples")}
 
     def set_floor(self, floor: FloorModel) -> None:
         """The floor the volume is measured from (a stored empty-silo survey, or the plane)."""
@@ -113,6 +118,7 @@ class Mapper:
         self.elevation.flush()
         self._sync_grid_counters()
         self.elevation.reset()
+        self.contact_cal.reset()
         self._grid_seen = (0, 0, 0, 0)
         self.compaction.reset_layers()
         self._session_lower = None
@@ -159,12 +165,33 @@ class Mapper:
         if mc.tyre_contact and self.passes.last_contact_cells.size and pose.fix >= FixType.RTK_FIXED:
             up = float(pose.pos_std_m[2]) if np.isfinite(pose.pos_std_m[2]) else np.inf
             if up <= mc.max_pose_std_up_m:  # the rear tyres stand on the surface the pose says
-                pc = self.passes
-                var = up * up + np.where(pc.last_contact_front, mc.tyre_contact_front_std_m, mc.tyre_contact_std_m) ** 2
-                n = self.elevation.observe_contacts(pc.last_contact_cells, pc.last_contact_z, var, int(pose.t_ns))
-                self.counters["contact_cells"] += n
+                self._on_contacts(int(pose.t_ns), up, out)
         self.compaction.on_pose(int(pose.t_ns), self.passes.last_moved, self.passes.last_new_cells)
         self._flush(out)
+
+    def _on_contacts(self, t_ns: int, up_std_m: float, out: list) -> None:
+        """The tyres' contact cells of this pose: awaiting the lidar for the offset's samples, and
+        fused with the offset of their axle once it is learnt (tyre_contact.py)."""
+        pc, mc, cal = self.passes, self.cfg.mapping, self.contact_cal
+        cells, z, front = pc.last_contact_cells, pc.last_contact_z, pc.last_contact_front
+        cal.on_contacts(cells, z, front, t_ns)
+        off = cal.offsets(front)
+        ok = np.isfinite(off)
+        self.counters["contact_cells_uncalibrated"] += int(np.count_nonzero(~ok))
+        if ok.any():
+            var = up_std_m ** 2 + np.where(front[ok], mc.tyre_contact_front_std_m, mc.tyre_contact_std_m) ** 2
+            self.counters["contact_cells"] += self.elevation.observe_contacts(cells[ok], z[ok] - off[ok], var, t_ns)
+
+    def _announce_calibration(self, t_ns: int, out: list) -> None:
+        for a, name in enumerate(AXLES):
+            if not self._contact_announced[a] and self.contact_cal.offset(bool(a)) is not None:
+                self._contact_announced[a] = True
+                st = self.contact_cal.status()[name]
+                self._ev.always(t_ns, f"tyre_contact_calibrated_{name}", Severity.INFO,
+                                f"Tyre contacts ({name} axle) calibrated against the lidar: offset "
+                                f"{st['offset_m'] * 1000:+.0f} mm (spread ±{st['spread_m'] * 1000:.0f} mm, "
+                                f"{st['samples']} cells); the map now follows the sinking under them", out,
+                                offset_m=st["offset_m"], spread_m=st["spread_m"], samples=st["samples"])
 
     def _on_scan(self, scan: LidarScan, out: list) -> None:
         self.counters["scans"] += 1
@@ -259,6 +286,9 @@ class Mapper:
             self.counters["scans_fused_float"] += 1
         if len(pts) and pts.var_pose is not None:
             self._pose_var_sum += float(np.mean(pts.var_pose))
+        if mc.tyre_contact:  # cells a tyre crossed before this scan: the contacts' offset samples
+            self.counters["contact_samples"] += self.contact_cal.on_points(pts)
+            self._announce_calibration(int(scan.t_ns), out)
         self.elevation.update(pts)  # queued: fused per batch of grid_batch_scans (flushed by snapshot)
         self.counters["scans_fused"] += 1
         self._sync_grid_counters()
@@ -333,7 +363,8 @@ class Mapper:
 
     def status(self) -> dict:
         return {"pending_scans": len(self._pending), "ready_scans": len(self._ready), "counters": dict(self.counters),
-                "odometer_m": self.passes.odometer_m, "grid": dataclasses.asdict(self.grid)}
+                "odometer_m": self.passes.odometer_m, "grid": dataclasses.asdict(self.grid),
+                "tyre_contact": self.contact_cal.status() if self.cfg.mapping.tyre_contact else None}
 
 
 __all__ = ["Mapper"]

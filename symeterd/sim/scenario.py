@@ -120,17 +120,21 @@ def _load_jobs(cfg, H: float, *, first_s: float = 15.0, period_s: float = 150.0,
     L, W = cfg.silo.length_m, cfg.silo.width_m
     rho_0 = 0.5 * cfg.silo.density_kg_m3
     u_top = HEAP_TOE_U_M + H / RAMP_SLOPE if H > 0 else HEAP_TOE_U_M
-    strip = load_kg / (rho_0 * thick * W) + 1.0  # + the 1 m of taper
-    if L - u_top < strip:
+    body = load_kg / (rho_0 * thick * W)
+    strip = body + 1.0  # + the two 1 m tapers (each holds half its length)
+    # against a back wall the strip has one taper (SiloWorld.strip_profile)
+    first = body + 0.5 if cfg.silo.back_wall else strip
+    if L - u_top < first:
         return ()
     n_levels = max(0, int(math.floor((cfg.silo.wall_height_m + 0.5 - H) / thick)))
     jobs = []
     t = first_s
     for level in range(n_levels):
-        u1 = L
-        while u1 - strip >= u_top - 1e-9:
-            jobs.append(LayerJob(t, spread_s, u1 - strip, u1, thick, load_kg, HEAP_TOE_U_M + DUMP_PAST_TOE_M, 0.0, 10.0))
-            u1 -= strip - 1.0  # the tapers overlap
+        u1, length = L, first
+        while u1 - length >= u_top - 1e-9:
+            jobs.append(LayerJob(t, spread_s, u1 - length, u1, thick, load_kg, HEAP_TOE_U_M + DUMP_PAST_TOE_M, 0.0, 10.0))
+            u1 -= length - 1.0  # the tapers overlap
+            length = strip
             t += period_s
     return tuple(jobs)
 

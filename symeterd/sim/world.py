@@ -313,9 +313,17 @@ class SiloWorld:
         return take
 
     def strip_profile(self, u0_m: float, u1_m: float, taper_m: float = 1.0) -> np.ndarray:
-        """(NU,) layer profile over ``u0..u1`` (0..1, tapered), zero outside the footprint."""
+        """(NU,) layer profile over ``u0..u1`` (0..1, tapered), zero outside the footprint.
+
+        A strip that reaches the back wall (u1 >= L with a back wall) is pushed against it: no
+        taper at that end (a tapered end there would leave a gully along the wall that the
+        packing tractor, turning 3 m short of the wall, never fills, and that the forward lidar
+        cannot see into: docs/simulator.md)."""
         u = self.u_nodes
-        d = np.minimum(u - u0_m, u1_m - u)
+        far = u1_m - u
+        if self.walls and self.grid.back_wall and u1_m >= self.L - 1e-9:
+            far = np.full_like(u, np.inf)
+        d = np.minimum(u - u0_m, far)
         prof = np.clip(d / taper_m, 0.0, 1.0) if taper_m > 0 else (d >= 0).astype(float)
         prof[(u > self.L + 1e-9) | (u < -1e-9)] = 0.0
         return prof

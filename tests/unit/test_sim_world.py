@@ -233,3 +233,22 @@ def test_rectangles_in_one_query_equal_one_by_one():
         px, py = gx - c[i, 0], gy - c[i, 1]
         inside = (np.abs(px * np.cos(yaw[i]) + py * np.sin(yaw[i])) <= ln[i] / 2) & (np.abs(-px * np.sin(yaw[i]) + py * np.cos(yaw[i])) <= wd[i] / 2)
         np.testing.assert_array_equal(np.sort(many[i]), np.flatnonzero(inside.reshape(-1)))
+
+
+def test_a_strip_against_the_back_wall_has_no_taper_there_and_holds_its_mass():
+    """Forage pushed against the back wall fills up to it (a taper would leave a gully the
+    forward lidar cannot see into: docs/simulator.md); the other end and a mid-silo strip taper."""
+    cfg, w = make_world(heap=1.0)
+    L = cfg.silo.length_m
+    prof = w.strip_profile(L - 8.0, L, taper_m=1.0)
+    u = w.u_nodes
+    inside = (u > L - 7.0) & (u <= L + 1e-9)
+    assert np.all(prof[inside] == 1.0)
+    ramp = (u > L - 8.0) & (u < L - 7.0)
+    assert np.all((prof[ramp] > 0) & (prof[ramp] < 1))
+    mid = w.strip_profile(10.0, 18.0, taper_m=1.0)
+    assert mid[np.argmin(np.abs(u - 17.75))] == pytest.approx(0.25, abs=0.03)
+    m0, h0 = w.true_mass_kg(), float(w.heap_thickness(np.array([L - 0.1]), np.array([0.0]))[0])
+    d = w.lay_mass(L - 8.0, L, 6000.0)
+    assert w.true_mass_kg() - m0 == pytest.approx(6000.0, rel=1e-6)
+    assert float(w.heap_thickness(np.array([L - 0.1]), np.array([0.0]))[0]) - h0 == pytest.approx(d, rel=1e-6)
