@@ -155,7 +155,12 @@ class Leg:
 class PackingPlan:
     """Back-and-forth packing: in from the apron, then forward up the silo on one lane, reverse
     back down the same lane, change lane on the next forward run; the lanes sweep across the
-    width and back (0, 1, ..., n-1, n-2, ..., 1, 0, 1, ...). Reversing is normal."""
+    width and back (0, 1, ..., n-1, n-2, ..., 1, 0, 1, ...). Reversing is normal.
+
+    Every other sweep drives the midpoints between the lanes (n-1 of them), as a driver varies
+    his lanes: with the same lanes all day the strips between tyre tracks are never packed, the
+    loose layers pile up beside the tracks into ridges 0.5 m high in 30 min, and the tracks
+    become trenches no lidar on the tractor can see into (docs/simulator.md)."""
 
     def __init__(self, grid: SiloGrid, tractor_cfg, speed_mps: float, *, u_start_m: float = -2.0, lane_spacing_m: float = 1.2,
                  wall_margin_m: float = 0.35):
@@ -175,12 +180,14 @@ class PackingPlan:
         self._order = self._lane_order()
 
     def _lane_order(self):
-        n = len(self.lanes)
-        seq = list(range(n)) + list(range(n - 2, 0, -1)) if n > 1 else [0]
-        i = 0
+        """Lateral positions v of the successive lanes (class docstring)."""
+        sweep = 0
         while True:
-            yield seq[i % len(seq)]
-            i += 1
+            lanes = self.lanes if sweep % 2 == 0 or len(self.lanes) < 3 else 0.5 * (self.lanes[:-1] + self.lanes[1:])
+            n = len(lanes)
+            for i in (list(range(n)) + list(range(n - 2, 0, -1)) if n > 1 else [0]):
+                yield float(lanes[i])
+            sweep += 1
 
     def _forward(self, u0: float, v0: float, v1: float) -> Leg:
         dv = abs(v1 - v0)
@@ -195,13 +202,11 @@ class PackingPlan:
 
     def legs(self):
         """Infinite generator of legs."""
-        lane = next(self._order)
-        v = self.lanes[lane]
+        v = next(self._order)
         yield self._forward(self.u_start, 0.0, v)
         while True:
             yield Leg(np.array([(self.u_far, v), (self.u_near, v)]), -1, self.speed)
-            lane = next(self._order)
-            v_next = self.lanes[lane]
+            v_next = next(self._order)
             yield self._forward(self.u_near, v, v_next)
             v = v_next
 

@@ -55,6 +55,30 @@ def test_drive_plan_packs_back_and_forth_inside_the_walls():
     assert v.max() - v.min() > cfg.silo.width_m / 2  # lanes across the width
 
 
+def test_packing_plan_drives_the_midpoints_between_its_lanes_every_other_sweep():
+    """A driver varies his lanes: sweep 1 the lanes, sweep 2 the midpoints, sweep 3 the lanes."""
+    from symeterd.sim.tractor import PackingPlan
+
+    cfg, w, tr = make(heap=1.5)
+    plan = PackingPlan(w.grid, cfg.tractor, 1.4)
+    lanes = plan.lanes
+    n = len(lanes)
+    assert n >= 3
+    mid = 0.5 * (lanes[:-1] + lanes[1:])
+    legs = plan.legs()
+    forward_v = []
+    for leg in legs:
+        if leg.direction > 0:
+            forward_v.append(float(leg.points[-1, 1]))
+        if len(forward_v) == (2 * n - 2) + (2 * (n - 1) - 2) + 2:
+            break
+    s1 = 2 * n - 2
+    s2 = 2 * (n - 1) - 2
+    np.testing.assert_allclose(forward_v[:s1], [lanes[i] for i in list(range(n)) + list(range(n - 2, 0, -1))])
+    np.testing.assert_allclose(forward_v[s1:s1 + s2], [mid[i] for i in list(range(n - 1)) + list(range(n - 3, 0, -1))])
+    np.testing.assert_allclose(forward_v[s1 + s2:], lanes[:2])
+
+
 def test_terrain_following_on_floor_and_ramp():
     cfg, w, tr = make(heap=1.5, slope_pct=0.0, speed_kmh=3.0)
     k = tr.kinematics([0.0, 4.0])  # standing still on the flat apron
