@@ -42,9 +42,19 @@ reverse*: to the end of the reverse leg it is on, or of the next one; at most
   layer, seen after the spreading ended), for comparison;
 * ``density_error_pct``: measured bulk density (loads / mapped volume gain, as the screen
   shows it) against loads / true volume gain of the session, at its end (after the closing
-  reverse); ``density_provisional`` / ``packed_unseen_m2``: the screen's flag and the area
-  packed since the map last saw it, then (``packed_never_seen_m2``: packed, never seen); ``density_error_pct_mid_packing`` and its
-  ``*_mid_packing`` companions: the same at ``--seconds``, mid-packing;
+  reverse); ``density_provisional`` / ``packed_unseen_m2`` / ``density_unseen_pct``: the
+  screen's flag, the area packed since the map last saw it and how much higher its possible
+  sinking could make the density, then (``packed_never_seen_m2``: packed, never seen;
+  ``unseen_sinking``: that sinking against the truth's); ``density_error_pct_mid_packing`` and
+  its ``*_mid_packing`` companions: the same at the session's seconds, mid-packing. By default
+  the density keys come from a second run alongside, on the other core: the *density
+  session*, ``DENSITY_SESSION_S`` (15 min) of filling-day with the field procedure (a full
+  circle on the apron during an 80 s survey). On the short run the gain is ~7 m³ on ~320 m²:
+  1 mm of height bias between the start and end maps is 4.5 % of the density, so its density
+  measures the maps' millimetres, not the session's density (docs/compaction.md, "Where the
+  gain's error sits"). The short run's own density keys are kept with ``_short_run``, the
+  session's passes and layers under ``density_session``; ``--no-density-session``: the short
+  run alone, its density at the top level;
 * ``update_latency_ms``: p95 of wall time from a pose entering the mapping queue to the
   first published snapshot that includes it; ``poses_mapped`` poses went to the mapper and
   ``update_latency_poses`` of them got a latency (the ones after the last publish get none).
@@ -92,6 +102,16 @@ SURVEY_S = 30.0
 #: at most this long, then this long for the last scans to reach the map
 CLOSING_MAX_S = 60.0
 CLOSING_SETTLE_S = 1.0
+#: the density's run (docs/compaction.md, "Where the gain's error sits"): a 15 min session of
+#: the same scenario with the field procedure (a full circle on the apron during a longer
+#: survey, so the localizer's tilt settles). The short run's gain (~7 m³ on ~320 m²) is
+#: millimetres of map height; a session's is tens of m³.
+DENSITY_SESSION_S = 900.0
+DENSITY_SESSION = {"survey_s": 80.0, "overrides": {"sim": {"apron_turn_radius_m": 4.5}}}
+#: the keys of the density's run: from it at the top level, the short run's get ``_short_run``
+DENSITY_KEY_PREFIXES = ("density_", "tilt_settled", "packed_unseen", "packed_never", "volume_gain", "truth_gain",
+                        "measured_density", "truth_density", "loads_t", "gain_area", "gain_error", "unseen_sinking",
+                        "map_budget", "closing_reverse_s")
 
 
 def _edge_free(truth: np.ndarray) -> np.ndarray:
@@ -324,6 +344,8 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                     "alerts": [a["kind"] for a in daemon.alert_status(snap)],
                     "tyre_contact": daemon.mapper.status()["tyre_contact"],
                     "map_budget_m3": _map_budget(sim, snap, obs, s0, daemon.mapper),
+                    "unseen_sinking": _unseen_sinking(sim, snap, obs),
+                    "gain_error_m3": _gain_error(sim, snap, s0, daemon.mapper.compaction),
                     "contact_counters": {k: v for k, v in daemon.mapper.counters.items() if k.startswith("contact")}})
         if dump:  # raw material for replaying PassCounter / CompactionState offline
             ok = [p for p in poses if np.all(np.isfinite(p.position_m))]
@@ -380,6 +402,53 @@ def _map_budget(sim, snap, obs: dict, s0: np.ndarray, mapper) -> dict:
     return out
 
 
+def _unseen_sinking(sim, snap, obs: dict) -> dict:
+    """The density flag's estimate against the truth (diagnostic): on the cells packed since
+    the map last saw them, ``true_m3`` = how far the true surface sank since that sight (Σ, m³)
+    against the screen's ``estimate_m3``; ``revealed_m``: the mean sinking the map found on
+    cells seen again, per number of passes in between (1 .. 8+), its source."""
+    g = sim.grid
+    inside = g.inside_mask().reshape(-1)
+    ls = np.asarray(snap.last_seen_ns, dtype=np.int64).reshape(-1)
+    lp = np.asarray(snap.last_pass_ns, dtype=np.int64).reshape(-1)
+    unseen = (lp > ls) & (ls > 0) & inside
+    T = sim.truth.surface_z_grid().reshape(-1).astype(float)
+    cur = obs["cur"].reshape(-1).astype(float)
+    ok = unseen & np.isfinite(cur)
+    c = snap.compaction or {}
+    r = lambda x: None if x is None else round(float(x), 4)  # noqa: E731
+    return {"area_m2": r(unseen.sum() * g.cell_area_m2), "true_m3": r(np.sum((cur - T)[ok]) * g.cell_area_m2),
+            "true_mean_m": r(np.mean((cur - T)[ok])) if ok.any() else None,
+            "estimate_m3": r(c.get("unseen_sinking_m3")), "revealed_m": [r(x) for x in c.get("revealed_sinking_m") or []]}
+
+
+def _gain_error(sim, snap, s0: np.ndarray, comp) -> dict:
+    """The screen's volume gain against the truth's, per kind of cell (diagnostic, m³):
+    ``packed_unseen`` (packed since last seen), ``late_base`` (first seen after the session's
+    start: the base is that sighting), ``wall_band`` (counts its row's inner band), ``rest``;
+    ``not_counted``: the truth's gain on inside cells the screen does not count."""
+    g = sim.grid
+    a = g.cell_area_m2
+    inside = g.inside_mask().reshape(-1)
+    gc = comp.gain_cells_m()
+    tg = (sim.truth.surface_z_grid().reshape(-1).astype(float) - np.asarray(s0, dtype=float).reshape(-1))
+    ls = np.asarray(snap.last_seen_ns, dtype=np.int64).reshape(-1)
+    unseen = (comp.last_pass_ns > ls) & (ls > 0)
+    late = comp._late_base > 0
+    band = comp._band_col[np.arange(g.nu * g.nv) % g.nv]
+    cnt = np.isfinite(gc) & inside
+    e = np.where(cnt, gc - tg, 0.0)
+    r = lambda x: round(float(x), 3)  # noqa: E731
+    out = {"total": r(e.sum() * a - np.sum(tg[inside & ~cnt]) * a)}
+    kinds = {"packed_unseen": unseen, "late_base": late & ~unseen, "wall_band": band & ~late & ~unseen}
+    kinds["rest"] = ~(unseen | late | band)
+    for k, m in kinds.items():
+        out[k] = r(e[m & cnt].sum() * a)
+        out[k + "_m2"] = r((m & cnt).sum() * a)
+    out["not_counted"] = r(-np.sum(tg[inside & ~cnt]) * a)
+    return out
+
+
 def _contact_record(rec: list | None) -> dict:
     """The tyre contacts' offset samples (ContactCalibration.record) as flat arrays."""
     if not rec:
@@ -402,7 +471,8 @@ def _density_keys(p: dict, suffix: str) -> dict:
     out = {f"density_error_pct{suffix}": r(err, 2), f"density_provisional{suffix}": fig.get("density_provisional"),
            f"tilt_settled{suffix}": fig.get("tilt_settled"),
            f"packed_unseen_m2{suffix}": r(fig.get("packed_unseen_m2"), 2),
-           f"packed_never_seen_m2{suffix}": r(fig.get("packed_never_seen_m2"), 2)}
+           f"packed_never_seen_m2{suffix}": r(fig.get("packed_never_seen_m2"), 2),
+           f"density_unseen_pct{suffix}": r(fig.get("density_unseen_pct"), 2)}
     if suffix:
         out.update({f"volume_gain_m3{suffix}": r(fig.get("volume_gain_m3"), 3), f"truth_gain_m3{suffix}": r(gain_true, 3)})
     return out
@@ -592,6 +662,38 @@ def _score_layers(sim, snap, surf_t, surf, obs) -> dict:
     return out
 
 
+def density_session_run(seed: int = 1, overrides: dict | None = None, **kw) -> dict:
+    """The density's run: :data:`DENSITY_SESSION_S` of filling-day with the field procedure
+    (:data:`DENSITY_SESSION`); ``overrides`` add to its config changes."""
+    ov = {k: dict(v) for k, v in (overrides or {}).items()}
+    for sec, vals in DENSITY_SESSION["overrides"].items():
+        ov.setdefault(sec, {}).update({k: v for k, v in vals.items() if k not in ov.get(sec, {})})
+    return asyncio.run(run(DENSITY_SESSION_S, "filling-day", seed, overrides=ov,
+                           survey_s=DENSITY_SESSION["survey_s"], **kw))
+
+
+def merge_density_session(short: dict, session: dict) -> dict:
+    """The short run's figures with the density's from the session (the short run's density
+    keys kept with ``_short_run``) and the session's own passes and layers under
+    ``density_session``."""
+    is_density = lambda k: k.startswith(DENSITY_KEY_PREFIXES)  # noqa: E731
+    out = {k: v for k, v in short.items() if not is_density(k)}
+    out.update({f"{k}_short_run": v for k, v in short.items() if is_density(k)})
+    out.update({k: v for k, v in session.items() if is_density(k)})
+    out["density_session"] = {k: session.get(k) for k in (
+        "sim_seconds", "seed", "survey_s", "wall_seconds", "pass_count_exact_pct", "pass_count_within1_pct",
+        "layer_thickness_rmse_m", "settlement_rmse_m", "update_latency_ms", "alerts")}
+    return out
+
+
+def _short_run(kw: dict) -> dict:
+    return asyncio.run(run(**kw))
+
+
+def _session_run(kw: dict) -> dict:
+    return density_session_run(**kw)
+
+
 def targets_met(out: dict) -> dict:
     res = {}
     for k, (op, lim) in TARGETS.items():
@@ -609,6 +711,9 @@ def main() -> None:
     ap.add_argument("--estimator", choices=("simple", "eskf"), help="[localization] estimator (default: config's)")
     ap.add_argument("--no-closing-reverse", action="store_true",
                     help="score at the session's seconds, without the closing reverse")
+    ap.add_argument("--no-density-session", action="store_true",
+                    help=f"density from the short run itself, not from a {DENSITY_SESSION_S:.0f} s session run "
+                    "alongside (filling-day only)")
     ap.add_argument("--dump", help="write poses, published heights and truth to this .npz (debugging)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config change for the run (repeatable), e.g. mapping.tyre_pass_var_m2=0")
@@ -621,9 +726,19 @@ def main() -> None:
         sec, _, name = key.partition(".")
         ov.setdefault(sec, {})[name] = json.loads(val)
     ov = ov or None
-    out = asyncio.run(run(args.seconds, args.scenario, args.seed, dump=args.dump, overrides=ov,
-                          survey_s=args.survey_s, closing_reverse=not args.no_closing_reverse,
-                          truth_pose=args.truth_pose))
+    short_kw = dict(seconds=args.seconds, scenario=args.scenario, seed=args.seed, dump=args.dump, overrides=ov,
+                    survey_s=args.survey_s, closing_reverse=not args.no_closing_reverse, truth_pose=args.truth_pose)
+    if not args.no_density_session and args.scenario == "filling-day":
+        # the two runs side by side, one per core (each is one process's virtual clock)
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=2) as pool:
+            f_short = pool.submit(_short_run, short_kw)
+            f_sess = pool.submit(_session_run, dict(seed=args.seed, overrides=ov, truth_pose=args.truth_pose,
+                                                    closing_reverse=not args.no_closing_reverse))
+            out = merge_density_session(f_short.result(), f_sess.result())
+    else:
+        out = _short_run(short_kw)
     out["estimator"] = args.estimator or Config().localization.estimator
     out["truth_pose"] = args.truth_pose
     out["config_changes"] = args.set

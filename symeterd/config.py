@@ -176,7 +176,7 @@ class CompactionConfig:
     target_dm_density_kg_m3: float = _f(240.0, "target dry-matter density (maize), kg DM/m3 (15 lb DM/ft3: the 14-16 lb minimum of Ruppel 1992, per Lawrence, Progressive Dairy, Achieving and measuring silage density)", lo=50, hi=600)
     max_porosity: float = _f(0.40, "porosity above which the silage is flagged (assumption: no source verified; porosity as in Holmes & Muck, UW Team Forage, Packing Bunker and Pile Silos to Minimize Porosity)", lo=0.05, hi=0.95)
     density_height_sys_m: float = _f(0.01, "systematic height error of the map on cells whose surface moved in the session (the measured density's uncertainty: this x the moved area / the volume gain); the simulator's filling-day reads the heap top 1.4-2.3 cm low from 10-15 m (docs/compaction.md)", lo=0, hi=1)
-    density_final_max_unseen_m2: float = _f(2.0, "measured density is final (not provisional) when at most this area was packed since the map last saw it, m2", lo=0, hi=10000)
+    density_final_max_unseen_pct: float = _f(2.0, "measured density is final (not provisional) when the possible sinking of the area packed since the map last saw it is at most this share of the volume gain, %", lo=0, hi=100)
     nominal_load_t: float = _f(10.0, "nominal fresh mass of one load (count x nominal entry), t", lo=0.1, hi=100)
     ballast_kg: float = _f(0.0, "ballast added to tractor.mass_kg until the operator enters one, kg", lo=0, hi=30000)
     model_enabled: bool = _f(False, "show the modelled density (Muck & Holmes 2000 form); off until calibrated")

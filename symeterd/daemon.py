@@ -393,7 +393,8 @@ class Daemon:
             mean_height_m=snap.volume.volume_m3 / obs if obs > 0 else None,
             solids_density_kg_m3=self.cfg.compaction.solids_density_kg_m3, model=self.model,
             packed_unseen_m2=c.get("packed_unseen_m2"), packed_never_seen_m2=c.get("packed_never_seen_m2"),
-            final_max_unseen_m2=self.cfg.compaction.density_final_max_unseen_m2,
+            unseen_sinking_m3=c.get("unseen_sinking_m3"),
+            final_max_unseen_pct=self.cfg.compaction.density_final_max_unseen_pct,
             gain_area_m2=c.get("gain_area_m2"), height_sys_m=self.cfg.compaction.density_height_sys_m,
             tilt_settled=self.localizer.tilt_settled() if hasattr(self.localizer, "tilt_settled") else None)
 

@@ -140,11 +140,17 @@ function renderCompaction(c, inputs) {
   // provisional while cells packed since the lidar last saw them hold a too-high surface
   const prov = f.bulk_density_kg_m3 && f.density_provisional;
   const never = f.packed_never_seen_m2 >= 0.5 ? ` · ${fmt(f.packed_never_seen_m2, 0)} m² packed, never seen` : "";
-  // ... or while the localizer's tilt has not settled (no full turn yet)
+  // (how low it may read for their sinking, as far as cells seen again sank: density_unseen_pct),
+  // or while the
+  // localizer's tilt has not settled (no full turn yet)
+  const pct = f.density_unseen_pct;
+  const known = pct !== null && pct !== undefined;
+  const area = `${fmt(f.packed_unseen_m2 || 0, 0)} m² packed since seen`;
   const why = f.tilt_settled === false ? "tilt not settled (drive one full turn)"
-    : `${fmt(f.packed_unseen_m2 || 0, 0)} m² packed since seen (drive back facing it)`;
+    : known ? `up to ${fmt(pct, 1)} % low (${area}: drive back facing it)` : `${area} (drive back facing it)`;
+  const finalNote = known && pct >= 0.05 ? ` (up to ${fmt(pct, 1)} % low)` : "";
   $("dens-state").textContent = !f.bulk_density_kg_m3 ? ""
-    : (prov ? `PROVISIONAL: ${why}` : "final") + never;
+    : (prov ? `PROVISIONAL: ${why}` : `final${finalNote}`) + never;
   $("dens-state").className = prov ? "dens-state provisional" : "dens-state";
   $("dens-model").textContent = c && c.model
     ? (f.model_dm_density_kg_m3 ? `${fmt(f.model_dm_density_kg_m3, 0)} kg DM/m³ (${c.model.source})` : "–")

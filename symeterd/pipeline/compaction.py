@@ -339,6 +339,14 @@ ALERT_WALL_BAND_M = 0.3  # no alerts from cells this close to an inner wall face
 #: a cell's surface moved by more than this since first seen in the session counts in the
 #: gain area (the density's systematic uncertainty scales with it; ~2 sigma of a fused height)
 GAIN_AREA_MIN_M = 0.02
+#: the sinking of cells packed since the map last saw them, from the sinking it saw on cells
+#: it did see again (docs/compaction.md, "Density: provisional and final"): kept per number of
+#: passes between the two sightings (1 .. REVEAL_BINS, the last bin: that many or more); a bin
+#: is used once its samples cover REVEAL_MIN_M2; a cell found higher by more than
+#: REVEAL_RISE_M got crop (spreading), not just passes: no sample
+REVEAL_BINS = 8
+REVEAL_MIN_M2 = 2.5
+REVEAL_RISE_M = 0.02
 ADVICE_TOO_THICK = 3  # current loose layer thicker than the maximum and not yet packed to target
 ADVICE_LABELS = {ADVICE_NONE: "no data", ADVICE_DONE: "done", ADVICE_NEEDS_PASSES: "needs passes",
                  ADVICE_TOO_THICK: "layer too thick"}
@@ -482,6 +490,12 @@ class CompactionState:
         self.packing_s = 0.0
         self._last_pose_ns: int | None = None
         self.new_thick_ns = 0  # last time a new layer started thicker than the maximum
+        # revealed sinking: each cell's map height and pass count at its first pass after a
+        # sighting, and the sinking found at the next one, summed per bin of passes between
+        self._ref_h = np.full(nc, np.nan, dtype=np.float32)
+        self._ref_passes = np.zeros(nc, dtype=np.int32)
+        self._reveal_sum = np.zeros(REVEAL_BINS + 1, dtype=np.float64)
+        self._reveal_n = np.zeros(REVEAL_BINS + 1, dtype=np.int64)
         self._all_stale()
 
     def _all_stale(self) -> None:
@@ -523,8 +537,9 @@ class CompactionState:
 
     # ------------------------------------------------------------------ inputs
 
-    def on_pose(self, t_ns: int, moved: bool, new_cells: np.ndarray) -> None:
-        """After PassCounter.update: passes of this pose, packing time (tractor moving)."""
+    def on_pose(self, t_ns: int, moved: bool, new_cells: np.ndarray, seen_ns: np.ndarray | None = None) -> None:
+        """After PassCounter.update: passes of this pose, packing time (tractor moving).
+        ``seen_ns``: when the map last saw each of ``new_cells`` (the revealed sinking)."""
         t_ns = int(t_ns)
         if moved:
             if self._last_pose_ns is not None:
@@ -532,6 +547,8 @@ class CompactionState:
             self._last_pose_ns = t_ns
         elif self._last_pose_ns is not None and t_ns - self._last_pose_ns > 1_000_000_000:
             self._last_pose_ns = None  # standing: the time until it moves again is not packing
+        if new_cells.size and seen_ns is not None:
+            self._reveal(new_cells, np.asarray(seen_ns, dtype=np.int64).reshape(-1))
         if new_cells.size:
             lp = self.layer_passes
             lp[new_cells] = np.minimum(lp[new_cells].astype(np.int32) + 1, 32767).astype(np.int16)
@@ -540,6 +557,30 @@ class CompactionState:
             self._packed[new_cells] = True
             self._stale_tiles[self._tile_of(new_cells)] = True
             self._changed.update(("layer_passes", "last_pass_ns"))
+
+    def _reveal(self, c: np.ndarray, seen_ns: np.ndarray) -> None:
+        """A pass over cells ``c``: those the map saw since their last pass close their interval
+        (sinking = height at the reference − height now, a sample in the bin of the passes in
+        between) and take the height now as their new reference."""
+        c = c[seen_ns >= self.last_pass_ns[c]]
+        if c.size == 0:
+            return
+        n = self.total_passes[c] - self._ref_passes[c]
+        d = self._ref_h[c] - self.height[c]
+        ok = np.isfinite(d) & (n >= 1) & (d >= -REVEAL_RISE_M)
+        if ok.any():
+            k = np.minimum(n[ok], REVEAL_BINS)
+            np.add.at(self._reveal_sum, k, d[ok].astype(np.float64))
+            np.add.at(self._reveal_n, k, 1)
+        self._ref_h[c] = self.height[c]
+        self._ref_passes[c] = self.total_passes[c]
+
+    def revealed_sinking_m(self) -> list[float | None]:
+        """Mean sinking (m) the map found on cells seen again after n = 1 .. REVEAL_BINS passes
+        (the last: that many or more) since it last saw them; None: too few samples."""
+        n_min = REVEAL_MIN_M2 / self.grid.cell_area_m2
+        return [float(self._reveal_sum[k] / self._reveal_n[k]) if self._reveal_n[k] >= n_min else None
+                for k in range(1, REVEAL_BINS + 1)]
 
     def _rel_s(self, t_ns) -> np.ndarray:
         return ((np.asarray(t_ns, dtype=np.int64) - self._t_ref_ns) // 1_000_000_000).astype(np.int32)
@@ -899,6 +940,10 @@ class CompactionState:
         to it inwards in its row (the wall's top and face leak into its own surface); without a
         seen reference cell in that row it counts its own. (Full pass; :meth:`summary` keeps it
         per tile and row.)"""
+        return float(np.nansum(self.gain_cells_m()) * self.grid.cell_area_m2)
+
+    def gain_cells_m(self) -> np.ndarray:
+        """Each cell's part of :meth:`volume_gain_m3` (m of height, flat; NaN: not counted)."""
         ok = self._inside & np.isfinite(self.session_base) & np.isfinite(self.height)
         gain = np.where(ok, self.height.astype(np.float64) - self.session_base, np.nan).reshape(self.grid.nu, self.grid.nv)
         for band, ref in self._gain_cols:
@@ -908,7 +953,7 @@ class CompactionState:
                 mean = np.where(n > 0, np.nansum(r, axis=1) / np.maximum(n, 1), np.nan)
             b = gain[:, band]
             gain[:, band] = np.where(np.isfinite(b) & np.isfinite(mean)[:, None], mean[:, None], b)
-        return float(np.nansum(gain) * self.grid.cell_area_m2)
+        return gain.reshape(-1)
 
     def gain_area_m2(self) -> float:
         """Area (m²) whose mapped surface moved by more than ``GAIN_AREA_MIN_M`` since first seen
@@ -939,6 +984,30 @@ class CompactionState:
         lp = self.last_pass_ns
         n = np.count_nonzero((lp > ls) & (ls > 0) & self._inside)
         return float(n * self.grid.cell_area_m2)
+
+    def unseen_sinking_m3(self, last_seen_ns: np.ndarray) -> float | None:
+        """Expected sinking (m³) of the area packed since the map last saw it: each such cell
+        as far as the map found cells sink that it saw again after as many passes
+        (:meth:`revealed_sinking_m`; sinking grows with the passes, so a bin without enough
+        samples takes the largest mean of the bins below it). 0 with no such cell; None while
+        a cell's passes have no bin at or below them (unknown). (Full pass; docs/compaction.md,
+        "Density: provisional and final".)"""
+        ls = np.asarray(last_seen_ns, dtype=np.int64).reshape(-1)
+        unseen = (self.last_pass_ns > ls) & (ls > 0) & self._inside
+        if not unseen.any():
+            return 0.0
+        env, best = [], None  # the envelope of the bin means over n = 1 .. REVEAL_BINS
+        for m in self.revealed_sinking_m():
+            best = m if best is None or (m is not None and m > best) else best
+            env.append(best)
+        n = np.minimum(self.total_passes[unseen] - self._ref_passes[unseen], REVEAL_BINS)
+        per_n = np.bincount(np.maximum(n, 1), minlength=REVEAL_BINS + 1)
+        total = 0.0
+        for k in np.flatnonzero(per_n):
+            if env[k - 1] is None:
+                return None
+            total += per_n[k] * max(0.0, env[k - 1])
+        return float(total * self.grid.cell_area_m2)
 
     def packed_never_seen_m2(self, last_seen_ns: np.ndarray) -> float:
         """Area (m²) of the silo's cells a tyre passed over this session that the map has never

@@ -114,7 +114,8 @@ def calibrate(samples: list[tuple[float, float, float]]) -> Calibration | None:
 def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: float, packing_s: float,
                     elapsed_s: float, tractor_kg: float, mean_layer_m: float | None, mean_height_m: float | None,
                     solids_density_kg_m3: float = 1500.0, model: dict | None = None,
-                    packed_unseen_m2: float | None = None, final_max_unseen_m2: float = 2.0,
+                    packed_unseen_m2: float | None = None, unseen_sinking_m3: float | None = None,
+                    final_max_unseen_pct: float = 2.0,
                     packed_never_seen_m2: float | None = None, gain_area_m2: float | None = None,
                     height_sys_m: float = 0.0, tilt_settled: bool | None = None) -> dict:
     """Per-session figures (JSON-ready; None where an input is missing).
@@ -124,9 +125,15 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
     * measured bulk/DM density, porosity, DM loss, fresh and DM mass in the silo;
     * ``model_dm_density_kg_m3`` only when ``model`` = {"a", "b", "c"} is given (calibrated);
     * ``packed_unseen_m2``: area packed since the map last saw it (its mapped surface is too
-      high, the gain too large, the density too low); ``density_provisional`` while it exceeds
-      ``final_max_unseen_m2`` (or is unknown): the measured density is then a provisional
-      figure, and final once the driver has let the lidar see the packed surface again;
+      high, the gain too large, the density too low), ``unseen_sinking_m3`` how far that area
+      is expected to have sunk unseen (as far as the cells the map did see again after as many
+      passes sank: mostly fresh layers, an upper estimate for older crop), and
+      ``density_unseen_pct`` = 100 × that / the gain: how much too low the density may read
+      (ρ = M/ΔV against M/(ΔV − S): low by S/ΔV of the corrected figure). ``density_provisional`` while it
+      exceeds ``final_max_unseen_pct`` (or is unknown): the measured density is then a
+      provisional figure, and final once the driver has let the lidar see enough of the packed
+      surface again (the blind zone at the ramp's foot, packed by every traversal, weighs less
+      as the gain grows);
     * ``tilt_settled`` (the localizer's, None: unknown): False also makes the density provisional
       — the accelerometer bias is not learnt, the heights far ahead carry its tilt and the start
       and end surfaces, seen from other ranges, do not cancel (docs/compaction.md);
@@ -144,6 +151,11 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
     bulk = bulk_density(loads_kg, volume_gain_m3)
     dm = dm_density(bulk, dm_fraction)
     pf = packing_factor(tractor_kg, h_per_t, dm_fraction, mean_layer_m) if (h_per_t is not None and mean_layer_m) else None
+    unseen_pct = None  # unknown (no bound, or no gain yet): provisional
+    if packed_unseen_m2 is not None and packed_unseen_m2 <= 0.0:
+        unseen_pct = 0.0
+    elif unseen_sinking_m3 is not None and volume_gain_m3 > 0:
+        unseen_pct = 100.0 * unseen_sinking_m3 / volume_gain_m3
     out = {
         "loads_t": t, "delivery_t_h": rate_t_h, "packing_h_per_t": h_per_t,
         "packing_min_per_t": h_per_t * 60.0 if h_per_t is not None else None,
@@ -154,9 +166,9 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
         "dm_loss_pct": dm_loss_pct(dm),
         "mass_fresh_t": t, "mass_dm_t": t * dm_fraction,
         "packing_factor": pf, "model_dm_density_kg_m3": None,
-        "packed_unseen_m2": packed_unseen_m2,
-        "density_provisional": packed_unseen_m2 is None or packed_unseen_m2 > final_max_unseen_m2
-        or tilt_settled is False,
+        "packed_unseen_m2": packed_unseen_m2, "unseen_sinking_m3": unseen_sinking_m3,
+        "density_unseen_pct": unseen_pct,
+        "density_provisional": unseen_pct is None or unseen_pct > final_max_unseen_pct or tilt_settled is False,
         "tilt_settled": tilt_settled,
         "packed_never_seen_m2": packed_never_seen_m2,
         "volume_gain_std_m3": None, "bulk_density_std_kg_m3": None, "density_std_pct": None,

@@ -327,6 +327,11 @@ class ElevationGrid:
 
     # ------------------------------------------------------------------ known disturbances
 
+    def last_seen_ns(self, cells: np.ndarray) -> np.ndarray:
+        """When the fused scans last observed each of ``cells`` (flat indices; 0 = never).
+        Scans still queued for the batch are not in it yet."""
+        return self._last[np.asarray(cells, dtype=np.int64).reshape(-1)].copy()
+
     def disturb(self, cells: np.ndarray, var_add_m2: float) -> None:
         """A known disturbance of cells (flat indices): a tyre has just passed over them and the
         surface sank by an unknown amount. Their height variance grows by ``var_add_m2``, so the

@@ -166,7 +166,9 @@ class Mapper:
             up = float(pose.pos_std_m[2]) if np.isfinite(pose.pos_std_m[2]) else np.inf
             if up <= mc.max_pose_std_up_m:  # the rear tyres stand on the surface the pose says
                 self._on_contacts(int(pose.t_ns), up, out)
-        self.compaction.on_pose(int(pose.t_ns), self.passes.last_moved, self.passes.last_new_cells)
+        new = self.passes.last_new_cells
+        self.compaction.on_pose(int(pose.t_ns), self.passes.last_moved, new,
+                                seen_ns=self.elevation.last_seen_ns(new) if new.size else None)
         self._flush(out)
 
     def _on_contacts(self, t_ns: int, up_std_m: float, out: list) -> None:
@@ -335,6 +337,8 @@ class Mapper:
         summary = self.compaction.summary(self._newest_ns)
         summary["packed_unseen_m2"] = self.compaction.packed_unseen_m2(a["last_seen_ns"])
         summary["packed_never_seen_m2"] = self.compaction.packed_never_seen_m2(a["last_seen_ns"])
+        summary["unseen_sinking_m3"] = self.compaction.unseen_sinking_m3(a["last_seen_ns"])
+        summary["revealed_sinking_m"] = self.compaction.revealed_sinking_m()
         self._seq += 1
         arrays = {
             "height_m": a["height_m"],  # float32 copies (the grid's storage)

@@ -283,9 +283,12 @@ class Store:
             "height_m": height_m, "figures_json": json.dumps(figures, default=str)}, pk="session_id")
 
     def calibration_samples(self) -> list[tuple[float, float, float]]:
-        """(measured DM density, PF, H) of every stored session that has all three."""
+        """(measured DM density, PF, H) of every stored session that has all three and whose
+        density was final when it stopped (a provisional one is known to read low: the model
+        would learn that bias; docs/compaction.md, "Density: provisional and final")."""
         rows = self.db.execute("select dm_density_kg_m3, packing_factor, height_m from session_results where "
-                               "dm_density_kg_m3 is not null and packing_factor is not null and height_m is not null")
+                               "dm_density_kg_m3 is not null and packing_factor is not null and height_m is not null "
+                               "and coalesce(json_extract(figures_json, '$.density_provisional'), 0) = 0")
         return [tuple(r) for r in rows.fetchall()]
 
     def count(self, table: str, where: str | None = None, args: list[Any] | None = None) -> int:

@@ -18,6 +18,13 @@ from tests.e2e.live_demo import live_demo
 pytestmark = pytest.mark.e2e
 
 
+#: the density's state line: provisional (why, and how low it reads for the sinking the lidar has
+#: not seen yet) or final, and the area packed that the lidar never saw
+DENSITY_STATE = re.compile(r"^(PROVISIONAL: (up to \d+\.\d % low \(\d+ m² packed since seen: drive back facing it\)|"
+                           r"\d+ m² packed since seen \(drive back facing it\)|tilt not settled \(drive one full turn\))|"
+                           r"final( \(up to \d+\.\d % low\))?)( · \d+ m² packed, never seen)?$")
+
+
 @pytest.fixture
 def thick_demo(tmp_path):
     web, view3d = free_port(), free_port()
@@ -76,10 +83,7 @@ def test_thick_layer_alert_ack_and_load_entry(thick_demo, new_context):
     # lidar last saw them, or the tilt not settled: this demo's tractor never turns), as the
     # API's session figures do
     state = page.get_by_test_id("density-state")
-    expect(state).to_have_text(re.compile(r"^(PROVISIONAL: (\d+ m² packed since seen \(drive back facing it\)|"
-                                          r"tilt not settled \(drive one full turn\))|final)"
-                                          r"( · \d+ m² packed, never seen)?$"),
-                               timeout=10_000)
+    expect(state).to_have_text(DENSITY_STATE, timeout=10_000)
     assert _get_json(base + "/api/status")["compaction"]["figures"]["tilt_settled"] is False
     expect(state).to_contain_text("tilt not settled")
     deadline = time.monotonic() + 15

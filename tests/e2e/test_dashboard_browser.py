@@ -8,6 +8,7 @@ integrator runs the same browser checks against ``symeterd demo``).
 from __future__ import annotations
 
 import math
+import re
 import socket
 import time
 import urllib.request
@@ -39,8 +40,9 @@ class FillingSilo:
     """A 24 m x 9 m silo being filled from the open end: the observed area grows at 1.5 m/s,
     the tractor drives up and down lanes, a new snapshot every 0.25 s."""
 
-    def __init__(self, view3d_url: str | None = None, sensors: dict | None = None):
+    def __init__(self, view3d_url: str | None = None, sensors: dict | None = None, compaction: dict | None = None):
         self.sensor_overrides = sensors or {}
+        self.compaction = compaction  # the status's compaction block (None: no session figures)
         self.grid = SiloGrid.from_config(SiloConfig(name="Silo Nord", length_m=24.0, width_m=9.0, cell_m=0.2,
                                                     axis_azimuth_deg=60.0))
         self.t0 = time.monotonic()
@@ -111,6 +113,7 @@ class FillingSilo:
                              "2025-09-01T08:03:11Z"),
             ],
             "view3d_url": self.view3d_url,
+            **({"compaction": self.compaction} if self.compaction is not None else {}),
         }
 
     async def start_session(self) -> dict:
@@ -317,3 +320,37 @@ def test_offline_guard_blocks_and_reports_other_hosts(browser):
             guard.check()
     finally:
         context.close()
+
+
+def test_density_state_says_how_low_the_unseen_packing_makes_it_read(new_context):
+    """The density's state line from the session figures (density.session_figures, the
+    daemon's own): 49 m² packed since seen, expected to have sunk 5.24 m³ on a 59.4 m³ gain,
+    may read up to 8.8 % low: provisional; 0.5 m³: final, 0.8 % low; no sinking revealed yet: the area
+    alone; the tilt unsettled says so."""
+    from symeterd.pipeline.density import session_figures
+
+    def block(**kw) -> dict:
+        f = session_figures(loads_kg=36_000.0, volume_gain_m3=59.4, dm_fraction=0.35, packing_s=800.0,
+                            elapsed_s=900.0, tractor_kg=12_000.0, mean_layer_m=0.15, mean_height_m=2.0,
+                            packed_unseen_m2=49.2, packed_never_seen_m2=0.1, final_max_unseen_pct=2.0,
+                            gain_area_m2=230.0, height_sys_m=0.01, **kw)
+        return {"coverage_target": 0.4, "figures": f, "model": None}
+
+    state = FillingSilo(compaction=block(unseen_sinking_m3=5.24, tilt_settled=True))
+    server = ServerThread(state).start()
+    try:
+        pg = new_context().new_page()
+        pg.goto(server.url)
+        line = pg.get_by_test_id("density-state")
+        expect(line).to_have_text("PROVISIONAL: up to 8.8 % low (49 m² packed since seen: drive back facing it)")
+        expect(line).to_have_class(re.compile(r"\bprovisional\b"))
+        expect(pg.get_by_test_id("density-measured")).to_contain_text("606 ± 23 kg/m³")
+        state.compaction = block(unseen_sinking_m3=0.5, tilt_settled=True)
+        expect(line).to_have_text("final (up to 0.8 % low)")
+        expect(line).not_to_have_class(re.compile(r"\bprovisional\b"))
+        state.compaction = block(unseen_sinking_m3=None, tilt_settled=True)
+        expect(line).to_have_text("PROVISIONAL: 49 m² packed since seen (drive back facing it)")
+        state.compaction = block(unseen_sinking_m3=0.5, tilt_settled=False)
+        expect(line).to_have_text("PROVISIONAL: tilt not settled (drive one full turn)")
+    finally:
+        server.stop()

@@ -1,9 +1,10 @@
 """Compaction scored against the simulator's truth on a filling-day run (the whole appliance
-headless, bench/compaction.py with its defaults: a survey of the silo, a 150 s session in which
+headless, bench/compaction.py's short run: a survey of the silo, a 150 s session in which
 the first load is tipped, spread and packed, then the closing reverse). Issue-7 targets:
 pass_count_exact_pct >= 98, pass_count_within1_pct >= 99, layer_thickness_rmse_m <= 0.02,
 settlement_rmse_m <= 0.015 (asserted here), density_error_pct <= 5 (not met on this short run:
-see below; asserted on a 15 min session in test_density_session.py),
+see below; the bench's density_error_pct is a 15 min session's, asserted in
+test_density_session.py),
 update_latency_ms <= 500 (reported by the bench, not asserted: wall time on a shared machine).
 
 Why 150 s: the layer of the first load is spread 25..65 s into the session; a cell's

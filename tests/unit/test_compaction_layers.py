@@ -332,6 +332,36 @@ def test_packed_unseen_area_counts_cells_passed_after_their_last_sight():
     assert cs.packed_unseen_m2(seen) == 0.0
 
 
+def test_unseen_sinking_from_the_sinking_revealed_on_cells_seen_again():
+    cs = CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.05))
+    a, b = cells_in(2.0, 4.0), cells_in(6.0, 8.0)  # 24 cells of 0.25 m² each: 6 m² (bins need 2.5)
+    cs.on_surface(flat(1.3), 0)
+    seen = np.full(NC, 10 * S, dtype=np.int64)
+    assert cs.unseen_sinking_m3(seen) == 0.0  # nothing packed unseen
+    both = np.concatenate([a, b])
+    cs.on_pose(20 * S, True, both, seen_ns=seen[both])  # the reference: the height at the first pass
+    assert cs.unseen_sinking_m3(seen) is None  # packed unseen, nothing revealed yet: unknown
+    z = flat(1.3)
+    z[a] = 1.3 - np.linspace(0.02, 0.06, a.size)  # a sank 2..6 cm under one pass, seen again
+    seen[a] = 30 * S
+    cs.on_surface(z, 30 * S)
+    cs.on_pose(40 * S, True, a, seen_ns=seen[a])  # a's next pass closes its interval: one pass
+    assert cs.revealed_sinking_m()[0] == pytest.approx(0.04, abs=1e-4)
+    assert cs.revealed_sinking_m()[1:] == [None] * 7
+    # b: one pass since its sight, expected to have sunk as far as a did; a: unseen again (1 pass)
+    assert cs.unseen_sinking_m3(seen) == pytest.approx((a.size + b.size) * GRID.cell_area_m2 * 0.04, rel=1e-3)
+    for k in range(3):  # three more passes over b, unseen: it takes the largest bin at or below 4
+        cs.on_pose((50 + k) * S, True, b, seen_ns=seen[b])
+    assert cs.unseen_sinking_m3(seen) == pytest.approx((a.size + b.size) * GRID.cell_area_m2 * 0.04, rel=1e-3)
+    z[b] = 1.4  # b got crop spread on it: seen again, higher, no sinking sample from it
+    seen[b] = 60 * S
+    cs.on_surface(z, 60 * S)
+    cs.on_pose(70 * S, True, b, seen_ns=seen[b])
+    assert cs.revealed_sinking_m()[3] is None
+    cs.reset_session(80 * S)  # per session
+    assert cs.revealed_sinking_m() == [None] * 8 and cs.unseen_sinking_m3(seen) == 0.0
+
+
 def test_mapper_disturbs_the_cells_a_pass_goes_over_and_reports_packed_unseen():
     from dataclasses import replace
 

@@ -80,15 +80,22 @@ def test_session_figures_by_hand():
     assert g["model_dm_density_kg_m3"] == pytest.approx(100 + 0.01 * g["packing_factor"] + 10)
 
 
-def test_density_is_provisional_while_packed_cells_are_unseen():
+def test_density_is_provisional_while_the_unseen_sinking_could_move_it():
+    """45 m³ gained; 12.5 m² packed since seen, each cell possibly 4 cm lower: 0.5 m³ = 1.1 % of
+    the gain, final under 2 %; the same area 10 cm lower would be 2.8 %: provisional."""
     kw = dict(loads_kg=30_000.0, volume_gain_m3=45.0, dm_fraction=0.35, packing_s=1800.0, elapsed_s=3600.0,
-              tractor_kg=12_000.0, mean_layer_m=0.15, mean_height_m=2.0)
-    f = d.session_figures(**kw, packed_unseen_m2=12.5, final_max_unseen_m2=2.0)
-    assert f["density_provisional"] is True and f["packed_unseen_m2"] == 12.5
-    g = d.session_figures(**kw, packed_unseen_m2=1.5, final_max_unseen_m2=2.0)
-    assert g["density_provisional"] is False
+              tractor_kg=12_000.0, mean_layer_m=0.15, mean_height_m=2.0, packed_unseen_m2=12.5)
+    f = d.session_figures(**kw, unseen_sinking_m3=12.5 * 0.04, final_max_unseen_pct=2.0)
+    assert f["density_unseen_pct"] == pytest.approx(100.0 * 0.5 / 45.0)
+    assert f["density_provisional"] is False and f["packed_unseen_m2"] == 12.5
+    g = d.session_figures(**kw, unseen_sinking_m3=12.5 * 0.10, final_max_unseen_pct=2.0)
+    assert g["density_unseen_pct"] == pytest.approx(100.0 * 1.25 / 45.0) and g["density_provisional"] is True
     assert g["bulk_density_kg_m3"] == f["bulk_density_kg_m3"]  # the flag qualifies the figure, it does not change it
+    assert d.session_figures(**kw)["density_provisional"] is True  # no bound known: not final
+    kw.pop("packed_unseen_m2")
     assert d.session_figures(**kw)["density_provisional"] is True  # unknown area: not final
+    h = d.session_figures(**kw, packed_unseen_m2=0.0)  # nothing packed unseen: no bound needed
+    assert h["density_unseen_pct"] == 0.0 and h["density_provisional"] is False
 
 
 def test_density_uncertainty_from_the_moved_area_by_hand():
@@ -105,7 +112,8 @@ def test_density_uncertainty_from_the_moved_area_by_hand():
 
 def test_density_is_provisional_while_the_tilt_has_not_settled():
     kw = dict(loads_kg=6000.0, volume_gain_m3=10.0, dm_fraction=0.35, packing_s=600.0, elapsed_s=900.0,
-              tractor_kg=12000.0, mean_layer_m=0.2, mean_height_m=2.0, packed_unseen_m2=0.5)
+              tractor_kg=12000.0, mean_layer_m=0.2, mean_height_m=2.0, packed_unseen_m2=0.5,
+              unseen_sinking_m3=0.5 * 0.03)
     assert d.session_figures(**kw)["density_provisional"] is False  # unknown (simple localizer): not held
     assert d.session_figures(**kw, tilt_settled=True)["density_provisional"] is False
     f = d.session_figures(**kw, tilt_settled=False)

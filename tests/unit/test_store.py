@@ -47,6 +47,17 @@ def test_schema_wal_and_session_lifecycle(tmp_path):
     assert conn.execute("select mass_t from timeseries").fetchone()[0] == 86.1
 
 
+def test_model_calibration_takes_final_densities_only(tmp_path):
+    store = Store(tmp_path / "symeter.sqlite")
+    silo = store.ensure_silo(Config().silo)
+    for k, provisional in enumerate((False, True, False, None)):
+        sid = store.start_session(silo, "tractor", "maize", {}, t_ns=k)
+        fig = {} if provisional is None else {"density_provisional": provisional}  # None: before the flag existed
+        store.set_session_result(sid, 200.0 + k, 1000.0 + k, 2.0, fig)
+    assert sorted(store.calibration_samples()) == [(200.0, 1000.0, 2.0), (202.0, 1002.0, 2.0), (203.0, 1003.0, 2.0)]
+    store.close()
+
+
 def test_layers_round_trip_is_lossless():
     grid = geo.SiloGrid.from_config(Config().silo)
     snap = _snapshot(grid, 3)
