@@ -82,7 +82,7 @@ import numpy as np
 
 from symeterd import geo
 from symeterd.config import Config
-from symeterd.messages import FixType, Pose
+from symeterd.messages import FixType, Pose, Severity
 from symeterd.pipeline.compaction import ALERT_WALL_BAND_M, CompactionState, PassCounter
 from symeterd.sim.demo import FakeDevices, SimRunner, _wait_streaming
 from symeterd.sim.scenario import Simulation, scenario_config
@@ -220,6 +220,20 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
             heights.append((int(snap.t_ns), np.asarray(snap.height_m, dtype=np.float32)))
 
     daemon._publish = publish
+    # every event of the run (the daemon keeps the last 200): counts, and the warnings' words
+    ev_count: dict[str, int] = {}
+    ev_warn: list[str] = []
+    rec0 = daemon._record_event
+
+    def record(ev):
+        key = f"{ev.source}:{ev.kind}"
+        ev_count[key] = ev_count.get(key, 0) + 1
+        if ev.severity in (Severity.WARNING, Severity.ERROR) and ev.source != "compaction" and len(ev_warn) < 40:
+            ev_warn.append(f"{(ev.t_ns - clock_t0[0]) * 1e-9:.1f}s {key}: {ev.message}")
+        rec0(ev)
+
+    clock_t0 = [clock.now_ns()]
+    daemon._record_event = record
 
     wall0, cpu0 = time.monotonic(), time.process_time()
     if dump:
@@ -346,7 +360,10 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                     "map_budget_m3": _map_budget(sim, snap, obs, s0, daemon.mapper),
                     "unseen_sinking": _unseen_sinking(sim, snap, obs),
                     "gain_error_m3": _gain_error(sim, snap, s0, daemon.mapper.compaction),
-                    "contact_counters": {k: v for k, v in daemon.mapper.counters.items() if k.startswith("contact")}})
+                    "contact_counters": {k: v for k, v in daemon.mapper.counters.items() if k.startswith("contact")},
+                    "events": ev_count, "warnings": ev_warn,
+                    "localization_counters": dict(daemon.localizer.status().get("counters", {})),
+                    "mapper_counters": {k: v for k, v in daemon.mapper.counters.items() if not k.startswith("contact")}})
         if dump:  # raw material for replaying PassCounter / CompactionState offline
             ok = [p for p in poses if np.all(np.isfinite(p.position_m))]
             np.savez(dump, pose_t_ns=np.array([p.t_ns for p in ok]), pose_pos=np.array([p.position_m for p in ok]),

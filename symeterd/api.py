@@ -105,16 +105,19 @@ class DashboardState(Protocol):
 # Optional DashboardState methods for compaction (docs/compaction.md); a state without them
 # answers 501 on the matching routes:
 #   async add_load(mass_kg: float, count: int, nominal_t: float | None) -> dict
-#   async set_inputs(dm_fraction: float | None, ballast_kg: float | None) -> dict
+#   async set_inputs(dm_fraction: float | None, ballast_kg: float | None,
+#                    delivery_t_h: float | None) -> dict   (a rate needs a running session)
 #   ack_alert(alert_id: str) -> dict            (raise SessionError when unknown: 409)
 #   map_extras() -> {"loose_density_kg_m3": float | None}   (density layer of /api/map)
 # status() may carry "alerts": [{"id", "kind", "severity", "message", "acked", ...}],
-# "compaction": {...} and "inputs": {"dm_fraction", "ballast_kg", "nominal_load_t", ...}.
+# "compaction": {..., "figures": {...}, "layers": [...]} and "inputs": {"dm_fraction",
+# "ballast_kg", "nominal_load_t", "loads", "loads_t", "delivery_t_h", "rate_t", "delivered_t"}.
 
 LOAD_MAX_T = 100.0  # one entry: a big forage wagon carries ~40 t; 100 t catches a slipped digit
 LOAD_COUNT_MAX = 50
 DM_RANGE = (0.10, 0.90)
 BALLAST_MAX_KG = 30000.0
+DELIVERY_MAX_T_H = 500.0  # a self-propelled harvester chops up to ~300 t/h of maize
 
 
 class InputError(ValueError):
@@ -160,14 +163,16 @@ def validate_load(body: dict, nominal_default_t: float | None) -> tuple[float, i
     raise InputError("Enter a load mass (t) or a number of loads.")
 
 
-def validate_inputs(body: dict) -> tuple[float | None, float | None]:
+def validate_inputs(body: dict) -> tuple[float | None, float | None, float | None]:
+    """(dm_fraction, ballast_kg, delivery_t_h), None where not given, or InputError."""
     if not isinstance(body, dict):
         raise InputError("Send a JSON object, e.g. {\"dm_fraction\": 0.33}.")
     dm = _number(body, "dm_fraction", DM_RANGE[0], DM_RANGE[1], "Dry-matter fraction (e.g. 0.33 for 33 %)")
     ballast = _number(body, "ballast_kg", 0.0, BALLAST_MAX_KG, "Ballast (kg)")
-    if dm is None and ballast is None:
-        raise InputError("Enter a dry-matter fraction or a ballast mass.")
-    return dm, ballast
+    rate = _number(body, "delivery_t_h", 0.0, DELIVERY_MAX_T_H, "Delivery rate (t/h, 0 to stop)")
+    if dm is None and ballast is None and rate is None:
+        raise InputError("Enter a dry-matter fraction, a ballast mass or a delivery rate.")
+    return dm, ballast, rate
 
 
 # ------------------------------------------------------------------ status helpers
@@ -557,10 +562,10 @@ def create_app(state: DashboardState, web_dir: Path, *, ws_hz: float = 2.0, map_
     @app.post("/api/inputs")
     async def post_inputs(request: Request):
         try:
-            dm, ballast = validate_inputs(await _body(request))
+            dm, ballast, rate = validate_inputs(await _body(request))
         except InputError as exc:
             return _error(422, str(exc))
-        return await _operator("set_inputs", lambda fn: _wrap("inputs", fn(dm, ballast)))
+        return await _operator("set_inputs", lambda fn: _wrap("inputs", fn(dm, ballast, rate)))
 
     @app.post("/api/alerts/{alert_id}/ack")
     async def ack(alert_id: str):

@@ -204,6 +204,7 @@ class Daemon:
         # operator inputs and alerts (docs/compaction.md)
         self.inputs = {"dm_fraction": cfg.compaction.dm_fraction, "ballast_kg": cfg.compaction.ballast_kg}
         self.loads: list[dict] = []
+        self.delivery = density.Delivery()  # the session's delivered mass: loads and delivery rate
         self._session_t0_ns: int | None = None
         self._alerts: dict[str, dict] = {}
         self._alert_seq = 0
@@ -373,7 +374,10 @@ class Daemon:
             "selftests": loc_status.get("selftests", []),
             "compaction": self.compaction_status(snap),
             "alerts": self.alert_status(snap),
-            "inputs": {**self.inputs, "loads": len(self.loads), "loads_t": sum(ld["mass_kg"] for ld in self.loads) / 1000.0,
+            "inputs": {**self.inputs, "loads": len(self.loads), "loads_t": self.delivery.loads_kg / 1000.0,
+                       "delivery_t_h": self.delivery.rate_t_h,
+                       "rate_t": self.delivery.rate_kg(self.clock.now_ns()) / 1000.0,
+                       "delivered_t": self.delivery.total_kg(self.clock.now_ns()) / 1000.0,
                        "nominal_load_t": self.cfg.compaction.nominal_load_t},
         }
 
@@ -387,7 +391,7 @@ class Daemon:
         elapsed = (now - self._session_t0_ns) * 1e-9 if self._session_t0_ns is not None else 0.0
         obs = snap.volume.observed_area_m2
         return density.session_figures(
-            loads_kg=sum(ld["mass_kg"] for ld in self.loads), volume_gain_m3=c.get("volume_gain_m3") or 0.0,
+            loads_kg=self.delivery.total_kg(now), volume_gain_m3=c.get("volume_gain_m3") or 0.0,
             dm_fraction=self.inputs["dm_fraction"], packing_s=c.get("packing_s") or 0.0, elapsed_s=elapsed,
             tractor_kg=self.cfg.tractor.mass_kg + self.inputs["ballast_kg"], mean_layer_m=c.get("mean_layer_thickness_m"),
             mean_height_m=snap.volume.volume_m3 / obs if obs > 0 else None,
@@ -401,8 +405,9 @@ class Daemon:
     def compaction_status(self, snap: MapSnapshot | None) -> dict | None:
         if snap is None or snap.compaction is None:
             return None
-        c = {k: v for k, v in snap.compaction.items() if k != "alerts"}
+        c = {k: v for k, v in snap.compaction.items() if k not in ("alerts", "session_layers")}
         c["figures"] = self._session_figures(snap)
+        c["layers"] = self._session_layers(snap)
         c["model"] = None if self.model is None else {
             "source": self.model["source"], "n": self.model.get("n"), "r2": self.model.get("r2")}
         c["target_dm_density_kg_m3"] = self.cfg.compaction.target_dm_density_kg_m3
@@ -412,12 +417,24 @@ class Daemon:
                         "front_tyre_width_m": t.front_tyre_width_m, "rear_tyre_width_m": t.rear_tyre_width_m}
         return c
 
+    def _loose_density(self, snap: MapSnapshot | None) -> float | None:
+        """Delivered mass ÷ the loose (as spread) volume of this session's layers, kg/m³."""
+        loads = self.delivery.total_kg(self.clock.now_ns())
+        lv = (snap.compaction or {}).get("loose_volume_m3") if snap is not None else None
+        return loads / lv if loads > 0 and lv and lv > 1.0 else None
+
+    def _session_layers(self, snap: MapSnapshot | None) -> list[dict]:
+        """This session's layers bottom up (CompactionState.session_layers) with their density:
+        the loose density × the layer's compression (docs/compaction.md, "Layers of the session")."""
+        rows = (snap.compaction or {}).get("session_layers") or [] if snap is not None else []
+        rho = self._loose_density(snap)
+        d = self.inputs["dm_fraction"]
+        return [dict(r, bulk_density_kg_m3=rho * r["compression"] if rho else None,
+                     dm_density_kg_m3=rho * r["compression"] * d if rho else None) for r in rows]
+
     def map_extras(self) -> dict:
         """Input of the dashboard's density layer: loose density of this session's layers."""
-        snap = self.map_snapshot()
-        loads = sum(ld["mass_kg"] for ld in self.loads)
-        lv = (snap.compaction or {}).get("loose_volume_m3") if snap is not None else None
-        return {"loose_density_kg_m3": loads / lv if loads > 0 and lv and lv > 1.0 else None}
+        return {"loose_density_kg_m3": self._loose_density(self.map_snapshot())}
 
     def _conditions(self, snap: MapSnapshot | None) -> list[dict]:
         # compaction alerts concern the session being packed: none before the driver starts one
@@ -474,22 +491,33 @@ class Daemon:
         load_id = await self._db(self.store.add_load, self.session_id, t, mass_kg, count, nominal_t)
         row = {"id": load_id, "t_ns": t, "mass_kg": float(mass_kg), "count": int(count), "nominal_t": nominal_t}
         self.loads.append(row)
+        self.delivery.add_load(mass_kg, count)
         text = f"{mass_kg / 1000.0:.1f} t ({count} x {nominal_t:.1f} t)" if nominal_t else f"{mass_kg / 1000.0:.1f} t"
         self.event("operator", "load", Severity.INFO, f"Load entered: {text}.", session_id=self.session_id, mass_kg=mass_kg)
-        return {"load": row, "loads": len(self.loads), "loads_t": sum(ld["mass_kg"] for ld in self.loads) / 1000.0}
+        return {"load": row, "loads": len(self.loads), "loads_t": self.delivery.loads_kg / 1000.0,
+                "delivered_t": self.delivery.total_kg(t) / 1000.0}
 
-    async def set_inputs(self, dm_fraction: float | None = None, ballast_kg: float | None = None) -> dict:
+    async def set_inputs(self, dm_fraction: float | None = None, ballast_kg: float | None = None,
+                         delivery_t_h: float | None = None) -> dict:
+        from .api import SessionError
+
+        t = self.clock.now_ns()
+        if delivery_t_h is not None:  # a rate delivers into the session being packed
+            if self.session_id is None:
+                raise SessionError("Start a session before entering a delivery rate.")
+            self.delivery.set_rate(delivery_t_h, t)
         if dm_fraction is not None:
             self.inputs["dm_fraction"] = float(dm_fraction)
         if ballast_kg is not None:
             self.inputs["ballast_kg"] = float(ballast_kg)
         if self.session_id is not None:
-            await self._db(self.store.set_session_inputs, self.session_id, self.clock.now_ns(),
-                           self.inputs["dm_fraction"], self.inputs["ballast_kg"])
+            await self._db(self.store.set_session_inputs, self.session_id, t, self.inputs["dm_fraction"],
+                           self.inputs["ballast_kg"], self.delivery.rate_t_h)
+        rate = f", delivery {self.delivery.rate_t_h:.0f} t/h" if self.delivery.rate_t_h > 0 else ""
         self.event("operator", "inputs", Severity.INFO,
-                   f"Inputs set: DM {self.inputs['dm_fraction'] * 100:.0f} %, ballast {self.inputs['ballast_kg']:.0f} kg.",
-                   **self.inputs)
-        return dict(self.inputs)
+                   f"Inputs set: DM {self.inputs['dm_fraction'] * 100:.0f} %, ballast {self.inputs['ballast_kg']:.0f} kg"
+                   f"{rate}.", **self.inputs, delivery_t_h=self.delivery.rate_t_h)
+        return {**self.inputs, "delivery_t_h": self.delivery.rate_t_h}
 
     async def _db(self, fn: Callable, *args: Any) -> Any:
         return await asyncio.get_running_loop().run_in_executor(self._db_executor, fn, *args)
@@ -509,8 +537,9 @@ class Daemon:
         self.session_started_utc = datetime.now(timezone.utc).isoformat(timespec="seconds")
         self._session_t0_ns = t
         self.loads = []
+        self.delivery = density.Delivery()  # a rate is per session: none until the operator sets one
         await self._db(self.store.set_session_inputs, self.session_id, t, self.inputs["dm_fraction"],
-                       self.inputs["ballast_kg"])
+                       self.inputs["ballast_kg"], 0.0)
         self.map_queue.put(_ResetPasses())
         self.event("session", "start", Severity.INFO, f"Session {self.session_id} started on {self.cfg.silo.name}.",
                    session_id=self.session_id)
@@ -520,11 +549,14 @@ class Daemon:
         if self.session_id is None:
             return {"ok": True, "session_id": None, "message": "no session running"}
         sid = self.session_id
+        if self.delivery.rate_t_h > 0:  # the rate delivers until the session stops
+            self.delivery.set_rate(0.0, self.clock.now_ns())
         snap = self.map_snapshot()
         if snap is not None:
             await self._db(self.store.add_snapshot, sid, snap)
             fig = self._session_figures(snap)
             if fig is not None:
+                fig["layers"] = self._session_layers(snap)  # the silo's inner structure, for the report
                 obs = snap.volume.observed_area_m2
                 await self._db(self.store.set_session_result, sid, fig.get("dm_density_kg_m3"), fig.get("packing_factor"),
                                snap.volume.volume_m3 / obs if obs > 0 else None, fig)

@@ -156,9 +156,13 @@ function renderCompaction(c, inputs) {
     ? (f.model_dm_density_kg_m3 ? `${fmt(f.model_dm_density_kg_m3, 0)} kg DM/m³ (${c.model.source})` : "–")
     : "off (not calibrated)";
   $("pack-per-t").textContent = f.packing_min_per_t ? `${fmt(f.packing_min_per_t, 1)} min/t` : "–";
-  $("loads-total").textContent = inputs ? `${fmt(inputs.loads_t, 1)} t · ${inputs.loads} loads` : "–";
+  const byRate = inputs && inputs.rate_t > 0
+    ? ` + ${fmt(inputs.rate_t, 1)} t by rate${inputs.delivery_t_h > 0 ? ` (${fmt(inputs.delivery_t_h, 0)} t/h)` : ""}` : "";
+  $("loads-total").textContent = inputs
+    ? `${fmt(inputs.delivered_t !== undefined ? inputs.delivered_t : inputs.loads_t, 1)} t · ${inputs.loads} loads${byRate}` : "–";
   $("porosity").textContent = f.porosity !== null && f.porosity !== undefined ? fmt(f.porosity, 2) : "–";
   $("dm-loss").textContent = f.dm_loss_pct ? `${fmt(f.dm_loss_pct, 1)} %` : "–";
+  renderLayers((c && c.layers) || []);
   if (inputs) {
     $("nominal-t").textContent = fmt(inputs.nominal_load_t, 1);
     ui.inputs = inputs;
@@ -219,6 +223,30 @@ async function addLoad(body, clear) {
     const out = await postJson("/api/loads", body);
     showInputMsg(`Stored: ${fmt(out.load.mass_kg / 1000, 1)} t. Total ${fmt(out.loads_t, 1)} t in ${out.loads} entries.`, true);
     clear.value = "";
+  } catch (e) {
+    showInputMsg(e.message, false);
+  }
+}
+
+function renderLayers(rows) {
+  // one row per layer of this session, bottom up; density = loose density x compression
+  const table = document.querySelector('[data-testid="session-layers"]');
+  table.hidden = rows.length === 0;
+  const body = $("layers-body");
+  const html = rows.map((r) => `<tr data-layer="${r.layer}"><td>${r.layer}${r.and_above ? "+" : ""}</td>` +
+    `<td>${fmt(r.area_m2, 0)}</td><td>${fmt(r.loose_m * 100, 0)}</td><td>${fmt(r.settlement_m * 100, 1)}</td>` +
+    `<td>${fmt(r.passes, 1)}</td><td>${r.bulk_density_kg_m3 ? fmt(r.bulk_density_kg_m3, 0) : "–"}</td></tr>`).join("");
+  if (body.innerHTML !== html) body.innerHTML = html;
+}
+
+async function setRate() {
+  // instead of (or as well as) loads: the delivered mass grows at this rate until it is set to 0
+  const v = $("in-rate").value.trim();
+  try {
+    const out = await postJson("/api/inputs", { delivery_t_h: v });
+    const r = out.inputs.delivery_t_h;
+    showInputMsg(r > 0 ? `Delivery ${fmt(r, 0)} t/h from now on (set 0 to stop).` : "Delivery rate stopped.", true);
+    $("in-rate").value = "";
   } catch (e) {
     showInputMsg(e.message, false);
   }
@@ -806,6 +834,7 @@ function init() {
   $("add-mass").addEventListener("click", () => addLoad({ mass_t: $("in-mass").value.trim().replace(",", ".") }, $("in-mass")));
   $("add-count").addEventListener("click", () => addLoad({ count: $("in-count").value.trim() || 1 }, $("in-count")));
   $("save-inputs").addEventListener("click", saveInputs);
+  $("set-rate").addEventListener("click", setRate);
   new ResizeObserver(() => drawMap()).observe($("map-wrap"));
   renderLegend();
   setInterval(watchdog, 250);

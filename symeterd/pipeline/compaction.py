@@ -347,6 +347,9 @@ GAIN_AREA_MIN_M = 0.02
 REVEAL_BINS = 8
 REVEAL_MIN_M2 = 2.5
 REVEAL_RISE_M = 0.02
+#: this session's layers are reported bottom up as the 1st, 2nd, ... layer started in a cell
+#: this session, up to this many (the last row: that one and all above it)
+SESSION_LAYER_ROWS = 12
 ADVICE_TOO_THICK = 3  # current loose layer thicker than the maximum and not yet packed to target
 ADVICE_LABELS = {ADVICE_NONE: "no data", ADVICE_DONE: "done", ADVICE_NEEDS_PASSES: "needs passes",
                  ADVICE_TOO_THICK: "layer too thick"}
@@ -496,6 +499,10 @@ class CompactionState:
         self._ref_passes = np.zeros(nc, dtype=np.int32)
         self._reveal_sum = np.zeros(REVEAL_BINS + 1, dtype=np.float64)
         self._reveal_n = np.zeros(REVEAL_BINS + 1, dtype=np.int64)
+        # this session's layers (session_layers): per cell the number started this session, and
+        # per row r the closed ones' sums: cells, loose thickness L, L - settlement, passes
+        self._sess_layer_n = np.zeros(nc, dtype=np.int16)
+        self._sess_acc = np.zeros((4, SESSION_LAYER_ROWS + 1), dtype=np.float64)
         self._all_stale()
 
     def _all_stale(self) -> None:
@@ -710,6 +717,9 @@ class CompactionState:
         self._closed_passes += int(self.layer_passes[c][real].sum())
         sess = real & (self.layer_start_ns[c] >= self.session_t0_ns) & self._alert_zone[c]
         self._loose_closed_session += float(np.nansum(loose[sess]))
+        self._session_layer_acc(c[sess], slot[sess], +1.0)
+        if t_ns >= self.session_t0_ns:
+            self._sess_layer_n[c] += 1
         self.base[c] = self.low[c]
         self.peak[c] = self.low[c] = hc
         self.peak_ns[c] = t_ns
@@ -736,6 +746,9 @@ class CompactionState:
         real = j >= 1
         sess = real & (self._h_start_s[slot, c] >= self._rel_s(self.session_t0_ns)) & self._alert_zone[c]
         self._loose_closed_session -= float(np.nansum(loose[sess]))
+        cur_sess = self.layer_start_ns[c] >= self.session_t0_ns  # the removed layer was this session's
+        self._sess_layer_n[c[cur_sess]] -= 1
+        self._session_layer_acc(c[sess], slot[sess], -1.0)
         self._closed_n -= int(real.sum())
         self._closed_passes -= int(self._h_passes[slot, c][real].astype(np.int64).sum())
         self.low[c] = np.minimum(self.base[c], hc)
@@ -750,6 +763,48 @@ class CompactionState:
         self._h_settle[slot, c] = np.nan
         self.layers_removed += int(c.size)
         self._changed.update(("layer_index", "layer_thickness_m", "settlement_m", "layer_passes"))
+
+    def _session_layer_acc(self, c: np.ndarray, slot: np.ndarray, sign: float) -> None:
+        """Add (+1, at its close) or take back (-1, when the layer above it was removed) the
+        closed layers in history ``slot`` of cells ``c`` to their row of this session's layers:
+        the cell's count of session layers, up to and including that one."""
+        if c.size == 0:
+            return
+        L = self._h_loose[slot, c].astype(np.float64)
+        st = self._h_settle[slot, c].astype(np.float64)
+        ok = np.isfinite(L) & np.isfinite(st) & (L > 0)
+        r = np.clip(self._sess_layer_n[c].astype(np.int64), 1, SESSION_LAYER_ROWS)
+        for row, v in enumerate((np.ones_like(L), L, L - np.minimum(st, L), self._h_passes[slot, c].astype(np.float64))):
+            np.add.at(self._sess_acc[row], r[ok], sign * v[ok])
+
+    def session_layers(self) -> list[dict]:
+        """This session's layers bottom up: row r holds the r-th layer started in each cell this
+        session (inside the walls, off the wall band; the last row also those above it), with
+        its area, mean loose thickness, mean settlement (closed layers: at their close), mean
+        passes and ``compression`` = Σ L / Σ (L − s): the tyres do not move forage sideways,
+        so a layer's mass per area stays as spread and its density is the loose density ×
+        that (docs/compaction.md, "Layers of the session"). Rows under 1 m² are left out."""
+        acc = self._sess_acc.copy()
+        cur = self._alert_zone & (self.layer_index >= 1) & (self.layer_start_ns >= self.session_t0_ns) \
+            & (self._sess_layer_n >= 1)
+        L = (self.peak - self.base)[cur].astype(np.float64)
+        st = self.settlement()[cur].astype(np.float64)
+        ok = np.isfinite(L) & np.isfinite(st) & (L > 0)
+        r = np.minimum(self._sess_layer_n[cur].astype(np.int64), SESSION_LAYER_ROWS)[ok]
+        L, st = L[ok], st[ok]
+        for row, v in enumerate((np.ones_like(L), L, L - np.minimum(st, L),
+                                 self.layer_passes[cur][ok].astype(np.float64))):
+            np.add.at(acc[row], r, v)
+        a = self.grid.cell_area_m2
+        out = []
+        for k in range(1, SESSION_LAYER_ROWS + 1):
+            n, sL, sLs, sp = acc[:, k]
+            if n * a < 1.0 or sLs <= 0:
+                continue
+            out.append({"layer": k, "area_m2": float(n * a), "loose_m": float(sL / n),
+                        "settlement_m": float((sL - sLs) / n), "passes": float(sp / n),
+                        "compression": float(sL / sLs), "and_above": k == SESSION_LAYER_ROWS})
+        return out
 
     # ------------------------------------------------------------------ per-tile figures
 

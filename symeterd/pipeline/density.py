@@ -38,6 +38,38 @@ RUPPEL_DENSITY_LB_FT3 = (10.0, 14.0, 15.0, 16.0, 18.0, 22.0)
 RUPPEL_LOSS_PCT = (20.2, 16.8, 15.9, 15.1, 13.4, 10.0)
 
 
+@dataclass
+class Delivery:
+    """Fresh mass delivered in a session: the loads entered and, where the operator gives a
+    delivery rate (t/h: the harvester's throughput, a known pace of wagons) instead of or as
+    well as loads, that rate integrated over the time it was set. A rate of 0 stops it."""
+
+    loads_kg: float = 0.0
+    n_loads: int = 0
+    rate_t_h: float = 0.0
+    rate_since_ns: int | None = None
+    rate_kg_closed: float = 0.0  # the rates set before the current one
+
+    def add_load(self, mass_kg: float, count: int = 1) -> None:
+        self.loads_kg += float(mass_kg)
+        self.n_loads += int(count)
+
+    def set_rate(self, rate_t_h: float, t_ns: int) -> None:
+        self.rate_kg_closed = self.rate_kg(t_ns)
+        self.rate_t_h = max(0.0, float(rate_t_h))
+        self.rate_since_ns = int(t_ns) if self.rate_t_h > 0 else None
+
+    def rate_kg(self, t_ns: int) -> float:
+        """Mass delivered by the rates up to ``t_ns`` (kg): t/h × h × 1000 kg/t."""
+        open_kg = 0.0
+        if self.rate_since_ns is not None:
+            open_kg = self.rate_t_h * max(0, int(t_ns) - self.rate_since_ns) / 3.6e12 * 1000.0
+        return self.rate_kg_closed + open_kg
+
+    def total_kg(self, t_ns: int) -> float:
+        return self.loads_kg + self.rate_kg(t_ns)
+
+
 def bulk_density(mass_kg: float, volume_m3: float) -> float | None:
     """Fresh (as-fed) bulk density M / V, kg/m³; None without a positive volume or mass."""
     if not (volume_m3 and volume_m3 > 0 and mass_kg and mass_kg > 0):
@@ -184,5 +216,5 @@ def session_figures(*, loads_kg: float, volume_gain_m3: float, dm_fraction: floa
     return out
 
 
-__all__ = ["Calibration", "bulk_density", "calibrate", "dm_density", "dm_loss_pct", "model_density",
+__all__ = ["Calibration", "Delivery", "bulk_density", "calibrate", "dm_density", "dm_loss_pct", "model_density",
            "packing_factor", "porosity", "session_figures"]

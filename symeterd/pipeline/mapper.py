@@ -339,6 +339,7 @@ class Mapper:
         summary["packed_never_seen_m2"] = self.compaction.packed_never_seen_m2(a["last_seen_ns"])
         summary["unseen_sinking_m3"] = self.compaction.unseen_sinking_m3(a["last_seen_ns"])
         summary["revealed_sinking_m"] = self.compaction.revealed_sinking_m()
+        summary["session_layers"] = self.compaction.session_layers()
         self._seq += 1
         arrays = {
             "height_m": a["height_m"],  # float32 copies (the grid's storage)

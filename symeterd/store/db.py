@@ -9,7 +9,7 @@ power cut loses at most the last transaction. Tables:
 * ``timeseries``  volume, uncertainty, coverage and mass over time
 * ``events``      sensor faults, fix changes, operator actions (alert acknowledgements too)
 * ``loads``       load masses the operator entered for a session (fresh kg)
-* ``session_inputs`` crop DM fraction and tractor ballast entered for a session (latest wins)
+* ``session_inputs`` crop DM fraction, tractor ballast and delivery rate entered for a session (latest wins)
 * ``session_results`` measured density and packing factor of a stopped session (model calibration)
 * ``floors``      floor height grids measured by empty-silo surveys (latest per silo is used)
 
@@ -125,7 +125,8 @@ class Store:
             pk="id", foreign_keys=[("session_id", "sessions")], if_not_exists=True,
         )
         db["session_inputs"].create(
-            {"id": int, "session_id": int, "t_ns": int, "utc": str, "dm_fraction": float, "ballast_kg": float},
+            {"id": int, "session_id": int, "t_ns": int, "utc": str, "dm_fraction": float, "ballast_kg": float,
+             "delivery_t_h": float},
             pk="id", foreign_keys=[("session_id", "sessions")], if_not_exists=True,
         )
         db["session_results"].create(
@@ -267,10 +268,14 @@ class Store:
     def loads(self, session_id: int) -> list[dict]:
         return [dict(r) for r in self.db["loads"].rows_where("session_id = ?", [session_id], order_by="id")]
 
-    def set_session_inputs(self, session_id: int, t_ns: int, dm_fraction: float, ballast_kg: float) -> int:
+    def set_session_inputs(self, session_id: int, t_ns: int, dm_fraction: float, ballast_kg: float,
+                           delivery_t_h: float | None = None) -> int:
+        """One row per change (latest wins); ``delivery_t_h`` the delivery rate from ``t_ns`` on
+        (a database from before the column gets it added)."""
         return int(self.db["session_inputs"].insert({
             "session_id": session_id, "t_ns": int(t_ns), "utc": utc_now_iso(), "dm_fraction": float(dm_fraction),
-            "ballast_kg": float(ballast_kg)}).last_pk)
+            "ballast_kg": float(ballast_kg), "delivery_t_h": None if delivery_t_h is None else float(delivery_t_h)},
+            alter=True).last_pk)
 
     def session_inputs(self, session_id: int) -> dict | None:
         rows = list(self.db["session_inputs"].rows_where("session_id = ?", [session_id], order_by="id desc", limit=1))

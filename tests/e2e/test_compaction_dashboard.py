@@ -112,4 +112,24 @@ def test_thick_layer_alert_ack_and_load_entry(thick_demo, new_context):
                         (session_id,)).fetchone()[0] == pytest.approx(0.35)
     kinds = {r[0] for r in conn.execute("select source || ':' || kind from events")}
     assert {"compaction:alert_thick_layer", "operator:alert_ack", "operator:load"} <= kinds
+    # the layer the simulator laid is the session's first, in the layers table with a density
+    layers = page.get_by_test_id("session-layers")
+    expect(layers).to_be_visible(timeout=10_000)
+    expect(layers.locator('tr[data-layer="1"] td').last).to_have_text(re.compile(r"^\d+$"), timeout=10_000)
+    rows = _get_json(base + "/api/status")["compaction"]["layers"]
+    assert rows[0]["layer"] == 1 and rows[0]["area_m2"] > 5.0 and rows[0]["loose_m"] > 0.15
+    # a delivery rate instead of loads (the harvester's throughput): the delivered mass grows
+    page.get_by_test_id("inputs-open").click()
+    page.get_by_test_id("input-delivery-rate").fill("-3")
+    page.get_by_test_id("set-delivery-rate").click()
+    expect(page.get_by_test_id("input-message")).to_contain_text("from 0 to 500")
+    page.get_by_test_id("input-delivery-rate").fill("360")  # 100 kg/s: visible within seconds
+    page.get_by_test_id("set-delivery-rate").click()
+    expect(page.get_by_test_id("input-message")).to_contain_text("Delivery 360 t/h from now on")
+    page.get_by_test_id("inputs-close").click()
+    total = page.get_by_test_id("loads-total")
+    expect(total).to_contain_text("t by rate (360 t/h)", timeout=5_000)
+    expect(total).not_to_have_text(re.compile(r"^12\.5 t"), timeout=10_000)  # loads + rate: more than the load
+    inputs = _get_json(base + "/api/status")["inputs"]
+    assert inputs["delivery_t_h"] == 360.0 and inputs["delivered_t"] > inputs["loads_t"] == pytest.approx(12.5)
     assert proc.poll() is None

@@ -352,5 +352,16 @@ def test_density_state_says_how_low_the_unseen_packing_makes_it_read(new_context
         expect(line).to_have_text("PROVISIONAL: 49 m² packed since seen (drive back facing it)")
         state.compaction = block(unseen_sinking_m3=0.5, tilt_settled=False)
         expect(line).to_have_text("PROVISIONAL: tilt not settled (drive one full turn)")
+        # the session's layers, bottom up, in a table under the figures (hidden while there are none)
+        table = pg.get_by_test_id("session-layers")
+        expect(table).to_be_hidden()
+        state.compaction = dict(block(unseen_sinking_m3=0.5, tilt_settled=True), layers=[
+            {"layer": 1, "area_m2": 212.4, "loose_m": 0.182, "settlement_m": 0.061, "passes": 6.3,
+             "compression": 1.5, "and_above": False, "bulk_density_kg_m3": 690.0, "dm_density_kg_m3": 241.5},
+            {"layer": 2, "area_m2": 96.0, "loose_m": 0.15, "settlement_m": 0.02, "passes": 1.2,
+             "compression": 1.15, "and_above": False, "bulk_density_kg_m3": None, "dm_density_kg_m3": None}])
+        expect(table).to_be_visible()
+        expect(table.locator('tr[data-layer="1"] td')).to_have_text(["1", "212", "18", "6.1", "6.3", "690"])
+        expect(table.locator('tr[data-layer="2"] td')).to_have_text(["2", "96", "15", "2.0", "1.2", "–"])
     finally:
         server.stop()

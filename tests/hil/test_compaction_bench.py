@@ -43,6 +43,12 @@ def scores(tmp_path_factory):
     return asyncio.run(mod.run(150.0, "filling-day", 1, data_dir=str(tmp_path_factory.mktemp("cmp"))))
 
 
+def why(scores: dict) -> str:
+    """What the run's appliance said (events, warnings, counters): the message of a failure."""
+    return (f"events {scores['events']}; warnings {scores['warnings']}; localization "
+            f"{scores['localization_counters']}; mapper {scores['mapper_counters']}")
+
+
 def test_update_latency_is_measured(scores):
     # a latency for (nearly) every pose that went to the mapper: only the poses after the
     # last publish have none; every one finite and positive. No wall-clock threshold here.
@@ -54,9 +60,9 @@ def test_update_latency_is_measured(scores):
 
 def test_pass_counts_against_truth(scores):
     assert scores["cells_driven"] > 10_000 and scores["cells_edge_free"] > 10_000
-    assert scores["pass_count_exact_pct_truth_poses"] >= 99.5  # the counting rule alone
-    assert scores["pass_count_exact_pct"] >= 98.0  # issue 7
-    assert scores["pass_count_within1_pct"] >= 99.0  # issue 7
+    assert scores["pass_count_exact_pct_truth_poses"] >= 99.5, why(scores)  # the counting rule alone
+    assert scores["pass_count_exact_pct"] >= 98.0, why(scores)  # issue 7
+    assert scores["pass_count_within1_pct"] >= 99.0, why(scores)  # issue 7
 
 
 def test_layer_thickness_and_settlement_against_truth(scores):
@@ -64,16 +70,16 @@ def test_layer_thickness_and_settlement_against_truth(scores):
     assert scores["layer_cells_scored"] > 0.8 * scores["layer_cells_strip"] > 10_000
     assert scores["layer_thickness_rmse_m_truth_surface"] <= 0.015  # the layer rule alone
     assert scores["settlement_rmse_m_truth_surface"] <= 0.015
-    assert scores["layer_thickness_rmse_m"] <= 0.02  # issue 7
-    assert scores["settlement_rmse_m"] <= 0.015  # issue 7
+    assert scores["layer_thickness_rmse_m"] <= 0.02, why(scores)  # issue 7
+    assert scores["settlement_rmse_m"] <= 0.015, why(scores)  # issue 7
 
 
 def test_density_from_loads_its_state_and_the_thick_layer_alert(scores):
     assert scores["loads_t"] > 1.0
     assert scores["closing_reverse_s"] > 5.0  # the session ended after a run down the silo
     # the issue's 5 % is not met (module docstring); this floor catches a regression
-    assert scores["density_error_pct_mid_packing"] is not None and scores["density_error_pct_mid_packing"] <= 38.0
-    assert scores["density_error_pct"] is not None and scores["density_error_pct"] <= 50.0
+    assert scores["density_error_pct_mid_packing"] is not None and scores["density_error_pct_mid_packing"] <= 38.0, why(scores)
+    assert scores["density_error_pct"] is not None and scores["density_error_pct"] <= 50.0, why(scores)
     # cells were packed since the lidar last saw them mid-packing, and the closing reverse
     # showed it most of them again
     assert scores["packed_unseen_m2_mid_packing"] > 2.0

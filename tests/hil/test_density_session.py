@@ -39,7 +39,8 @@ def session(tmp_path_factory):
 def test_session_density_from_loads_is_within_5_pct(session):
     assert session["loads_t"] >= 30.0  # six 6 t loads tipped, spread and packed
     assert session["tilt_settled"] is True and session["tilt_settled_mid_packing"] is True
-    assert session["density_error_pct"] is not None and session["density_error_pct"] <= 5.0  # issue 7
+    why = f"events {session['events']}; warnings {session['warnings']}"
+    assert session["density_error_pct"] is not None and session["density_error_pct"] <= 5.0, why  # issue 7
     assert session["density_error_pct_mid_packing"] is not None and session["density_error_pct_mid_packing"] <= 5.0
     # the screen's own uncertainty covers the error it makes
     assert session["density_std_pct"] is not None and session["density_error_pct"] <= 3.0 * session["density_std_pct"]

@@ -33,7 +33,11 @@ class CompactionSiloState(SiloState):
         self.loads.append((mass_kg, count, nominal_t))
         return {"loads": len(self.loads)}
 
-    async def set_inputs(self, dm, ballast):
+    async def set_inputs(self, dm, ballast, rate=None):
+        if rate is not None:
+            if not (self.session and self.session["running"]):
+                raise SessionError("Start a session before entering a delivery rate.")
+            self.inputs["delivery_t_h"] = rate
         if dm is not None:
             self.inputs["dm_fraction"] = dm
         if ballast is not None:
@@ -84,6 +88,16 @@ def test_inputs_validated_and_stored(client, state):
     r = client.post("/api/inputs", json={"dm_fraction": "0,35", "ballast_kg": 1200})
     assert r.status_code == 200 and r.json()["inputs"] == {"dm_fraction": 0.35, "ballast_kg": 1200.0, "nominal_load_t": 10.0}
     assert client.post("/api/inputs", json={"ballast_kg": 40000}).status_code == 422
+    # a delivery rate instead of loads: validated, and only into a running session
+    r = client.post("/api/inputs", json={"delivery_t_h": 40})
+    assert r.status_code == 409 and "Start a session" in r.json()["error"]
+    state.session = {"id": 1, "started_utc": "x", "running": True}
+    for body, text in [({"delivery_t_h": -5}, "from 0 to 500"), ({"delivery_t_h": "fast"}, "must be a number"),
+                       ({"delivery_t_h": ""}, "or a delivery rate")]:
+        r = client.post("/api/inputs", json=body)
+        assert r.status_code == 422 and text in r.json()["error"], (body, r.json())
+    r = client.post("/api/inputs", json={"delivery_t_h": "42,5"})
+    assert r.status_code == 200 and r.json()["inputs"]["delivery_t_h"] == 42.5
 
 
 def test_alert_acknowledgement(client, state):

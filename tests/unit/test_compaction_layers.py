@@ -362,6 +362,45 @@ def test_unseen_sinking_from_the_sinking_revealed_on_cells_seen_again():
     assert cs.revealed_sinking_m() == [None] * 8 and cs.unseen_sinking_m3(seen) == 0.0
 
 
+def test_session_layers_bottom_up_with_their_compression_by_hand():
+    cs = CompactionState(GRID, CompactionConfig(new_layer_threshold_m=0.05))
+    a, b = cells_in(2.0, 4.0), cells_in(6.0, 8.0)  # 6 m² each (0.5 m cells, off the wall band)
+    zone = cs._alert_zone
+    a, b = a[zone[a]], b[zone[b]]
+    h = flat(1.0)
+    h[b] = 1.2  # b had a layer before the session: not one of the session's
+    cs.on_surface(flat(0.9), 0)
+    cs.on_surface(h, 100 * S)
+    cs.reset_session(200 * S)
+    assert cs.session_layers() == []
+    h[a] = 1.20  # layer 1 of the session on a (0.20 m loose) ...
+    cs.on_surface(h, 300 * S)
+    cs.on_pose(310 * S, True, a)
+    h[a] = 1.15  # ... packed 5 cm
+    cs.on_surface(h, 320 * S)
+    h[a], h[b] = 1.35, 1.45  # then layer 2 on a (0.20) and the session's first on b (0.25)
+    cs.on_surface(h, 500 * S)
+    h[a], h[b] = 1.32, 1.40
+    cs.on_surface(h, 520 * S)
+    rows = {r["layer"]: r for r in cs.session_layers()}
+    one, two = rows[1], rows[2]
+    area = GRID.cell_area_m2
+    assert one["area_m2"] == pytest.approx((a.size + b.size) * area)  # a's closed first + b's current first
+    assert one["loose_m"] == pytest.approx((0.20 * a.size + 0.25 * b.size) / (a.size + b.size), abs=1e-3)
+    assert one["compression"] == pytest.approx((0.20 * a.size + 0.25 * b.size) / (0.15 * a.size + 0.20 * b.size),
+                                               rel=2e-3)  # float16 history
+    assert one["passes"] == pytest.approx(a.size / (a.size + b.size))  # a's one pass on it
+    assert two["area_m2"] == pytest.approx(a.size * area) and two["compression"] == pytest.approx(0.20 / 0.17, rel=1e-3)
+    assert two["settlement_m"] == pytest.approx(0.03, abs=1e-4)
+    # a "layer" carried away (a mound, no pass on it): the cell's first layer is current again
+    h[b] = 1.2
+    cs.on_surface(h, 900 * S)
+    rows = {r["layer"]: r for r in cs.session_layers()}
+    assert rows[1]["area_m2"] == pytest.approx(a.size * area) and rows[2]["area_m2"] == pytest.approx(a.size * area)
+    cs.reset_session(1000 * S)
+    assert cs.session_layers() == []
+
+
 def test_mapper_disturbs_the_cells_a_pass_goes_over_and_reports_packed_unseen():
     from dataclasses import replace
 

@@ -141,3 +141,38 @@ async def test_session_left_open_by_an_earlier_run_is_closed_as_interrupted(tmp_
         assert not any(f"Session {left_open} " in m for m in reported)
     finally:
         await again.close()
+
+
+async def test_delivery_rate_adds_mass_over_the_session_and_is_stored(tmp_path):
+    from symeterd.api import SessionError
+
+    app = Appliance(tmp_path)
+    daemon = await app.build()
+    try:
+        await daemon.start()
+        with pytest.raises(SessionError, match="Start a session"):
+            await daemon.set_inputs(delivery_t_h=36.0)  # no session: nothing to deliver into
+        await daemon.start_session()
+        sid = daemon.session_id
+        t0 = app.clock.now_ns()
+        await daemon.add_load(12_500.0)
+        out = await daemon.set_inputs(delivery_t_h=36.0)  # 36 t/h = 10 kg/s
+        assert out["delivery_t_h"] == 36.0
+        app.clock.advance_to(t0 + 600_000_000_000)  # 10 min
+        inputs = daemon.status()["inputs"]
+        assert inputs["loads_t"] == pytest.approx(12.5) and inputs["rate_t"] == pytest.approx(6.0)
+        assert inputs["delivered_t"] == pytest.approx(18.5) and inputs["delivery_t_h"] == 36.0
+        await daemon.set_inputs(delivery_t_h=0.0)  # stopped: the 6 t stay
+        app.clock.advance_to(t0 + 1_200_000_000_000)
+        assert daemon.status()["inputs"]["delivered_t"] == pytest.approx(18.5)
+        await daemon.set_inputs(delivery_t_h=72.0)
+        app.clock.advance_to(t0 + 1_500_000_000_000)  # 5 min at 20 kg/s
+        await daemon.stop_session()  # the rate ends with the session
+        app.clock.advance_to(t0 + 2_000_000_000_000)
+        assert daemon.status()["inputs"]["delivered_t"] == pytest.approx(24.5)
+        rows = [r for r in daemon.store.db["session_inputs"].rows_where("session_id = ?", [sid], order_by="id")]
+        assert [r["delivery_t_h"] for r in rows] == [0.0, 36.0, 0.0, 72.0]
+        ev = [e.message for e in app.events("operator", "inputs")]
+        assert any("delivery 36 t/h" in m for m in ev)
+    finally:
+        await app.close()

@@ -119,3 +119,18 @@ def test_density_is_provisional_while_the_tilt_has_not_settled():
     f = d.session_figures(**kw, tilt_settled=False)
     assert f["density_provisional"] is True and f["tilt_settled"] is False
     assert f["bulk_density_kg_m3"] == pytest.approx(600.0)  # the figure itself is not altered
+
+
+def test_delivered_mass_from_loads_and_a_delivery_rate_by_hand():
+    S = 1_000_000_000
+    dl = d.Delivery()
+    dl.add_load(12_500.0)
+    assert dl.total_kg(0) == 12_500.0 and dl.rate_kg(10 * S) == 0.0
+    dl.set_rate(36.0, 100 * S)  # 36 t/h = 10 kg/s
+    assert dl.rate_kg(160 * S) == pytest.approx(600.0)
+    dl.set_rate(72.0, 160 * S)  # doubled after 60 s
+    assert dl.rate_kg(190 * S) == pytest.approx(600.0 + 600.0)
+    dl.set_rate(0.0, 190 * S)  # stopped: the mass delivered so far stays
+    assert dl.rate_kg(10_000 * S) == pytest.approx(1200.0) and dl.rate_since_ns is None
+    dl.add_load(3_000.0, count=2)
+    assert dl.total_kg(10_000 * S) == pytest.approx(12_500.0 + 3_000.0 + 1200.0) and dl.n_loads == 3
