@@ -361,7 +361,7 @@ async def run(seconds: float = 150.0, scenario: str = "filling-day", seed: int =
                     "unseen_sinking": _unseen_sinking(sim, snap, obs),
                     "gain_error_m3": _gain_error(sim, snap, s0, daemon.mapper.compaction),
                     "contact_counters": {k: v for k, v in daemon.mapper.counters.items() if k.startswith("contact")},
-                    "events": ev_count, "warnings": ev_warn,
+                    "events": ev_count, "warnings": ev_warn, "runner_gave_up": runner.gave_up,
                     "localization_counters": dict(daemon.localizer.status().get("counters", {})),
                     "mapper_counters": {k: v for k, v in daemon.mapper.counters.items() if not k.startswith("contact")}})
         if dump:  # raw material for replaying PassCounter / CompactionState offline

@@ -55,7 +55,7 @@ log = logging.getLogger("symeterd.demo")
 
 HEADLESS_DEFAULT_S = 60.0
 MAX_BACKLOG = 32  # pipeline items the runner lets pile up before it waits (headless)
-MAX_WAIT_S = 2.0  # wall seconds the runner waits for the daemon to read before it goes on
+MAX_WAIT_S = 2.0  # wall seconds without progress the runner waits for the daemon to read before it goes on
 YIELDS_PER_MEASUREMENT = 3  # loop turns for the bytes to travel fake -> kernel -> driver -> queue
 
 
@@ -173,6 +173,7 @@ class SimRunner:
         self.backlog = backlog or (lambda: 0)
         self.pushed = 0
         self.waits = 0
+        self.gave_up = 0  # waits ended by MAX_WAIT_S without progress (nobody reads)
         self._queue: list[tuple[int, int, object]] = []
         self._order = itertools.count()
         self._imu_wire_ns = self._imu_frame_time_ns(sim.cfg)
@@ -221,10 +222,14 @@ class SimRunner:
                 for _ in range(YIELDS_PER_MEASUREMENT):
                     await asyncio.sleep(0)
                 stuck = time.monotonic() + MAX_WAIT_S
-                while self.devices.pending_bytes() > 0 or self.backlog() > MAX_BACKLOG:
+                last = None
+                while (state := (self.devices.pending_bytes(), self.backlog()))[0] > 0 or state[1] > MAX_BACKLOG:
                     self.waits += 1
+                    if state != last:  # the daemon is reading, only slowly (a loaded machine): wait on
+                        last, stuck = state, time.monotonic() + MAX_WAIT_S
                     await asyncio.sleep(0.0005)
                     if time.monotonic() > stuck:  # nobody reads (a port closed by a fault test): go on
+                        self.gave_up += 1
                         getattr(self.backlog, "accept", lambda: None)()
                         break
         if virtual and end_ns is not None:

@@ -117,7 +117,9 @@ def test_thick_layer_alert_ack_and_load_entry(thick_demo, new_context):
     expect(layers).to_be_visible(timeout=10_000)
     expect(layers.locator('tr[data-layer="1"] td').last).to_have_text(re.compile(r"^\d+$"), timeout=10_000)
     rows = _get_json(base + "/api/status")["compaction"]["layers"]
-    assert rows[0]["layer"] == 1 and rows[0]["area_m2"] > 5.0 and rows[0]["loose_m"] > 0.15
+    # (its mean loose thickness grows while it is spread: 0.15-0.3 m; a layer is > 5 cm by definition)
+    assert rows[0]["layer"] == 1 and rows[0]["area_m2"] > 5.0 and rows[0]["loose_m"] > 0.05
+    assert rows[0]["compression"] >= 1.0 and rows[0]["bulk_density_kg_m3"] > 0
     # a delivery rate instead of loads (the harvester's throughput): the delivered mass grows
     page.get_by_test_id("inputs-open").click()
     page.get_by_test_id("input-delivery-rate").fill("-3")

@@ -45,7 +45,7 @@ def scores(tmp_path_factory):
 
 def why(scores: dict) -> str:
     """What the run's appliance said (events, warnings, counters): the message of a failure."""
-    return (f"events {scores['events']}; warnings {scores['warnings']}; localization "
+    return (f"runner gave up {scores['runner_gave_up']}; events {scores['events']}; warnings {scores['warnings']}; localization "
             f"{scores['localization_counters']}; mapper {scores['mapper_counters']}")
 
 
