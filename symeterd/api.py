@@ -85,7 +85,7 @@ from .session import SessionError
 from .settings import settings_from_body
 from .display import display_figures
 from .status import pose_status, volume_status
-from .words import event_words, sensor_words
+from .words import STATE_WORDS, event_words, sensor_words
 from .ws_hub import Hub
 
 log = logging.getLogger(__name__)
@@ -157,7 +157,10 @@ class DashboardState(Protocol):
 # this module's map message and for the daemon's status() alike.
 
 
-_WARN_STATES = {"starting", "connecting", "reconnecting", "configuring", "waiting", "degraded", "stale"}
+#: driver states that are a device coming up (amber), not a fault: every state the badge calls
+#: "connecting", "starting" or "waiting" (symeterd.words.STATE_WORDS), and a degraded one
+_WARN_STATES = {state for state, word in STATE_WORDS.items() if word in ("connecting", "starting", "waiting")} | {
+    "reconnecting", "degraded", "stale"}
 
 
 def sensor_level(name: str, sensor: dict) -> str:

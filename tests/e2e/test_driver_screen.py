@@ -301,6 +301,10 @@ def test_guidance_cue_lane_done_follow_mode_and_the_three_layouts(screen, new_co
             assert not missed, f"{where}: controls covered where they are drawn (control, what is hit) {missed}"
             pg.evaluate("() => { document.querySelector('main').scrollTop = 0; document.querySelector('.side').scrollTop = 0; }")
             if (w, h) == VIEWPORTS[0]:
+                # the header in three short rows (name; session and version; the links), not five:
+                # every row it takes, the map loses
+                header_px = pg.evaluate("document.querySelector('header.top').getBoundingClientRect().height")
+                assert header_px <= 140, f"{where}: header {header_px:.0f} px tall"
                 # the heading-up, tractor-following map beside the whole-silo view
                 canvas = pg.get_by_test_id("map-canvas")
                 pg.get_by_test_id("follow-toggle").click()

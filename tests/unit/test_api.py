@@ -154,6 +154,10 @@ def test_status_adds_badge_levels(client, state):
 def test_sensor_level_rules():
     assert sensor_level("lidar", {"ok": False, "state": "reconnecting"}) == "warn"
     assert sensor_level("lidar", {"ok": False, "state": "disconnected"}) == "error"
+    # a device being opened or in its handshake is coming up (amber), not a fault (red)
+    for state in ("opening", "handshake", "connecting", "configuring", "starting", "waiting"):
+        assert sensor_level("imu", {"ok": False, "state": state}) == "warn", state
+    assert sensor_level("imu", {"ok": False, "state": "missing"}) == "error"
     assert sensor_level("gnss", {"ok": True, "state": "streaming", "fix": "no fix"}) == "error"
     assert sensor_level("imu", {"ok": True, "level": "warn"}) == "warn"
 
