@@ -73,6 +73,7 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
     jumps_rejected = 0
     jumps_fixed = [0, 0]  # (injected, rejected) into RTK-fixed epochs
     events = []
+    fix_counts: dict[str, int] = {}
     counter = 0
     wall = 0.0
     cpu = 0.0
@@ -101,6 +102,8 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
         w0 = time.perf_counter()
         c0 = time.process_time()
         for msg in msgs:
+            if isinstance(msg, GnssFix):
+                fix_counts[msg.fix.label] = fix_counts.get(msg.fix.label, 0) + 1
             if isinstance(msg, GnssFix) and msg.t_ns in jump_epochs:
                 injected += 1
                 checks.append((msg.t_ns, est.counters.get("gnss_jumps", 0), msg.fix == FixType.RTK_FIXED))
@@ -129,7 +132,7 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
         "realtime_factor_cpu": round(duration_s / cpu, 1) if cpu > 0 else None,
         "filter_cpu_s": round(cpu, 3), "filter_wall_s": round(wall, 3),
         "events": sorted({e.kind for e in events}),
-        "counters": dict(est.counters),
+        "counters": dict(est.counters), "fix_counts": fix_counts,
     })
     if hasattr(est, "status"):
         res["status"] = est.status()

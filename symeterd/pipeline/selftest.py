@@ -50,7 +50,7 @@ import numpy as np
 
 from .. import geo
 from ..config import LocalizationConfig
-from ..messages import Event, GnssFix, ImuSample, Severity
+from ..messages import Event, FixType, GnssFix, ImuSample, Severity
 from .standstill import StandstillDetector
 
 GRAVITY_TOL_DEG = 15.0
@@ -99,6 +99,10 @@ TILT_BIN_FIXES = 10  # 1 s of driving in a bin (and in the opposite one)
 TILT_MAX_GROUND_DEG = 6.0  # the opposite-heading roll uses level-ish ground only (not the ramp)
 TILT_ROLL_WAIT_S = 30.0  # a pitch error waits this long for the roll, so the fix names both
 TILT_UNVERIFIED_S = 150.0  # no roll after this much driving: a warning (needs a turn)
+#: the tilt is measured on RTK fixed only, from this long after the fix came (back): an RTK float
+#: error drifts over ~10 s and twice as much vertically (the walls' multipath), and the filter's
+#: climb that follows it reads as a bracket pitch (+0.9° on a correct mount by the wall)
+TILT_FIXED_SETTLE_S = 2.0
 
 
 class MainFilter(Protocol):
@@ -254,6 +258,7 @@ class SelfTests:
         self._lever_config_checked = False
         self._tilt = TiltCheck()
         self._tilt_s = 0.0
+        self._fixed_since_ns: int | None = None  # RTK fixed without a break since then
         self._health: list[tuple[int, int, int]] = []  # per fix: (used, rejected, diverged) deltas
         self._counts_last: tuple[int, int, int] | None = None
 
@@ -311,6 +316,10 @@ class SelfTests:
             if self._last_fix_t is not None and math.isfinite(msg.speed_mps) and msg.speed_mps > 0.5:
                 self._moving_s += (msg.t_ns - self._last_fix_t) * 1e-9
             self._last_fix_t = msg.t_ns
+            if msg.fix != FixType.RTK_FIXED:
+                self._fixed_since_ns = None
+            elif self._fixed_since_ns is None:
+                self._fixed_since_ns = msg.t_ns
             self._track_health(est)
             if not self._lever_config_checked:
                 self._lever_config(msg.t_ns, out)
@@ -427,6 +436,10 @@ class SelfTests:
             # a filter misled by a gross mount error has no tilt worth measuring
             why = f"the {' and '.join(blocked)} check fails" if blocked else "the main filter rejects GNSS fixes"
             self._res["imu_tilt"]["message"] = f"Waiting: {why}; the tilt is measured once that is fixed."
+            return
+        if self._fixed_since_ns is None or f.t_ns - self._fixed_since_ns < TILT_FIXED_SETTLE_S * 1e9:
+            if self._tilt.pitch_error_deg() is None:
+                self._res["imu_tilt"]["message"] = "Waiting for RTK fixed: the tilt is measured on it only."
             return
         if self._last_fix_t is not None and tc.add(f, est):
             self._tilt_s += 0.1

@@ -52,10 +52,14 @@ def test_a_3_degree_bracket_tilt_is_found_named_and_its_fix_gives_an_accurate_po
 
 
 def test_a_1_degree_pitch_is_found_on_the_packing_pattern_and_a_correct_mount_is_not_flagged():
-    tests, _ = _drive(true_imu=dataclasses.replace(IMU, pitch_deg=1.0), lever=False)
+    # 75 s: the drive has 3 s of RTK float by a wall, and the tilt is measured on RTK fixed only
+    tests, _ = _drive(true_imu=dataclasses.replace(IMU, pitch_deg=1.0), seconds=75.0, lever=False)
     t = tests["imu_tilt"]
-    assert t["state"] == "fail" and "pitched +1.0°" in t["message"], t
-    assert abs(fixed_mount(t["fix"], IMU).pitch_deg - 1.0) < 0.2
+    # the live check names the error to ±0.3° (its median wanders 0.7–0.96° over two minutes of
+    # this drive: docs/commissioning.md); the printed fix, applied, leaves it well inside the
+    # check's 0.7° tolerance, and `calibrate` measures it to 0.2°
+    assert t["state"] == "fail" and "pitched +" in t["message"], t
+    assert abs(fixed_mount(t["fix"], IMU).pitch_deg - 1.0) <= 0.3, t["fix"]
     # on the packing pattern the roll needs a turn: the correct mount stays pending, not failed
     tests, _ = _drive(lever=False)
     assert tests["imu_tilt"]["state"] == "pending", tests["imu_tilt"]
@@ -85,3 +89,14 @@ def test_x_up_imu_gravity_fix_applied_gives_an_accurate_pose():
     tests, res = _drive(true_imu=x_up, told_imu=fixed, seconds=40.0, lever=False)
     assert tests["gravity"]["state"] == "pass" and tests["heading"]["state"] == "pass"
     assert res["pos_h_rmse_m"] < 0.03 and res["roll_rmse_deg"] < 0.3 and res["pitch_rmse_deg"] < 0.3, res
+
+
+def test_a_correct_installation_near_a_wall_in_rtk_float_is_not_flagged():
+    """An antenna 0.4 m right of the centre line, configured so, rides the lane along the right
+    wall inside the multipath zone: RTK float for most of a minute (its errors drift over ~10 s,
+    twice as much vertically). The float solution's climb is not the bracket's: the tilt check
+    waits for RTK fixed instead of failing a correct mount (and pausing the map)."""
+    antenna = MountConfig(x_m=0.3, y_m=-0.4, z_m=3.0)
+    tests, res = _drive(true_gnss=antenna, told_gnss=antenna, seconds=60.0, lever=False)
+    assert res["fix_counts"].get("RTK float", 0) > 200, res["fix_counts"]  # the case is the float one
+    assert tests["imu_tilt"]["state"] != "fail", tests["imu_tilt"]
