@@ -58,10 +58,12 @@ def gnss_message(e: SimGnssEpoch, offset_enu=None, site: geo.SiteFrame | None = 
 
 def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_at_s: float | None = None,
         outage_s: float = 10.0, jumps_at_s: tuple[float, ...] = (), jump_m: float = 1.0, sim_cfg: Config | None = None,
-        estimator=None, keep_truth: bool = False) -> dict:
+        estimator=None, keep_truth: bool = False, fix_delay_s: float = 0.0) -> dict:
     """Run the filter on a simulated drive and score it. ``sim_cfg`` is the truth's config
     (mounts as really fitted); ``cfg`` is what the filter is told. ``keep_truth``: the
-    result's ``truth`` holds the simulation's pose history (for scores of the caller's own)."""
+    result's ``truth`` holds the simulation's pose history (for scores of the caller's own).
+    ``fix_delay_s``: each fix reaches the filter this long after its time of validity (behind
+    the IMU samples up to then), as the receiver's output and the driver's epoch hold make it."""
     sim = Simulation(sim_cfg or cfg, seed=seed, scenario=scenario)
     site = geo.SiteFrame.from_config(cfg.silo)
     est = estimator or make_localizer(cfg)
@@ -74,6 +76,8 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
     jumps_fixed = [0, 0]  # (injected, rejected) into RTK-fixed epochs
     events = []
     fix_counts: dict[str, int] = {}
+    delayed: list = []  # fixes on their way to the filter (fix_delay_s)
+    delay_ns = int(fix_delay_s * 1e9)
     counter = 0
     wall = 0.0
     cpu = 0.0
@@ -99,6 +103,15 @@ def run(cfg: Config, *, scenario: str, duration_s: float, seed: int = 1, outage_
                     off = jump_m * np.array([math.cos(ang), math.sin(ang), 0.0])
                     jump_epochs.add(m.t_ns)
                 msgs.append(gnss_message(m, off, site))
+        if delay_ns:
+            held, msgs = msgs, []
+            for msg in held:
+                if isinstance(msg, GnssFix):
+                    delayed.append(msg)
+                    continue
+                while delayed and delayed[0].t_ns + delay_ns <= msg.t_ns:
+                    msgs.append(delayed.pop(0))
+                msgs.append(msg)
         w0 = time.perf_counter()
         c0 = time.process_time()
         for msg in msgs:

@@ -30,6 +30,9 @@ from symeterd.timebase import Clock
 # lower rate than VTG changes the sentence before VTG now and then without any damage)
 INFO_COUNTERS = frozenset({"other_bytes", "ubx_frames", "rtcm_frames", "unplaced_vtg"})
 RTCM_MAX_PENDING_BYTES = 8192  # ~0.7 s of the port at 115200 bit/s; several epochs of a base's MSM (estimate)
+#: the longest quiet that closes an epoch (0.5/rate_hz below 5 Hz would be more): a receiver sends
+#: an epoch's sentences back to back (gaps of a few ms), so 0.1 s of quiet ends an epoch
+HOLD_MAX_S = 0.1
 
 
 class GnssDriver:
@@ -46,8 +49,10 @@ class GnssDriver:
         self.emit = emit
         self.name = name
         self.decoder = GnssStreamDecoder(cfg)
-        # close an epoch after half a period of silence (module docstring, "Epoch assembly")
-        self.hold_s = min(0.5, max(0.02, 0.5 / cfg.rate_hz))
+        # close an epoch after half a period of silence (module docstring, "Epoch assembly"), at
+        # most HOLD_MAX_S: a receiver sends an epoch's sentences in one burst, and a 1 Hz one's
+        # fixes held 0.5 s reached the filter older than its 0.5 s limit (all dropped)
+        self.hold_s = min(HOLD_MAX_S, max(0.02, 0.5 / cfg.rate_hz))
         self._hold_ns = int(self.hold_s * 1e9)
         self._hold = Alarm(clock, self._on_hold)
         self.state = "idle"

@@ -197,6 +197,7 @@ class EskfLocalizer(AidedInertialFilter):
         self._prev_w, self._prev_f = w, f
         self._t = t
         self._n_imu_since += 1
+        self._record_antenna(t)
         # pending GNSS fixes whose time the IMU has now reached
         while self._pending and self._pending[0].t_ns <= t:
             self._apply_fix(self._pending.pop(0), out)
@@ -241,7 +242,7 @@ class EskfLocalizer(AidedInertialFilter):
         c = self.cfg
         age = (t - self._last_fix_ns) * S_PER_NS if self._last_fix_ns is not None else math.inf
         fix = self._fix_type
-        if age > 1.0 and not self._in_outage:
+        if age > self._outage_after_s and not self._in_outage:
             self._in_outage = True
             self._ev.always(t, "gnss_outage", Severity.WARNING,
                             "No usable GNSS fix; dead reckoning on the IMU with growing uncertainty", out)

@@ -332,8 +332,10 @@ class AidedInertialFilter(ErrorStateFilter):
             self._ev.always(t, "localization_ready", Severity.INFO,
                             f"Localization ready ({f.fix.label}); poses are being produced", out, fix=f.fix.label)
             return
-        v_ant = self.v + R @ np.cross(self._w_last, self.lever)
-        h = self.p + Rl - v_ant * back
+        h = self._antenna_at(t)  # where the filter had the antenna at the fix's time
+        if h is None:  # before the history (a start) or after the IMU: straight back from now
+            v_ant = self.v + R @ np.cross(self._w_last, self.lever)
+            h = self.p + Rl - v_ant * back
         r = p_ant - h
         n = self.n
         H = np.zeros((3, n))

@@ -21,6 +21,7 @@ the normalised innovation squared rᵀ S⁻¹ r tested against the measurement's
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -43,6 +44,11 @@ DIVERGED_ACC_BIAS_MPS2 = 2.0
 DIVERGED_POS_VAR_M2 = 1e6
 
 
+#: IMU steps of predicted antenna positions kept for fixes that arrive late (0.64 s at 100 Hz:
+#: beyond ``gnss_max_age_s``); see :meth:`ErrorStateFilter._antenna_at`
+ANTENNA_HISTORY_STEPS = 64
+
+
 class ErrorStateFilter:
     """State, mechanisation, covariance and Kalman update of the error-state filter (the
     aiding measurements are in :class:`~.eskf_aiding.AidedInertialFilter`)."""
@@ -53,6 +59,8 @@ class ErrorStateFilter:
         self.site = site
         self.cfg = c = loc or LocalizationConfig()
         self._sigmas = FixSigmas(gnss or GnssConfig())
+        # an outage is a missed epoch, not the gap between two: a 1 Hz receiver's fixes are 1 s apart
+        self._outage_after_s = max(1.0, 2.0 / float((gnss or GnssConfig()).rate_hz))
         q_m = mounts.imu.quat()
         self._q_m = q_m  # IMU sensor -> vehicle
         self._q_m_conj = geo.quat_conj(q_m)
@@ -104,6 +112,12 @@ class ErrorStateFilter:
         self._q_imu_raw: list | None = None  # latest IMU orientation output (S -> site), unnormalised
         self._q_imu_cache: np.ndarray | None = None
         self._pending: list[GnssFix] = []
+        # (t_ns, x, y, z): the antenna where the filter put it at each IMU step, less the sum of
+        # the corrections made since (``_ant_shift``): a late fix is compared with the antenna at
+        # its own time, not a straight-line extrapolation back from now (the tractor accelerates
+        # and turns in between: 0.1 s late, 3 % of the fixes failed the gate at 10 Hz)
+        self._ant_hist: deque[tuple[int, float, float, float]] = deque(maxlen=ANTENNA_HISTORY_STEPS)
+        self._ant_shift = [0.0, 0.0, 0.0]
         self._last_fix_ns: int | None = None
         self._last_fix: GnssFix | None = None
         self._last_std: np.ndarray | None = None  # sigmas of the last accepted fix
@@ -260,7 +274,45 @@ class ErrorStateFilter:
         self._inject(dx)
         return True, nis
 
+    def _antenna(self) -> tuple[float, float, float]:
+        """The antenna in the site frame now: p + R l."""
+        qw, qx, qy, qz = self.q.tolist()
+        lx, ly, lz = self.lever.tolist()
+        px, py, pz = self.p.tolist()
+        return (px + (1 - 2 * (qy * qy + qz * qz)) * lx + 2 * (qx * qy - qw * qz) * ly + 2 * (qx * qz + qw * qy) * lz,
+                py + 2 * (qx * qy + qw * qz) * lx + (1 - 2 * (qx * qx + qz * qz)) * ly + 2 * (qy * qz - qw * qx) * lz,
+                pz + 2 * (qx * qz - qw * qy) * lx + 2 * (qy * qz + qw * qx) * ly + (1 - 2 * (qx * qx + qy * qy)) * lz)
+
+    def _record_antenna(self, t: int) -> None:
+        """One IMU step's antenna into the history (after the propagation to ``t``)."""
+        a, s = self._antenna(), self._ant_shift
+        self._ant_hist.append((t, a[0] - s[0], a[1] - s[1], a[2] - s[2]))
+
+    def _antenna_at(self, t: int) -> np.ndarray | None:
+        """The antenna at time ``t`` from the history, with every correction since applied
+        (None: ``t`` is not inside it)."""
+        h = self._ant_hist
+        if len(h) < 2 or not h[0][0] <= t <= h[-1][0]:
+            return None
+        i = len(h) - 1
+        while h[i - 1][0] > t:
+            i -= 1
+        t0, x0, y0, z0 = h[i - 1]
+        t1, x1, y1, z1 = h[i]
+        w = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+        s = self._ant_shift
+        return np.array((x0 + w * (x1 - x0) + s[0], y0 + w * (y1 - y0) + s[1], z0 + w * (z1 - z0) + s[2]))
+
     def _inject(self, dx: np.ndarray) -> None:
+        a0 = self._antenna() if self._ant_hist else None
+        self._inject_state(dx)
+        if a0 is not None:
+            # a correction moves the whole recent track with the antenna: the errors it removes
+            # were there before as well (they change over seconds, the history spans 0.64 s)
+            a1, s = self._antenna(), self._ant_shift
+            self._ant_shift = [s[0] + a1[0] - a0[0], s[1] + a1[1] - a0[1], s[2] + a1[2] - a0[2]]
+
+    def _inject_state(self, dx: np.ndarray) -> None:
         self.p = self.p + dx[IP:IP + 3]
         self.v = self.v + dx[IV:IV + 3]
         q = geo.quat_product(geo.quat_from_rotvec(dx[ITH:ITH + 3]), self.q)

@@ -31,18 +31,21 @@ CAPTURE = SHARED_DATA / "gnss" / "gpsd" / "ublox-zed-f9t-rtcm3.log"
 class Rig:
     """FakeGnss fed at 10 Hz of clock time + a GnssDriver reading it; collects everything emitted."""
 
-    def __init__(self, **fake_kw):
+    def __init__(self, rate_hz: float = 10.0, **fake_kw):
         self.clock = VirtualClock()
         self.fake = FakeGnss(self.clock, **fake_kw)
+        self.rate_hz = rate_hz
         self.msgs: list = []
+        self.emitted_ns: list[int] = []  # the clock's time at each message's emit
         self.quality = 4
         self.tasks: list[asyncio.Task] = []
 
     async def __aenter__(self):
         path = await self.fake.start()
         self.t_start_ns = self.clock.now_ns()
-        self.cfg = GnssConfig(port=path, rate_hz=10.0, stall_timeout_s=0.5, reconnect_max_s=0.3)
-        self.driver = GnssDriver(self.cfg, self.clock, self.msgs.append)
+        self.cfg = GnssConfig(port=path, rate_hz=self.rate_hz, stall_timeout_s=max(0.5, 2.5 / self.rate_hz),
+                              reconnect_max_s=0.3)
+        self.driver = GnssDriver(self.cfg, self.clock, self._emit)
         self.lockstep = gnss_lockstep(self.clock, self.fake, self.driver)
         self.tasks += [asyncio.create_task(self._pump()), asyncio.create_task(self.driver.run()),
                        self.lockstep.start().task]
@@ -60,17 +63,21 @@ class Rig:
         await asyncio.gather(*self.tasks, return_exceptions=True)
         await self.fake.stop()
 
+    def _emit(self, msg) -> None:
+        self.msgs.append(msg)
+        self.emitted_ns.append(self.clock.now_ns())
+
     async def _pump(self):
         i = 0
         utc0 = 1_700_000_000_000_000_000
         while True:
-            utc = utc0 + i * 100_000_000
+            utc = utc0 + i * round(1e9 / self.rate_hz)
             self.fake.push_epoch(SimGnssEpoch(
                 t_ns=self.clock.now_ns(), utc_ns=utc, lat_deg=52.0 + i * 1e-7, lon_deg=10.0, alt_msl_m=100.0,
                 geoid_sep_m=45.0, gga_quality=self.quality, num_sats=18, hdop=0.7, age_s=1.0, station_id=5,
                 std_lat_m=0.01, std_lon_m=0.012, std_alt_m=0.02, speed_mps=1.5, course_deg=90.0))
             i += 1
-            await self.clock.sleep(0.1)
+            await self.clock.sleep(1.0 / self.rate_hz)
 
     def fixes(self) -> list[GnssFix]:
         return [m for m in self.msgs if isinstance(m, GnssFix)]
@@ -104,6 +111,19 @@ async def test_fixes_and_fix_change_events():
         st = rig.driver.status()
         assert st["state"] == "streaming" and st["fix"] == "RTK float" and st["ok"] and st["rate_hz"] > 0
         assert st["counters"]["bad_checksum"] == 0
+
+
+@pytest.mark.parametrize("rate_hz", [1.0, 10.0])
+async def test_a_fix_reaches_the_filter_young_enough_at_any_receiver_rate(rate_hz):
+    """Many RTK receivers leave the factory at 1 Hz. An epoch is closed after a short quiet, not
+    half a period: a 1 Hz receiver's fixes held 0.5 s reached the filter older than the
+    localization's ``gnss_max_age_s`` and were all dropped (the map then starved)."""
+    from symeterd.config import LocalizationConfig
+    async with Rig(rate_hz=rate_hz) as rig:
+        await rig.wait_until(lambda: len(rig.fixes()) >= 4, timeout=6.0 / rate_hz)
+        ages = [(at - m.t_ns) * 1e-9 for m, at in zip(rig.msgs, rig.emitted_ns) if isinstance(m, GnssFix)]
+        assert max(ages) < LocalizationConfig().gnss_max_age_s, ages
+        assert rig.driver.hold_s <= 0.1
 
 
 async def test_rate_is_the_fix_rate_in_clock_time():

@@ -87,3 +87,14 @@ def test_tilt_settles_after_a_full_turn_and_not_on_straight_runs():
     for k in (0, 1):  # the estimate within its sigma (measured: 1.8 and 1.2 sigma), straight runs or not
         assert abs(st["acc_bias_mps2"][k] - truth[k]) < 2.5 * st["acc_bias_std_mps2"][k], why
         assert abs(out[0.0][1]["acc_bias_mps2"][k] - out[0.0][2][k]) < 2.5 * out[0.0][1]["acc_bias_std_mps2"][k], why
+
+
+def test_a_1_hz_receiver_is_followed_without_outages():
+    """A receiver left at its factory 1 Hz: the gap between two fixes is no outage (the event
+    would fire every second), and the IMU carries the pose between them to a few centimetres.
+    Each fix reaches the filter 0.1 s after its time (the driver's hold)."""
+    cfg = Config().replace(lidar={"enabled": False}, gnss={"rate_hz": 1.0}, localization={"selftests": False})
+    res = run(cfg, scenario="filling-day", duration_s=30.0, seed=1, fix_delay_s=0.1)
+    assert res["fix_counts"].get("RTK fixed", 0) >= 25, res["fix_counts"]
+    assert "gnss_outage" not in res["events"], res["events"]
+    assert res["pos_h_rmse_m"] < 0.05 and res["pos_v_rmse_m"] < 0.05, res
