@@ -47,7 +47,8 @@ def make_localizer(cfg) -> PoseEstimator:
     est = EskfLocalizer(cfg.mounts, site, gnss=cfg.gnss, loc=loc, apron=Apron.of(cfg.silo, cfg.tractor))
     if loc.selftests:
         est.selftest = SelfTests(cfg.mounts, loc, lever_arm_filter=lambda: lever_arm_filter(
-            cfg.mounts, site, gnss=cfg.gnss, loc=loc))
+            cfg.mounts, site, gnss=cfg.gnss, loc=loc),
+            declination_deg=getattr(getattr(cfg, "imu", None), "magnetic_declination_deg", 0.0))
     return est
 
 

@@ -61,7 +61,22 @@ GRAVITY_MAGNITUDE_TOL_MPS2 = 0.8
 # 0.35 m off them): only a gross yaw mount error is named here; calibrate measures small ones
 HEADING_TOL_DEG = 10.0
 HEADING_MIN_SPEED = 1.0
-HEADING_EPOCHS = 50
+HEADING_EPOCHS = 50  # straight epochs (not necessarily one run: the packing pattern's S-bends break runs)
+#: scans wait for the heading (the start-up hold): an offset well inside the tolerance passes after
+#: 1 s of straight driving (the gross errors it guards against are tens of degrees), the rest after 5 s
+HEADING_QUICK_EPOCHS = 10
+HEADING_QUICK_TOL_DEG = 5.0
+#: the declination apart from the yaw mount (:class:`DeclinationCheck`): velocity increments over
+#: this many GNSS epochs, straight ones only (no antenna lever term), ...
+DECL_WINDOW_FIXES = 10
+DECL_MAX_RATE_DPS = 3.0
+DECL_MIN_DV_MPS = 0.2  # ... a window counts when the GNSS velocity changed this much (accelerating, braking)
+DECL_MIN_WINDOWS = 20
+DECL_MAX_STD_DEG = 3.0  # the increments' angle must be this well determined to name a declination (2° typical at 15 s)
+#: a heading offset is the declination's when the yaw mount, with the declination taken off, is within this
+DECL_MOUNT_TOL_DEG = 3.0
+HEADING_DECL_WAIT_S = 60.0  # an offset beyond the tolerance waits this much driving for the increments ...
+DECL_MAX_DEG = 20.0  # ... if a declination could be it (farmland's reach ±20°; the bench draws ±15°)
 NIS_FIXES = 200
 NIS_MAX_MEAN = 12.0  # 4x the expectation of a chi-square with 3 degrees of freedom
 LEVER_TOL_M = 0.10  # horizontal difference to the shadow estimate that fails the test ...
@@ -103,6 +118,13 @@ TILT_UNVERIFIED_S = 150.0  # no roll after this much driving: a warning (needs a
 #: error drifts over ~10 s and twice as much vertically (the walls' multipath), and the filter's
 #: climb that follows it reads as a bracket pitch (+0.9° on a correct mount by the wall)
 TILT_FIXED_SETTLE_S = 2.0
+#: a lever arm wrong by 1 m tilts the main filter by ~1–2° (docs/localization.md, "Self-tests"); the shadow
+#: filter, which estimates the lever arm, is not tilted by it. A tilt the shadow does not share is the
+#: lever arm's once the two differ by this much (and by 3σ) and the shadow's is within TILT_TOL_DEG
+TILT_LEVER_DIFF_DEG = 0.5
+#: conversely a bracket tilt θ moves the shadow's lever arm by ≈ θ × the antenna's height (2–3 m: 0.16 m
+#: for 3.5°): a lever-arm difference below this waits for the tilt to be measured on that axis
+LEVER_TILT_M = 0.3
 
 
 class MainFilter(Protocol):
@@ -168,6 +190,37 @@ def mount_fix_text(section: str, r, yaw_deg: float) -> tuple[str, tuple[float, f
     """"set [mounts.X] roll_deg = .., pitch_deg = .., yaw_deg = .." for the rotation ``r``."""
     e = geo.rotation_to_mount_euler(r, prefer_yaw_deg=yaw_deg)
     return (f"set [mounts.{section}] roll_deg = {e[0]:g}, pitch_deg = {e[1]:g}, yaw_deg = {e[2]:g}", e)
+
+
+def median_mod_180_deg(offsets_deg) -> float:
+    """The median of heading offsets known modulo 180° (in [−90, 90)), taken about their
+    doubled-angle circular mean: offsets near ±90° (an IMU turned 90°) wrap from one end to the
+    other, and a plain median of them can land anywhere, 0° among it."""
+    x = np.radians(np.asarray(offsets_deg, dtype=float))
+    c = 0.5 * math.atan2(float(np.sum(np.sin(2 * x))), float(np.sum(np.cos(2 * x))))
+    r = (x - c + math.pi / 2) % math.pi - math.pi / 2
+    m = math.degrees(c + float(np.median(r)))
+    return (m + 90.0) % 180.0 - 90.0
+
+
+def tilt_is_lever_arm(pitch_deg: float, pitch_sd_deg: float, shadow_pitch_deg: float, shadow_pitch_sd_deg: float,
+                      roll_deg: float | None = None, shadow_roll_deg: float | None = None) -> bool:
+    """Whether a tilt the main filter shows (beyond ``TILT_TOL_DEG``) is a wrong lever arm's: the
+    shadow filter, which estimates the lever arm, does not share it. A bracket tilt tilts both
+    alike (filling day: 1° pitch, main 0.97°, shadow 0.97°; 3.5°/3.5°: 3.10°/3.41°), a lever arm
+    1 m wrong the main one only (main −1.67°, shadow +0.06°; main +1.21°, shadow −0.02°)."""
+    d_sd = 3.0 * math.hypot(pitch_sd_deg, shadow_pitch_sd_deg)
+    pitch_lever = (abs(shadow_pitch_deg) <= TILT_TOL_DEG
+                   and abs(pitch_deg - shadow_pitch_deg) > max(TILT_LEVER_DIFF_DEG, d_sd))
+    if abs(pitch_deg) > TILT_TOL_DEG and not pitch_lever:
+        return False  # the shadow is pitched as well: the bracket
+    if roll_deg is not None and abs(roll_deg) > TILT_TOL_DEG:
+        if shadow_roll_deg is None:
+            return pitch_lever
+        if not (abs(shadow_roll_deg) <= TILT_TOL_DEG and abs(roll_deg - shadow_roll_deg) > TILT_LEVER_DIFF_DEG):
+            return False
+        return True
+    return pitch_lever
 
 
 def describe_up_axis(f_s) -> str:
@@ -236,13 +289,92 @@ class TiltCheck:
         return float(np.mean(r)), float(np.mean(p)), len(pairs)
 
 
+class DeclinationCheck:
+    """How far the IMU's (magnetic) heading output is off true north, apart from the yaw mount.
+
+    The heading test compares the output's heading, turned into the vehicle frame by
+    ``[mounts.imu]``, with the GNSS course: a yaw mount error and a declination error add up
+    there. The output's orientation turns the *sensor's* specific force into the site frame
+    without the mount, so velocity increments (``DECL_WINDOW_FIXES`` epochs) of that force
+    against those of the GNSS velocity differ by the output's heading error alone (the
+    declination's, plus the unit's own and the walls'): the angle between the two sets,
+    atan2(Σ Δv_imu × Δv_gnss, Σ Δv_imu · Δv_gnss), as ``symeterd calibrate`` measures it
+    (pipeline/calibrate.py) but on straight driving only (no antenna lever term in turns). The
+    tilt comes from the main filter (the output's own roll/pitch tilt under acceleration); its
+    heading from the output: f_site = Rz(ψ_output − ψ_filter) R_filter f_vehicle."""
+
+    def __init__(self):
+        self._v = np.zeros(2)  # the specific force's horizontal integral (m/s), site frame
+        self._t_ns: int | None = None
+        self._fixes: list[tuple[float, float, float, float, float]] = []  # v_imu e, n; v_gnss e, n; |yaw rate|
+        self.cross = 0.0
+        self.dot = 0.0
+        self._parts: list[tuple[float, float]] = []  # (cross, dot) per window, for the spread
+
+    def add_imu(self, s: ImuSample, r_mount: np.ndarray, est: MainFilter) -> None:
+        q_f, q_o = est.vehicle_attitude, est.imu_attitude
+        t = int(s.t_ns)
+        if q_f is None or q_o is None or s.acc_mps2 is None:
+            self._t_ns = None
+            return
+        dt = (t - self._t_ns) * 1e-9 if self._t_ns is not None else 0.0
+        self._t_ns = t
+        if not 0.0 < dt < 0.1:
+            return
+        r_f, r_o = geo.quat_to_matrix(q_f), geo.quat_to_matrix(q_o)
+        d = math.atan2(r_o[1, 0], r_o[0, 0]) - math.atan2(r_f[1, 0], r_f[0, 0])
+        f = r_f @ (r_mount @ np.asarray(s.acc_mps2, dtype=float))
+        c, sn = math.cos(d), math.sin(d)
+        self._v += dt * np.array([c * f[0] - sn * f[1], sn * f[0] + c * f[1]])
+
+    def add_fix(self, f: GnssFix, yaw_rate_radps: float) -> None:
+        if not (math.isfinite(f.speed_mps) and math.isfinite(f.course_deg)) or self._t_ns is None:
+            self._fixes = []  # a gap: windows do not span it
+            return
+        c = math.radians(f.course_deg)
+        self._fixes.append((float(self._v[0]), float(self._v[1]), f.speed_mps * math.sin(c), f.speed_mps * math.cos(c),
+                            abs(float(yaw_rate_radps))))
+        if len(self._fixes) <= DECL_WINDOW_FIXES:
+            return
+        a, b = self._fixes[0], self._fixes[-1]
+        del self._fixes[0]
+        if max(a[4], b[4]) > math.radians(DECL_MAX_RATE_DPS):
+            return
+        dvi = np.array([b[0] - a[0], b[1] - a[1]])
+        dvg = np.array([b[2] - a[2], b[3] - a[3]])
+        if float(np.hypot(*dvg)) < DECL_MIN_DV_MPS:
+            return
+        cr, dt_ = float(dvi[0] * dvg[1] - dvi[1] * dvg[0]), float(dvi @ dvg)
+        self.cross += cr
+        self.dot += dt_
+        self._parts.append((cr, dt_))
+
+    def heading_error_deg(self) -> tuple[float, float] | None:
+        """(the output's heading error, ENU yaw, degrees: the site's declination minus the
+        configured one, plus the unit's and the walls'; its 1-sigma), None before
+        ``DECL_MIN_WINDOWS`` windows. The rotation from the IMU's increments to the GNSS's is
+        minus the output's error. 1-sigma by a 5-block jackknife (the windows overlap)."""
+        n = len(self._parts)
+        if n < DECL_MIN_WINDOWS:
+            return None
+        err = -math.atan2(self.cross, self.dot)
+        parts = np.array(self._parts)
+        blocks = np.array_split(np.arange(n), 5)
+        loo = np.array([-math.atan2(self.cross - parts[b, 0].sum(), self.dot - parts[b, 1].sum()) for b in blocks])
+        sd = math.sqrt(4.0 / 5.0 * float(np.sum((loo - loo.mean()) ** 2)))
+        return math.degrees(err), math.degrees(sd)
+
+
 class SelfTests:
     """The four tests on ``[mounts]``. ``loc`` gives the gravity expected at rest (nominal
     without it) and the standstill rule's limits; ``lever_arm_filter`` makes the shadow filter
     of the lever-arm test (without it the test judges by the main filter's innovations alone)."""
 
-    def __init__(self, mounts, loc=None, *, lever_arm_filter: Callable[[], LeverArmFilter] | None = None):
+    def __init__(self, mounts, loc=None, *, lever_arm_filter: Callable[[], LeverArmFilter] | None = None,
+                 declination_deg: float = 0.0):
         self.mounts = mounts
+        self._declination_cfg_deg = float(declination_deg)  # [imu] magnetic_declination_deg, for its fix
+        self._decl = DeclinationCheck()
         self._gravity_mps2 = loc.gravity_mps2 if loc is not None else geo.GRAVITY_MPS2
         self._still = StandstillDetector.from_config(loc or LocalizationConfig())
         self._shadow = lever_arm_filter() if lever_arm_filter is not None else None
@@ -257,6 +389,7 @@ class SelfTests:
         self._nis_last: float | None = None
         self._lever_config_checked = False
         self._tilt = TiltCheck()
+        self._tilt_shadow = TiltCheck()  # the same on the shadow filter, which estimates the lever arm
         self._tilt_s = 0.0
         self._fixed_since_ns: int | None = None  # RTK fixed without a break since then
         self._health: list[tuple[int, int, int]] = []  # per fix: (used, rejected, diverged) deltas
@@ -288,7 +421,8 @@ class SelfTests:
 
     def _set(self, name: str, ok: bool, t: int, message: str, fix: str, out: list, **data) -> None:
         self._res[name] = {"name": name, "title": TITLES[name], "state": "pass" if ok else "fail", "message": message,
-                           "fix": fix, "warning": "", "t_ns": int(t)}
+                           "fix": fix, "warning": "", "t_ns": int(t),
+                           **{k: data[k] for k in ("discard_held", "lever_estimated") if k in data}}
         out.append(Event(int(t), "selftest", f"{name}_{'ok' if ok else 'failed'}",
                          Severity.INFO if ok else Severity.ERROR, message + (f" Fix: {fix}" if fix else ""),
                          {"test": name, "fix": fix, **data}))
@@ -311,6 +445,8 @@ class SelfTests:
         if isinstance(msg, ImuSample):
             if self._res["gravity"]["state"] == "pending":
                 self._gravity(msg, out)
+            if self._res["heading"]["state"] == "pending" and est is not None:
+                self._decl.add_imu(msg, self._R_m, est)
         elif isinstance(msg, GnssFix):
             self._still.add_speed(msg.t_ns, msg.speed_mps)
             if self._last_fix_t is not None and math.isfinite(msg.speed_mps) and msg.speed_mps > 0.5:
@@ -324,13 +460,22 @@ class SelfTests:
             if not self._lever_config_checked:
                 self._lever_config(msg.t_ns, out)
             if self._res["heading"]["state"] == "pending":
+                if est is not None:
+                    self._decl.add_fix(msg, est.yaw_rate_radps)
                 self._heading(msg, est, out)
             if self._res["lever_arm"]["state"] == "pending":
                 self._innovations(msg, est, out)
             if self._res["lever_arm"]["state"] == "pending":
                 self._shadow_lever(msg, out)
-            if self._res["lever_arm"]["state"] != "pending":
-                self._shadow = None  # decided: stop paying for it
+            elif self._res["lever_arm"]["state"] == "fail" and not self._res["lever_arm"].get("lever_estimated"):
+                self._lever_refine(msg, out)
+            lev = self._res["lever_arm"]
+            if lev["state"] == "pass" or (lev["state"] == "fail" and (lev.get("lever_estimated")
+                                                                      or self._res["imu_tilt"]["state"] != "pending")):
+                # decided: stop paying for it (failed on the innovations, it may still name the lever arm)
+                self._shadow = None
+            if self._res["imu_tilt"]["state"] == "pending" and self._shadow is not None and self._shadow.initialised:
+                self._tilt_shadow.add(msg, self._shadow)
             if self._res["imu_tilt"]["state"] == "pending" and est is not None:
                 self._imu_tilt(msg, est, out)
 
@@ -401,18 +546,45 @@ class SelfTests:
         if q is None or not (math.isfinite(f.speed_mps) and math.isfinite(f.course_deg)) or f.speed_mps < HEADING_MIN_SPEED:
             return
         if abs(est.yaw_rate_radps) > math.radians(1.5):
-            self._head = []  # straight driving only
-            return
+            return  # straight driving only (the epochs need not be one run)
         _, _, yaw = geo.quat_to_euler(q)
         course_yaw = geo.azimuth_to_enu_yaw_rad(f.course_deg)
         d = math.degrees(float(yaw) - course_yaw)
         d = (d + 90.0) % 180.0 - 90.0  # modulo 180: reversing
         self._head.append(d)
-        if len(self._head) < HEADING_EPOCHS:
+        med = median_mod_180_deg(self._head)
+        if len(self._head) < HEADING_EPOCHS and not (len(self._head) >= HEADING_QUICK_EPOCHS
+                                                     and abs(med) <= HEADING_QUICK_TOL_DEG):
             return
-        med = float(np.median(self._head))
         m = self.mounts.imu
-        if abs(med) <= HEADING_TOL_DEG:
+        decl = self._declination_explains(med)
+        if (decl is None and HEADING_TOL_DEG < abs(med) <= DECL_MAX_DEG and self._decl.heading_error_deg() is None
+                and self._moving_s < HEADING_DECL_WAIT_S):
+            # a declination or a yaw mount: the increments tell them apart once the tractor has
+            # accelerated and braked a few times (nothing is fused meanwhile: the start-up hold)
+            self._res["heading"]["message"] = (f"IMU heading is {med:.0f}° off the GNSS course: telling the magnetic "
+                                               "declination from the yaw mount (waiting for speed changes).")
+            return
+        if decl is not None:
+            err, sd = decl
+            new = geo.wrap_deg(self._declination_cfg_deg + err)
+            fix = f"set [imu] magnetic_declination_deg = {new:.1f}"
+            # a pass: the yaw mount is right, and the filter's heading comes from the GNSS course once
+            # driving (the output's heading only starts it): what was held before is dropped
+            self._set("heading", True, f.t_ns, f"IMU heading is {med:.0f}° off the GNSS course, but the IMU's yaw mount agrees "
+                      f"(within {abs(med - err):.1f}°): the magnetic declination is {err:+.1f}° (± {sd:.1f}°) off "
+                      "[imu] magnetic_declination_deg (the map is not affected once driving).", fix, out,
+                      offset_deg=round(med, 1), declination_error_deg=round(err, 2), declination_error_std_deg=round(sd, 2),
+                      discard_held=True)
+        elif abs(med) <= HEADING_TOL_DEG:
+            e = self._decl.heading_error_deg()
+            if e is not None and abs(e[0]) >= max(5.0, 3.0 * e[1]) and abs(med - e[0]) <= max(DECL_MOUNT_TOL_DEG, 2.0 * e[1]):
+                new = geo.wrap_deg(self._declination_cfg_deg + e[0])  # within the tolerance, but a declination worth fixing
+                self._set("heading", True, f.t_ns, f"IMU heading matches the GNSS course within {abs(med):.1f}° while driving "
+                          f"straight; the magnetic declination looks {e[0]:+.1f}° (± {e[1]:.1f}°) off.",
+                          f"set [imu] magnetic_declination_deg = {new:.1f}", out, offset_deg=round(med, 2),
+                          declination_error_deg=round(e[0], 2), declination_error_std_deg=round(e[1], 2), discard_held=True)
+                return
             self._set("heading", True, f.t_ns, f"IMU heading matches the GNSS course within {abs(med):.1f}° while driving straight.",
                       "", out, offset_deg=round(med, 2))
         else:
@@ -426,11 +598,29 @@ class SelfTests:
             self._set("heading", False, f.t_ns, f"IMU heading is {med:.0f}° off the GNSS course while driving straight: "
                       "the IMU's yaw mount (or the magnetic declination) is wrong.", fix, out, offset_deg=round(med, 1))
 
+    def _declination_explains(self, offset_deg: float) -> tuple[float, float] | None:
+        """(the output's heading error, its 1σ) when a heading offset beyond the tolerance is the
+        declination's: the increments determine the output's error well, the filter is healthy
+        and the yaw mount, with that error taken off, is within ``DECL_MOUNT_TOL_DEG``."""
+        if abs(offset_deg) <= HEADING_TOL_DEG or abs(offset_deg) > DECL_MAX_DEG:
+            return None
+        e = self._decl.heading_error_deg()
+        frac, n, div = self._rejected()
+        if e is None or div or frac > REJECT_MAX_FRACTION:
+            return None
+        err, sd = e
+        # the output's error well determined, clearly not zero, and the mount with it taken off within tolerance
+        if sd > DECL_MAX_STD_DEG or abs(err) < 3.0 * sd or abs(offset_deg - err) > max(DECL_MOUNT_TOL_DEG, 2.0 * sd):
+            return None
+        return err, sd
+
     # ---------------------------------------------------------------- IMU tilt
 
     def _imu_tilt(self, f: GnssFix, est: MainFilter, out: list) -> None:
         tc = self._tilt
         blocked = [n for n in ("gravity", "heading") if self._res[n]["state"] == "fail"]
+        if self._res["lever_arm"]["state"] == "fail" and self._res["lever_arm"].get("lever_estimated"):
+            blocked.append("lever_arm")  # the main filter tilts with a wrong lever arm
         frac, n, div = self._rejected()
         if blocked or div or (n >= REJECT_WINDOW_FIXES // 2 and frac > REJECT_MAX_FRACTION):
             # a filter misled by a gross mount error has no tilt worth measuring
@@ -457,6 +647,12 @@ class SelfTests:
         if bad:
             if roll is None and self._tilt_s < TILT_ROLL_WAIT_S:
                 return  # a moment for the roll, so that the fix names both
+            cause = self._tilt_cause(pitch, pitch_sd, roll)
+            if cause == "wait":
+                return
+            if cause == "lever_arm":
+                self._lever_from_tilt(f, pitch, roll, out)
+                return
             err = geo.quat_to_matrix(geo.mount_quat(roll or 0.0, pitch, 0.0))
             fix, e = mount_fix_text("imu", err @ self._R_m, m.yaw_deg)
             what = f"pitched {pitch:+.1f}°" + ("" if roll is None else f" and rolled {roll:+.1f}°")
@@ -473,6 +669,36 @@ class SelfTests:
             self._warn("imu_tilt", t, f"IMU pitch agrees with [mounts.imu] ({pitch:+.2f}°).",
                        "The roll cannot be verified without a turn: drive a full circle on level ground (or stand "
                        "still facing the opposite way on the same spot).", out)
+
+    def _tilt_cause(self, pitch: float, pitch_sd: float, roll: float | None) -> str:
+        """"bracket", "lever_arm" or "wait": whether the shadow filter (the lever arm among its
+        states) shares the main filter's tilt (:func:`tilt_is_lever_arm`)."""
+        if self._shadow is None:
+            return "bracket"  # the lever arm is verified (or given up): a tilt is the bracket's
+        sp = self._tilt_shadow.pitch_error_deg()
+        if sp is None:
+            return "wait"
+        sr = self._tilt_shadow.roll_error_deg()
+        return "lever_arm" if tilt_is_lever_arm(pitch, pitch_sd, sp[0], sp[1], roll, None if sr is None else sr[0]) else "bracket"
+
+    def _lever_from_tilt(self, f: GnssFix, pitch: float, roll: float | None, out: list) -> None:
+        """The main filter's tilt is the lever arm's: the lever-arm test fails with the shadow's estimate."""
+        lev, sd = self._shadow.lever_arm_estimate()
+        sd = np.asarray(sd[:2], dtype=float)
+        g = self.mounts.gnss
+        d = lev[:2] - np.array([g.x_m, g.y_m])
+        sp = self._tilt_shadow.pitch_error_deg()
+        tilt = f"pitched {pitch:+.1f}°" + ("" if roll is None else f", rolled {roll:+.1f}°")
+        fix = (f"set [mounts.gnss] x_m = {lev[0]:.2f}, y_m = {lev[1]:.2f} (estimated ± {np.max(sd):.2f} m while driving), "
+               "or run `symeterd calibrate` on a recorded drive for the centimetres")
+        self._set("lever_arm", False, f.t_ns, f"The antenna lever arm is {float(np.hypot(*d)):.2f} m off the filter's estimate: "
+                  f"with [mounts.gnss] as configured the filter is {tilt} against the tractor's motion, with the estimated "
+                  f"lever arm {sp[0]:+.1f}°: the antenna lever arm is wrong, not the IMU bracket.", fix, out,
+                  difference_m=round(float(np.hypot(*d)), 3), estimate_m=[round(float(x), 3) for x in lev],
+                  estimate_std_m=[round(float(x), 3) for x in sd], filter_pitch_error_deg=round(pitch, 2),
+                  lever_estimated=True)
+        self._res["imu_tilt"]["message"] = ("Waiting: the lever_arm check fails (a wrong lever arm tilts the filter); "
+                                            "the tilt is measured once that is fixed.")
 
     # ---------------------------------------------------------------- lever arm
 
@@ -505,6 +731,10 @@ class SelfTests:
         nis = self._mean_nis()
         data = {"estimate_m": [round(float(x), 3) for x in lev], "estimate_std_m": [round(float(x), 3) for x in sd],
                 "mean_nis": nis}
+        if wrong.any() and not self._tilt_measured_for(wrong, d):
+            self._res["lever_arm"]["message"] = ("Waiting for the IMU tilt check: a tilted bracket also moves the estimated "
+                                                 "lever arm (by its tilt × the antenna's height).")
+            return
         if wrong.any():
             dist = float(np.linalg.norm(d[seen]))
             new = np.where(seen, lev[:2], cfg)
@@ -513,7 +743,8 @@ class SelfTests:
                    + (f"; {', '.join(unseen)} not verified without a turn" if unseen else "") + "), or run "
                    "`symeterd calibrate` on a recorded drive")
             self._set("lever_arm", False, f.t_ns, f"The antenna lever arm is {dist:.2f} m off the filter's estimate while "
-                      "driving: [mounts.gnss] is wrong (or the IMU mount).", fix, out, difference_m=round(dist, 3), **data)
+                      "driving: [mounts.gnss] is wrong (or the IMU mount).", fix, out, difference_m=round(dist, 3), **data,
+                      lever_estimated=True)
         elif seen.all():
             if not self._filter_healthy():
                 return  # never OK while the main filter rejects fixes (its own verdict in _innovations)
@@ -526,6 +757,45 @@ class SelfTests:
             self._warn("lever_arm", f.t_ns, ("The antenna's " + " and ".join(ok) + " agrees with [mounts.gnss]. ") if ok else "",
                        f"The antenna's {' and '.join(bad)} cannot be verified without a turn: drive a turn (an S-bend "
                        "or a circle on the apron) to check it.", out)
+
+    def _lever_refine(self, f: GnssFix, out: list) -> None:
+        """The lever-arm test failed on the main filter's innovations ("rejects 26 % of the fixes":
+        the IMU mount or the lever arm): once the shadow filter puts the antenna well away from
+        [mounts.gnss] (beyond ``LEVER_TILT_M``, which no bracket tilt makes, and 4σ) the failure
+        names the lever arm and its estimate."""
+        sh = self._shadow
+        if sh is None or not sh.initialised or self._moving_s < 20.0:
+            return
+        lev, sd = sh.lever_arm_estimate()
+        sd = np.asarray(sd[:2], dtype=float)
+        g = self.mounts.gnss
+        d = lev[:2] - np.array([g.x_m, g.y_m])
+        if not np.any((np.abs(d) > np.maximum(LEVER_TILT_M, 4.0 * sd)) & (sd <= 2.5 * LEVER_DECIDE_STD_M)):
+            return
+        dist = float(np.hypot(*d))
+        self._set("lever_arm", False, f.t_ns, f"The main filter rejects GNSS fixes and the antenna lever arm is {dist:.2f} m "
+                  "off the filter's estimate while driving: [mounts.gnss] is wrong.",
+                  f"set [mounts.gnss] x_m = {lev[0]:.2f}, y_m = {lev[1]:.2f} (estimated ± {np.max(sd):.2f} m), or run "
+                  "`symeterd calibrate` on a recorded drive for the centimetres", out, difference_m=round(dist, 3),
+                  estimate_m=[round(float(x), 3) for x in lev], estimate_std_m=[round(float(x), 3) for x in sd],
+                  lever_estimated=True)
+
+    def _tilt_measured_for(self, wrong: np.ndarray, d: np.ndarray) -> bool:
+        """Whether a lever-arm difference may fail now: beyond ``LEVER_TILT_M`` at once; below it only
+        once the tilt about that axis is measured within tolerance (x: the pitch, y: the roll)."""
+        if np.all(np.abs(d[wrong]) >= LEVER_TILT_M):
+            return True
+        if self._res["imu_tilt"]["state"] == "pass":
+            return True
+        if self._res["imu_tilt"]["state"] == "fail":
+            return False
+        # the pitch is measured within 20 s of driving (wait for it); the roll needs a turn, as the
+        # sideways lever arm does: only a roll measured beyond tolerance holds the y axis back
+        p = self._tilt.pitch_error_deg()
+        r = self._tilt.roll_error_deg()
+        ok_x = p is not None and abs(p[0]) <= TILT_TOL_DEG
+        ok_y = r is None or abs(r[0]) <= TILT_TOL_DEG
+        return all(ok for ok, w, di in zip((ok_x, ok_y), wrong, d) if w and abs(di) < LEVER_TILT_M)
 
     def _mean_nis(self) -> float | None:
         nis = self._nis_last

@@ -196,3 +196,80 @@ def test_lever_arm_names_a_wrong_antenna_mount_and_its_fix_passes(told):
     _, ok = _s_curve_drive(true_lever, fixed)
     assert [x.kind for x in ok] == ["lever_arm_ok"]
     assert {r["name"]: r["state"] for r in st.results()}["lever_arm"] == "fail"
+
+
+# ---------------------------------------------------------------------- declination vs yaw mount
+
+
+def _speed_changes_drive(true_yaw_deg: float, output_error_deg: float, seconds: float = 14.0):
+    """Stand 2 s, then a straight lane at 1.6 ± 0.5 m/s (speeding up and braking every 6 s):
+    exact IMU readings, the IMU's orientation output turned by ``output_error_deg`` about the
+    vertical (a wrong declination), the yaw mount ``true_yaw_deg`` where the config says 0."""
+    true_m = mounts(imu=MountConfig(**IMU_AT, yaw_deg=true_yaw_deg))
+    cfg_m = mounts(imu=MountConfig(**IMU_AT))
+    est = EskfLocalizer(cfg_m, SITE)
+    st = SelfTests(cfg_m, declination_deg=2.0)
+    est.selftest = st
+    yaw = 0.3
+    R = geo.quat_to_matrix(geo.euler_to_quat(0.0, 0.0, yaw))
+    u = R[:, 0]
+    w = 2 * math.pi / 6.0
+
+    def s_of_t(t):  # distance along the lane: speeds up over 2 s, then the speed swings
+        tt = max(0.0, t - 2.0)
+        return 0.4 * tt ** 2 if tt < 2.0 else 1.6 + 1.6 * (tt - 2.0) - 0.5 / w * (math.cos(w * (tt - 2.0)) - 1.0)
+
+    lev = np.array([cfg_m.gnss.x_m, cfg_m.gnss.y_m, cfg_m.gnss.z_m])
+    turn = geo.quat_to_matrix(geo.euler_to_quat(0.0, 0.0, math.radians(output_error_deg)))
+    out = []
+    for k in range(int(seconds * 100)):
+        t = k * 10 * MS
+        ts = t * 1e-9
+        a = (s_of_t(ts + 1e-3) - 2 * s_of_t(ts) + s_of_t(ts - 1e-3)) / 1e-6 * u
+        s = imu_at(t, R, true_m, a_imu=a)
+        q = geo.matrix_to_quat(turn @ geo.quat_to_matrix(s.quat_enu_wxyz))
+        out += est.update(dataclasses.replace(s, quat_enu_wxyz=q))
+        if k % 10 == 5:
+            tf = (t + 5 * MS) * 1e-9
+            v = (s_of_t(tf + 1e-3) - s_of_t(tf - 1e-3)) / 2e-3
+            out += est.update(fix_at(int(tf * 1e9), s_of_t(tf) * u + R @ lev, v, (90.0 - math.degrees(yaw)) % 360))
+    return {r["name"]: r for r in st.results()}
+
+
+def test_a_wrong_declination_is_named_as_such_and_does_not_pause():
+    h = _speed_changes_drive(0.0, -9.0)["heading"]
+    # the offset is the heading test's 10° tolerance less a wall's: it is the declination, not the mount
+    assert h["state"] == "pass" and "declination" in h["message"], h
+    m = re.search(r"magnetic_declination_deg = (-?[\d.]+)", h["fix"])
+    assert m and abs(float(m.group(1)) - (2.0 - 9.0)) < 0.5, h["fix"]
+    assert h["discard_held"]  # the held scans were placed with the wrong first heading
+
+
+def test_a_yaw_mount_error_is_not_taken_for_a_declination():
+    h = _speed_changes_drive(-12.0, 0.0)["heading"]
+    assert h["state"] == "fail" and "yaw mount" in h["message"] and "yaw_deg = -12" in h["fix"], h
+
+
+def test_a_tilt_the_lever_arm_filter_does_not_share_is_the_lever_arm():
+    from symeterd.pipeline.selftest import tilt_is_lever_arm
+
+    # the filling day's measurements (docs/localization.md, "Self-tests"): lever arm 1 m wrong
+    assert tilt_is_lever_arm(-1.67, 0.20, 0.06, 0.07)
+    assert tilt_is_lever_arm(1.21, 0.10, -0.02, 0.07)
+    # a bracket tilt tilts both filters
+    assert not tilt_is_lever_arm(0.97, 0.12, 0.97, 0.07)
+    assert not tilt_is_lever_arm(3.10, 0.12, 3.41, 0.11)
+    assert not tilt_is_lever_arm(-2.00, 0.04, -2.09, 0.04, roll_deg=2.96, shadow_roll_deg=2.99)
+    # a roll the shadow does not share, its pitch fine
+    assert tilt_is_lever_arm(0.1, 0.05, 0.05, 0.05, roll_deg=1.5, shadow_roll_deg=0.1)
+    # too uncertain to tell: the bracket (the fix is then checked by the next drive)
+    assert not tilt_is_lever_arm(1.2, 0.5, 0.3, 0.5)
+
+
+def test_heading_offsets_near_90_degrees_do_not_average_to_zero():
+    from symeterd.pipeline.selftest import median_mod_180_deg
+
+    turned = [-85.0, -88.0, 85.0, 87.0, -80.0, 89.0, -86.0, 84.0]  # an IMU turned 90°, wrapping at ±90°
+    m = median_mod_180_deg(turned)
+    assert abs(abs(m) - 90.0) < 6.0, m
+    assert median_mod_180_deg([1.0, 2.0, -3.0, 2.5]) == pytest.approx(1.5, abs=0.01)
