@@ -280,7 +280,7 @@ class MappingConfig:
     gap_fill_m: float = _f(0.15, "volume: unhit gaps up to about twice this wide are interpolated from neighbours (reported)", lo=0, hi=2)
     grid_batch_scans: int = _f(16, "scans fused into the grid together (one kernel call per batch, scan by scan; snapshots flush the batch)", lo=1, hi=64)
     float_var_factor: float = _f(4.0, "RTK-float scans: their pose variance is multiplied by this (down-weighted, not refused)", lo=1, hi=100)
-    hold_scans_until_checked: bool = _f(True, "scans wait (the last 10 s of them) for the start-up mount check, the IMU's gravity test (1 s at rest), before they reach the map: fused once it passes, discarded if it fails (docs/commissioning.md)")
+    hold_scans_until_checked: bool = _f(True, "scans wait (the last 15 s of each lidar) for the start-up mount checks, the IMU gravity test (1 s at rest) and heading test (1 s of straight driving), before they reach the map: fused once they pass, discarded if one fails (docs/commissioning.md)")
 
 
 @dataclass(frozen=True)

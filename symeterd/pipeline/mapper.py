@@ -116,11 +116,11 @@ class Mapper:
         self._ev = EventLimiter("pipeline")
         # a failed mount check pauses the fusion into the map (mount_gate.py)
         self.gate = MountGate(cfg.localization.selftest_pending_warn_s,
-                              hold=("gravity",) if mc.hold_scans_until_checked else ())
+                              hold=("gravity", "heading") if mc.hold_scans_until_checked else ())
         self._seq = 0
         self._newest_ns = 0
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
-        self.gated = GatedScans(self.gate, self.counters)  # the scans the gate pauses or holds
+        self.gated = GatedScans(self.gate, self.counters, lidars=len(list(cfg.lidars())))  # the scans the gate pauses or holds
 
     def set_targets(self, target_passes: int, max_layer_m: float) -> None:
         """The session's target passes and layer limit as set on the tablet (symeterd/settings.py):

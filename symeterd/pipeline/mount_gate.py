@@ -33,7 +33,9 @@ from typing import Callable, Iterable
 from ..messages import Event, Severity
 
 STATES = ("pending", "pass", "fail")
-HOLD_MAX_SCANS = 400  # 10 s of one lidar at 40 Hz kept aside while a start-up check decides
+#: 15 s of a lidar at 40 Hz kept aside (per lidar) while a start-up check decides: gravity (1 s at rest)
+#: and the heading (1 s of straight driving: 9–10 s into the scenarios, which stand 5 s first)
+HOLD_MAX_SCANS = 600
 
 
 @dataclass(frozen=True)
@@ -102,7 +104,8 @@ class MountGate:
             if not name or state not in STATES:
                 continue
             self._checks[name] = {"name": name, "title": r.get("title") or name, "state": state,
-                                  "message": r.get("message") or "", "fix": r.get("fix") or "", "source": source}
+                                  "message": r.get("message") or "", "fix": r.get("fix") or "", "source": source,
+                                  "discard_held": bool(r.get("discard_held"))}
             self._first_ns.setdefault(name, t_ns)
         self._decide(t_ns, out)
 
@@ -121,6 +124,15 @@ class MountGate:
         self.scans_held_dropped += n
 
     # ------------------------------------------------------------------ decisions
+
+    def discard_held(self) -> bool:
+        """A start-up check passed but says the scans held before it were placed with a wrong pose
+        (a declination error turns the filter's first heading until the GNSS course takes over)."""
+        return any(self._checks.get(n, {}).get("discard_held") for n in self.hold)
+
+    def advice(self) -> list[dict]:
+        """Checks that pass with a fix all the same (a declination worth correcting)."""
+        return [c for c in self._checks.values() if c["state"] == "pass" and c["fix"]]
 
     def failed(self) -> list[dict]:
         return [c for c in self._checks.values() if c["state"] == "fail"]
@@ -192,6 +204,7 @@ class MountGate:
             "failed": [{k: c[k] for k in ("name", "title", "message", "fix")} for c in failed],
             "pending_overdue": [{k: self._checks[n][k] for k in ("name", "title", "message")} for n in self._overdue],
             "checks": {n: c["state"] for n, c in self._checks.items()},
+            "advice": [{k: c[k] for k in ("name", "title", "message", "fix")} for c in self.advice()],
             "pauses_ns": [list(p) for p in self.pauses()],
             "pending_warn_s": self.pending_warn_ns * 1e-9,
         }
@@ -211,8 +224,9 @@ class GatedScans:
     ``HOLD_MAX_SCANS``, oldest dropped) and released once the check decides. A lidar mount
     check of the mapping thread is heard here whenever its verdict or fix changes."""
 
-    def __init__(self, gate: MountGate, counters: dict[str, int]):
+    def __init__(self, gate: MountGate, counters: dict[str, int], lidars: int = 1):
         self.gate = gate
+        self.max_held = HOLD_MAX_SCANS * max(1, int(lidars))
         self._counters = counters  # the mapper's: scans_paused, scans_held_dropped
         self._held: collections.deque = collections.deque()  # (scan, points)
         self._heard: dict[str, tuple] = {}  # what the gate last heard of each lidar check
@@ -224,7 +238,7 @@ class GatedScans:
             self.gate.scan_paused()
             return False
         if self.gate.holding:
-            if len(self._held) >= HOLD_MAX_SCANS:
+            if len(self._held) >= self.max_held:
                 self._held.popleft()
                 self._counters["scans_held_dropped"] += 1
                 self.gate.held_dropped()
@@ -238,6 +252,10 @@ class GatedScans:
         if not self._held or self.gate.holding:
             return []
         held, self._held = list(self._held), collections.deque()
+        if self.gate.discard_held():  # passed, but the held scans were placed with a wrong heading
+            self._counters["scans_held_dropped"] += len(held)
+            self.gate.held_dropped(len(held))
+            return []
         if self.gate.paused:
             self._counters["scans_paused"] += len(held)
             self.gate.scan_paused(len(held))
@@ -266,6 +284,9 @@ def gate_alerts(status: dict) -> list[dict]:
     if status.get("holding") and status.get("scans_held_dropped"):  # waiting longer than its buffer: scans lost
         waits = "; ".join(f"{c['title']}. {c['message']}" for c in status.get("holding_for", ()))
         out.append({"kind": "mapping_held", "severity": "warning", "message": f"Mapping waits for the mount check: {waits}"})
+    for c in status.get("advice", ()):
+        out.append({"kind": f"mount_advice_{c['name']}", "severity": "warning",
+                    "message": f"{c['title']}: {c['message']} Fix: {c['fix']}."})
     for c in status.get("pending_overdue", ()):
         out.append({"kind": f"mount_unverified_{c['name']}", "severity": "warning",
                     "message": f"Mount not verified: {c['title']}. {c['message']}".strip()})

@@ -145,6 +145,33 @@ def test_scans_wait_for_the_start_up_check_and_are_fused_once_it_passes():
     np.testing.assert_allclose(m.snapshot().height_m[seen], 0.8, atol=1e-4)
 
 
+def test_scans_wait_for_the_heading_too_and_a_turned_imu_leaves_no_cell():
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    assert m.gate.holding  # gravity passed: the heading still decides
+    feed_scans(m, 0, 12, z0=7.8)
+    m.update(MountChecks(115 * MS, "selftest", (result("heading", "fail", "set [mounts.imu] yaw_deg = 90"),)))
+    assert m.counters["scans_fused"] == 0 and m.counters["scans_paused"] == 5
+    assert not np.isfinite(m.snapshot().height_m).any()
+
+
+def test_a_declination_passes_the_heading_but_its_held_scans_are_dropped_and_the_tablet_told():
+    from symeterd.pipeline.mount_gate import gate_alerts
+
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    feed_scans(m, 0, 12, z0=7.8)  # placed with the first (magnetic) heading, off by the declination
+    decl = {**result("heading", "pass", "set [imu] magnetic_declination_deg = -9.0", "IMU heading vs GNSS course",
+                     "the magnetic declination is -9.0° off"), "discard_held": True}
+    out = m.update(MountChecks(115 * MS, "selftest", (decl,)))
+    assert not m.gate.paused and not m.gate.holding and "mapping_paused" not in [e.kind for e in out]
+    assert m.counters["scans_fused"] == 0 and m.counters["scans_held_dropped"] == 5
+    feed_scans(m, 12, 24)  # the GNSS course has taken over the heading: mapped
+    assert m.counters["scans_fused"] == 5
+    [a] = [a for a in gate_alerts(m.gate.status()) if a["kind"] == "mount_advice_heading"]
+    assert a["severity"] == "warning" and "magnetic_declination_deg = -9.0" in a["message"]
+
+
 def test_held_scans_of_a_failed_start_up_check_never_reach_the_map(monkeypatch):
     import symeterd.pipeline.mount_gate as gate_module  # the hold buffer lives with the gate
 
