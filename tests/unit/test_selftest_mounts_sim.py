@@ -6,6 +6,7 @@ fix is applied and the drive re-run: the test must pass and the pose be accurate
 from __future__ import annotations
 
 import dataclasses
+import re
 import pytest
 
 from bench.localization import run
@@ -100,3 +101,18 @@ def test_a_correct_installation_near_a_wall_in_rtk_float_is_not_flagged():
     tests, res = _drive(true_gnss=antenna, told_gnss=antenna, seconds=60.0, lever=False)
     assert res["fix_counts"].get("RTK float", 0) > 200, res["fix_counts"]  # the case is the float one
     assert tests["imu_tilt"]["state"] != "fail", tests["imu_tilt"]
+
+
+def test_a_lever_arm_1_m_off_is_named_as_the_lever_arm_with_its_estimate():
+    # the antenna 0.91 m ahead and 0.40 m left of [mounts.gnss] (bench/commissioning.py's case 14):
+    # the main filter rejects fixes and tilts; before, imu_tilt named the IMU bracket at 87 s
+    true_gnss = dataclasses.replace(GNSS, x_m=GNSS.x_m + 0.91, y_m=GNSS.y_m + 0.40)
+    told = _cfg()
+    est = make_localizer(told)
+    run(told, scenario="filling-day", duration_s=30.0, seed=749075699, sim_cfg=_cfg(gnss=true_gnss), estimator=est)
+    tests = {r["name"]: r for r in est.selftest.results()}
+    lev, tilt = tests["lever_arm"], tests["imu_tilt"]
+    assert lev["state"] == "fail" and "[mounts.gnss] is wrong" in lev["message"], lev
+    x, y = (float(v) for v in re.search(r"x_m = (-?[\d.]+), y_m = (-?[\d.]+)", lev["fix"]).groups())
+    assert abs(x - true_gnss.x_m) < 0.1 and abs(y - true_gnss.y_m) < 0.15, lev["fix"]
+    assert tilt["state"] == "pending" and "lever_arm" in tilt["message"], tilt
