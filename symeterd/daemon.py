@@ -283,10 +283,14 @@ class Daemon:
         return self.loc_queue.unfinished + self.map_queue.unfinished
 
     async def drain(self, timeout_s: float = 30.0) -> None:
-        """Wait (wall time) until the workers have processed everything queued, then publish."""
+        """Wait (wall time) until the workers have processed everything queued (and the scans held for a
+        start-up mount check still deciding are fused: the data ended), then publish."""
         deadline = time.monotonic() + timeout_s
         while self.pipeline_backlog() > 0 and time.monotonic() < deadline:
             await asyncio.sleep(0.005)
+        # the data ended: scans held for a start-up mount check still deciding are fused, unverified
+        for ev in await asyncio.to_thread(self.mapper.end_of_data):
+            self._event_from_thread(ev)
         # the mapping worker may be mid-item; one more publish after it settles is enough
         await asyncio.to_thread(self.publish)
 

@@ -34,7 +34,7 @@ from .volume import FloorModel, TiledVolume, gap_halo
 COUNTERS = ("poses", "poses_low_fix", "poses_out_of_order", "scans", "scans_fused", "scans_dropped_no_pose",
             "scans_dropped_overflow", "scans_unknown_lidar", "points_fused", "points_outside_grid", "points_wall",
             "cells_relearnt", "scans_refused_pose", "points_dust", "points_body", "scans_fused_float", "scans_paused",
-            "scans_held_dropped", "contact_cells", "contact_cells_uncalibrated", "contact_samples")
+            "scans_held_dropped", "scans_held_fused_unverified", "contact_cells", "contact_cells_uncalibrated", "contact_samples")
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -145,6 +145,21 @@ class Mapper:
         out, self._late_events = self._late_events, []
         return out
 
+    def end_of_data(self) -> list[Event]:
+        """The data ended (the demo's or a replay's end, before a session stops): scans still held
+        for a start-up check that has not failed are fused, counted and said (mount_gate.py)."""
+        out, self._late_events = self._late_events, []
+        self._convert(out)
+        held = self.gated.release_at_end()
+        for scan, pts in held:
+            self._fuse(scan, pts, out)
+        if held:
+            waiting = ", ".join(c["title"] for c in self.gate.status()["holding_for"])
+            self._ev.make(int(held[-1][0].t_ns), "scans_fused_unverified", Severity.WARNING,
+                          f"The data ended before the mount check decided ({waiting}): {len(held)} held scans fused "
+                          "unverified.", out, scans=len(held))
+        return out
+
     def reset_map(self) -> None:
         """Forget the surface (an empty-silo survey starts from nothing)."""
         self._convert(self._late_events)
@@ -197,6 +212,9 @@ class Mapper:
             return
         self.counters["poses"] += 1
         self.gate.tick(int(pose.t_ns), out)
+        if not self.gate.holding:  # a start-up check gave up holding (mount_gate.HOLD_MAX_S)
+            for scan, pts in self.gated.release():
+                self._fuse(scan, pts, out)
         for check in self.mount_checks.values():
             check.on_pose(pose)
         if pose.fix == FixType.RTK_FLOAT:

@@ -36,6 +36,9 @@ STATES = ("pending", "pass", "fail")
 #: 15 s of a lidar at 40 Hz kept aside (per lidar) while a start-up check decides: gravity (1 s at rest)
 #: and the heading (1 s of straight driving: 9–10 s into the scenarios, which stand 5 s first)
 HOLD_MAX_SCANS = 600
+#: a start-up check still pending this long after the gate first saw it no longer holds the scans
+#: (the tractor never drove straight): they are fused from then on, the check unverified, and said
+HOLD_MAX_S = 120.0
 
 
 @dataclass(frozen=True)
@@ -76,9 +79,11 @@ class SelftestFeed:
 class MountGate:
     """The latest result of every named mount check; :attr:`paused` while any fails."""
 
-    def __init__(self, pending_warn_s: float = 180.0, hold: tuple[str, ...] = ()):
+    def __init__(self, pending_warn_s: float = 180.0, hold: tuple[str, ...] = (), hold_max_s: float = HOLD_MAX_S):
         self.pending_warn_ns = int(pending_warn_s * 1e9)
         self.hold = tuple(hold)
+        self.hold_max_ns = int(hold_max_s * 1e9)
+        self._hold_gave_up: set[str] = set()
         self.holding = False  # a start-up check seen and still pending
         self.scans_held_dropped = 0
         self._checks: dict[str, dict] = {}  # name -> latest result (with "source")
@@ -163,7 +168,21 @@ class MountGate:
             elif self._next_warn_ns is None or due < self._next_warn_ns:
                 self._next_warn_ns = due
         self._overdue = [n for n in self._warned if self._checks[n]["state"] == "pending"]
-        self.holding = any(self._checks.get(n, {}).get("state") == "pending" for n in self.hold)
+        for n in self.hold:
+            c = self._checks.get(n)
+            if c is None or c["state"] != "pending" or n in self._hold_gave_up:
+                continue
+            due = self._first_ns[n] + self.hold_max_ns
+            if t_ns >= due:
+                self._hold_gave_up.add(n)
+                out.append(Event(t_ns, "mapping", "mapping_hold_ended", Severity.WARNING,
+                                 f"Mapping no longer waits for {c['title']} (still pending after "
+                                 f"{self.hold_max_ns * 1e-9:.0f} s): scans are fused unverified. {c['message']}".strip(),
+                                 {"check": n}))
+            elif self._next_warn_ns is None or due < self._next_warn_ns:
+                self._next_warn_ns = due
+        self.holding = any(self._checks.get(n, {}).get("state") == "pending" and n not in self._hold_gave_up
+                           for n in self.hold)
         self._status = self._build_status()
 
     @staticmethod
@@ -260,6 +279,16 @@ class GatedScans:
             self._counters["scans_paused"] += len(held)
             self.gate.scan_paused(len(held))
             return []
+        return held
+
+    def release_at_end(self) -> list:
+        """The data ended (a run's or a session's end) while a start-up check still decides and
+        none fails: the held (scan, points) to fuse now, the check unverified (a short run that
+        never drove straight would otherwise keep no map at all; a failed check drops them)."""
+        if not self._held or self.gate.paused or not self.gate.holding:
+            return []
+        held, self._held = list(self._held), collections.deque()
+        self._counters["scans_held_fused_unverified"] += len(held)
         return held
 
     def clear(self) -> None:

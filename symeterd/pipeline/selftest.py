@@ -60,7 +60,7 @@ GRAVITY_MAGNITUDE_TOL_MPS2 = 0.8
 # steel-reinforced walls turn the magnetic heading by up to ~6° at the face (the lanes run
 # 0.35 m off them): only a gross yaw mount error is named here; calibrate measures small ones
 HEADING_TOL_DEG = 10.0
-HEADING_MIN_SPEED = 1.0
+HEADING_MIN_SPEED = 0.5  # the course to ~2° per epoch with RTK (feed-out shuttles on the apron below 1 m/s)
 HEADING_EPOCHS = 50  # straight epochs (not necessarily one run: the packing pattern's S-bends break runs)
 #: scans wait for the heading (the start-up hold): an offset well inside the tolerance passes after
 #: 1 s of straight driving (the gross errors it guards against are tens of degrees), the rest after 5 s

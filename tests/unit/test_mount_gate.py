@@ -296,3 +296,30 @@ def test_true_mount_errors_name_the_file_key_and_expected(tmp_path, toml, key, f
     e = err.value
     assert e.file == str(path) and e.key == key and found in e.found and expected in e.expected
     assert str(path) in str(e) and key in str(e)
+
+
+def test_a_run_that_ends_while_the_heading_decides_keeps_its_scans_unless_a_check_failed():
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    feed_scans(m, 0, 12)
+    assert m.counters["scans_fused"] == 0
+    out = m.end_of_data()  # a short run: the tractor never drove straight
+    assert m.counters["scans_fused"] == 5 and m.counters["scans_held_fused_unverified"] == 5
+    assert [e.kind for e in out] == ["scans_fused_unverified"] and "5 held scans" in out[0].message
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    feed_scans(m, 0, 12, z0=7.8)
+    m.update(MountChecks(115 * MS, "selftest", (result("lever_arm", "fail", "set [mounts.gnss] x_m = 1.9"),)))
+    assert m.end_of_data() == [] and m.counters["scans_fused"] == 0  # a failed check: nothing reaches the map
+
+
+def test_a_heading_that_never_decides_stops_holding_after_its_time_and_says_so():
+    gate, out = MountGate(hold=("gravity", "heading"), hold_max_s=120.0), []
+    gate.update("selftest", [result("gravity", "pass"), result("heading", "pending", title="IMU heading vs GNSS course")],
+                1 * S, out)
+    assert gate.holding
+    gate.tick(100 * S, out)
+    assert gate.holding and out == []
+    gate.tick(121 * S, out)  # the tractor never drove straight: mapping goes on, unverified
+    assert not gate.holding and [e.kind for e in out] == ["mapping_hold_ended"]
+    assert "IMU heading vs GNSS course" in out[0].message and not gate.paused
