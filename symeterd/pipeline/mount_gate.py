@@ -110,7 +110,8 @@ class MountGate:
                 continue
             self._checks[name] = {"name": name, "title": r.get("title") or name, "state": state,
                                   "message": r.get("message") or "", "fix": r.get("fix") or "", "source": source,
-                                  "discard_held": bool(r.get("discard_held"))}
+                                  "discard_held": bool(r.get("discard_held")),
+                                  "held_trusted_since_ns": r.get("held_trusted_since_ns")}
             self._first_ns.setdefault(name, t_ns)
         self._decide(t_ns, out)
 
@@ -130,10 +131,13 @@ class MountGate:
 
     # ------------------------------------------------------------------ decisions
 
-    def discard_held(self) -> bool:
-        """A start-up check passed but says the scans held before it were placed with a wrong pose
-        (a declination error turns the filter's first heading until the GNSS course takes over)."""
-        return any(self._checks.get(n, {}).get("discard_held") for n in self.hold)
+    def discard_held_before_ns(self) -> int | None:
+        """A start-up check passed but says the scans held before this time were placed with a wrong
+        pose (a declination error turns the filter's first heading until the GNSS course takes over);
+        None: keep them all. A check that says so without a time: drop them all."""
+        ts = [self._checks[n].get("held_trusted_since_ns") or (1 << 62) for n in self.hold
+              if self._checks.get(n, {}).get("discard_held")]
+        return max(ts) if ts else None
 
     def advice(self) -> list[dict]:
         """Checks that pass with a fix all the same (a declination worth correcting)."""
@@ -271,10 +275,12 @@ class GatedScans:
         if not self._held or self.gate.holding:
             return []
         held, self._held = list(self._held), collections.deque()
-        if self.gate.discard_held():  # passed, but the held scans were placed with a wrong heading
-            self._counters["scans_held_dropped"] += len(held)
-            self.gate.held_dropped(len(held))
-            return []
+        before = self.gate.discard_held_before_ns()
+        if before is not None:  # passed, but the scans held before then were placed with a wrong heading
+            drop = [h for h in held if int(h[0].t_ns) < before]
+            held = [h for h in held if int(h[0].t_ns) >= before]
+            self._counters["scans_held_dropped"] += len(drop)
+            self.gate.held_dropped(len(drop))
         if self.gate.paused:
             self._counters["scans_paused"] += len(held)
             self.gate.scan_paused(len(held))

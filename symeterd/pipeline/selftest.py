@@ -66,6 +66,10 @@ HEADING_EPOCHS = 50  # straight epochs (not necessarily one run: the packing pat
 #: 1 s of straight driving (the gross errors it guards against are tens of degrees), the rest after 5 s
 HEADING_QUICK_EPOCHS = 10
 HEADING_QUICK_TOL_DEG = 5.0
+#: the filter's heading is the output's until the GNSS course corrects it, within ~2 s of the first
+#: straight epoch (−8.9° declination: −7.2° standing, −2.4° at 0.6 m/s, +0.1° 2 s later): scans
+#: held from before then are dropped when the heading was found that far off (``discard_held``)
+HEADING_SETTLE_S = 2.0
 #: the declination apart from the yaw mount (:class:`DeclinationCheck`): velocity increments over
 #: this many GNSS epochs, straight ones only (no antenna lever term), ...
 DECL_WINDOW_FIXES = 10
@@ -385,6 +389,7 @@ class SelfTests:
         self._t0_ns: int | None = None
         self._t_ns: int | None = None
         self._head: list[float] = []
+        self._head_first_ns: int | None = None  # the first straight epoch: the course starts correcting the heading
         self._nis_seen = 0
         self._nis_last: float | None = None
         self._lever_config_checked = False
@@ -422,7 +427,10 @@ class SelfTests:
     def _set(self, name: str, ok: bool, t: int, message: str, fix: str, out: list, **data) -> None:
         self._res[name] = {"name": name, "title": TITLES[name], "state": "pass" if ok else "fail", "message": message,
                            "fix": fix, "warning": "", "t_ns": int(t),
-                           **{k: data[k] for k in ("discard_held", "lever_estimated") if k in data}}
+                           **{k: data[k] for k in ("discard_held", "lever_estimated") if data.get(k)}}
+        if data.get("discard_held") and self._head_first_ns is not None:
+            # only what was held before the course had set the filter's heading is dropped
+            self._res[name]["held_trusted_since_ns"] = self._head_first_ns + int(HEADING_SETTLE_S * 1e9)
         out.append(Event(int(t), "selftest", f"{name}_{'ok' if ok else 'failed'}",
                          Severity.INFO if ok else Severity.ERROR, message + (f" Fix: {fix}" if fix else ""),
                          {"test": name, "fix": fix, **data}))
@@ -552,6 +560,8 @@ class SelfTests:
         d = math.degrees(float(yaw) - course_yaw)
         d = (d + 90.0) % 180.0 - 90.0  # modulo 180: reversing
         self._head.append(d)
+        if self._head_first_ns is None:
+            self._head_first_ns = int(f.t_ns)
         med = median_mod_180_deg(self._head)
         if len(self._head) < HEADING_EPOCHS and not (len(self._head) >= HEADING_QUICK_EPOCHS
                                                      and abs(med) <= HEADING_QUICK_TOL_DEG):
@@ -585,8 +595,11 @@ class SelfTests:
                           f"set [imu] magnetic_declination_deg = {new:.1f}", out, offset_deg=round(med, 2),
                           declination_error_deg=round(e[0], 2), declination_error_std_deg=round(e[1], 2), discard_held=True)
                 return
+            # beyond the quick tolerance the filter's first heading (the output's, until the course takes
+            # over) was that far off: the scans held until now are dropped (a −8.9° declination read −8°
+            # here, and its standstill scans, 0.7 m sideways 5.4 m ahead, made a 10 cm map RMSE)
             self._set("heading", True, f.t_ns, f"IMU heading matches the GNSS course within {abs(med):.1f}° while driving straight.",
-                      "", out, offset_deg=round(med, 2))
+                      "", out, offset_deg=round(med, 2), discard_held=abs(med) > HEADING_QUICK_TOL_DEG)
         else:
             # the mount turned about the vehicle's up axis by the offset (a rotation, not yaw_deg + offset:
             # for a tilted or flipped mount the two differ)

@@ -323,3 +323,13 @@ def test_a_heading_that_never_decides_stops_holding_after_its_time_and_says_so()
     gate.tick(121 * S, out)  # the tractor never drove straight: mapping goes on, unverified
     assert not gate.holding and [e.kind for e in out] == ["mapping_hold_ended"]
     assert "IMU heading vs GNSS course" in out[0].message and not gate.paused
+
+
+def test_only_the_scans_held_before_the_course_set_the_heading_are_dropped():
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    feed_scans(m, 0, 12)  # scans at 10, 30, 50, 70, 90 ms
+    off = {**result("heading", "pass", "", "IMU heading vs GNSS course", "8° off"), "discard_held": True,
+           "held_trusted_since_ns": 60 * MS}
+    m.update(MountChecks(115 * MS, "selftest", (off,)))
+    assert m.counters["scans_held_dropped"] == 3 and m.counters["scans_fused"] == 2
