@@ -596,8 +596,8 @@ class SelfTests:
                           declination_error_deg=round(e[0], 2), declination_error_std_deg=round(e[1], 2), discard_held=True)
                 return
             # beyond the quick tolerance the filter's first heading (the output's, until the course takes
-            # over) was that far off: the scans held until now are dropped (a −8.9° declination read −8°
-            # here, and its standstill scans, 0.7 m sideways 5.4 m ahead, made a 10 cm map RMSE)
+            # over) was that far off: the scans held from before the course set it are dropped (5°
+            # puts a return 5.4 m ahead 0.47 m sideways)
             self._set("heading", True, f.t_ns, f"IMU heading matches the GNSS course within {abs(med):.1f}° while driving straight.",
                       "", out, offset_deg=round(med, 2), discard_held=abs(med) > HEADING_QUICK_TOL_DEG)
         else:
