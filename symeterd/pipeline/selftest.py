@@ -482,8 +482,9 @@ class SelfTests:
                                                                       or self._res["imu_tilt"]["state"] != "pending")):
                 # decided: stop paying for it (failed on the innovations, it may still name the lever arm)
                 self._shadow = None
-            if self._res["imu_tilt"]["state"] == "pending" and self._shadow is not None and self._shadow.initialised:
-                self._tilt_shadow.add(msg, self._shadow)
+            if (self._res["imu_tilt"]["state"] == "pending" and self._shadow is not None and self._shadow.initialised
+                    and self._fixed_since_ns is not None and msg.t_ns - self._fixed_since_ns >= TILT_FIXED_SETTLE_S * 1e9):
+                self._tilt_shadow.add(msg, self._shadow)  # on the same epochs as the main filter's (RTK fixed)
             if self._res["imu_tilt"]["state"] == "pending" and est is not None:
                 self._imu_tilt(msg, est, out)
 
