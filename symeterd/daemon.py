@@ -219,6 +219,11 @@ class Daemon:
         if time.monotonic() - self._last_publish_wall >= period_s and not 0 <= data_s < period_s:
             self.publish()
 
+    def _end_of_data(self) -> None:
+        """(The mapping worker's) the data ended: :meth:`Mapper.end_of_data`, its events stored."""
+        for ev in self.mapper.end_of_data():
+            self._event_from_thread(ev)
+
     def publish(self) -> None:
         """Publish the mapper's snapshot now (the mapping worker does, at ``daemon.publish_hz``)."""
         snap = self.mapper.snapshot()
@@ -289,8 +294,10 @@ class Daemon:
         while self.pipeline_backlog() > 0 and time.monotonic() < deadline:
             await asyncio.sleep(0.005)
         # the data ended: scans held for a start-up mount check still deciding are fused, unverified
-        for ev in await asyncio.to_thread(self.mapper.end_of_data):
-            self._event_from_thread(ev)
+        # (a mapping step of its own, in order with the data: a recording keeps it, a replay repeats it)
+        self.map_queue.put(MapperCall(self._end_of_data))
+        while self.pipeline_backlog() > 0 and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
         # the mapping worker may be mid-item; one more publish after it settles is enough
         await asyncio.to_thread(self.publish)
 

@@ -628,6 +628,11 @@ def _publish_as_recorded(d, queue: _OrderedQueue) -> None:
             recorded_publish()
 
     async def drain(timeout_s: float = 30.0) -> None:  # the stages are inline: nothing is queued
+        # as the live drain: the data ended — where the live run's drain was (its recorded step), and
+        # only as often; a recording without the step (older) keeps its order
+        key = ("c", "_end_of_data")
+        if key not in queue._held and (queue._fifo or key in queue._order):
+            queue.put(MapperCall(d._end_of_data))
         publish()
 
     recorded_publish.__name__ = "publish"  # (a publish step: the replay's own recording keeps it as one)
