@@ -219,6 +219,11 @@ class Daemon:
         if time.monotonic() - self._last_publish_wall >= period_s and not 0 <= data_s < period_s:
             self.publish()
 
+    def _end_of_data(self) -> None:
+        """(The mapping worker's) the data ended: :meth:`Mapper.end_of_data`, its events stored."""
+        for ev in self.mapper.end_of_data():
+            self._event_from_thread(ev)
+
     def publish(self) -> None:
         """Publish the mapper's snapshot now (the mapping worker does, at ``daemon.publish_hz``)."""
         snap = self.mapper.snapshot()
@@ -283,8 +288,14 @@ class Daemon:
         return self.loc_queue.unfinished + self.map_queue.unfinished
 
     async def drain(self, timeout_s: float = 30.0) -> None:
-        """Wait (wall time) until the workers have processed everything queued, then publish."""
+        """Wait (wall time) until the workers have processed everything queued (and the scans held for a
+        start-up mount check still deciding are fused: the data ended), then publish."""
         deadline = time.monotonic() + timeout_s
+        while self.pipeline_backlog() > 0 and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
+        # the data ended: scans held for a start-up mount check still deciding are fused, unverified
+        # (a mapping step of its own, in order with the data: a recording keeps it, a replay repeats it)
+        self.map_queue.put(MapperCall(self._end_of_data))
         while self.pipeline_backlog() > 0 and time.monotonic() < deadline:
             await asyncio.sleep(0.005)
         # the mapping worker may be mid-item; one more publish after it settles is enough

@@ -34,7 +34,7 @@ from .volume import FloorModel, TiledVolume, gap_halo
 COUNTERS = ("poses", "poses_low_fix", "poses_out_of_order", "scans", "scans_fused", "scans_dropped_no_pose",
             "scans_dropped_overflow", "scans_unknown_lidar", "points_fused", "points_outside_grid", "points_wall",
             "cells_relearnt", "scans_refused_pose", "points_dust", "points_body", "scans_fused_float", "scans_paused",
-            "scans_held_dropped", "contact_cells", "contact_cells_uncalibrated", "contact_samples")
+            "scans_held_dropped", "scans_held_fused_unverified", "contact_cells", "contact_cells_uncalibrated", "contact_samples")
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -116,11 +116,11 @@ class Mapper:
         self._ev = EventLimiter("pipeline")
         # a failed mount check pauses the fusion into the map (mount_gate.py)
         self.gate = MountGate(cfg.localization.selftest_pending_warn_s,
-                              hold=("gravity",) if mc.hold_scans_until_checked else ())
+                              hold=("gravity", "heading") if mc.hold_scans_until_checked else ())
         self._seq = 0
         self._newest_ns = 0
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
-        self.gated = GatedScans(self.gate, self.counters)  # the scans the gate pauses or holds
+        self.gated = GatedScans(self.gate, self.counters, lidars=len(list(cfg.lidars())))  # the scans the gate pauses or holds
 
     def set_targets(self, target_passes: int, max_layer_m: float) -> None:
         """The session's target passes and layer limit as set on the tablet (symeterd/settings.py):
@@ -143,6 +143,21 @@ class Mapper:
         :meth:`snapshot`); returns their events and any left from an earlier snapshot."""
         self._convert(self._late_events)
         out, self._late_events = self._late_events, []
+        return out
+
+    def end_of_data(self) -> list[Event]:
+        """The data ended (the demo's or a replay's end, before a session stops): scans still held
+        for a start-up check that has not failed are fused, counted and said (mount_gate.py)."""
+        out, self._late_events = self._late_events, []
+        self._convert(out)
+        held = self.gated.release_at_end()
+        for scan, pts in held:
+            self._fuse(scan, pts, out)
+        if held:
+            waiting = ", ".join(c["title"] for c in self.gate.status()["holding_for"])
+            self._ev.make(int(held[-1][0].t_ns), "scans_fused_unverified", Severity.WARNING,
+                          f"The data ended before the mount check decided ({waiting}): {len(held)} held scans fused "
+                          "unverified.", out, scans=len(held))
         return out
 
     def reset_map(self) -> None:
@@ -197,6 +212,9 @@ class Mapper:
             return
         self.counters["poses"] += 1
         self.gate.tick(int(pose.t_ns), out)
+        if not self.gate.holding:  # a start-up check gave up holding (mount_gate.HOLD_MAX_S)
+            for scan, pts in self.gated.release():
+                self._fuse(scan, pts, out)
         for check in self.mount_checks.values():
             check.on_pose(pose)
         if pose.fix == FixType.RTK_FLOAT:

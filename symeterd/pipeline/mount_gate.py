@@ -33,7 +33,12 @@ from typing import Callable, Iterable
 from ..messages import Event, Severity
 
 STATES = ("pending", "pass", "fail")
-HOLD_MAX_SCANS = 400  # 10 s of one lidar at 40 Hz kept aside while a start-up check decides
+#: 15 s of a lidar at 40 Hz kept aside (per lidar) while a start-up check decides: gravity (1 s at rest)
+#: and the heading (1 s of straight driving: 9–10 s into the scenarios, which stand 5 s first)
+HOLD_MAX_SCANS = 600
+#: a start-up check still pending this long after the gate first saw it no longer holds the scans
+#: (the tractor never drove straight): they are fused from then on, the check unverified, and said
+HOLD_MAX_S = 120.0
 
 
 @dataclass(frozen=True)
@@ -74,9 +79,11 @@ class SelftestFeed:
 class MountGate:
     """The latest result of every named mount check; :attr:`paused` while any fails."""
 
-    def __init__(self, pending_warn_s: float = 180.0, hold: tuple[str, ...] = ()):
+    def __init__(self, pending_warn_s: float = 180.0, hold: tuple[str, ...] = (), hold_max_s: float = HOLD_MAX_S):
         self.pending_warn_ns = int(pending_warn_s * 1e9)
         self.hold = tuple(hold)
+        self.hold_max_ns = int(hold_max_s * 1e9)
+        self._hold_gave_up: set[str] = set()
         self.holding = False  # a start-up check seen and still pending
         self.scans_held_dropped = 0
         self._checks: dict[str, dict] = {}  # name -> latest result (with "source")
@@ -102,7 +109,9 @@ class MountGate:
             if not name or state not in STATES:
                 continue
             self._checks[name] = {"name": name, "title": r.get("title") or name, "state": state,
-                                  "message": r.get("message") or "", "fix": r.get("fix") or "", "source": source}
+                                  "message": r.get("message") or "", "fix": r.get("fix") or "", "source": source,
+                                  "discard_held": bool(r.get("discard_held")),
+                                  "held_trusted_since_ns": r.get("held_trusted_since_ns")}
             self._first_ns.setdefault(name, t_ns)
         self._decide(t_ns, out)
 
@@ -121,6 +130,18 @@ class MountGate:
         self.scans_held_dropped += n
 
     # ------------------------------------------------------------------ decisions
+
+    def discard_held_before_ns(self) -> int | None:
+        """A start-up check passed but says the scans held before this time were placed with a wrong
+        pose (a declination error turns the filter's first heading until the GNSS course takes over);
+        None: keep them all. A check that says so without a time: drop them all."""
+        ts = [self._checks[n].get("held_trusted_since_ns") or (1 << 62) for n in self.hold
+              if self._checks.get(n, {}).get("discard_held")]
+        return max(ts) if ts else None
+
+    def advice(self) -> list[dict]:
+        """Checks that pass with a fix all the same (a declination worth correcting)."""
+        return [c for c in self._checks.values() if c["state"] == "pass" and c["fix"]]
 
     def failed(self) -> list[dict]:
         return [c for c in self._checks.values() if c["state"] == "fail"]
@@ -151,7 +172,21 @@ class MountGate:
             elif self._next_warn_ns is None or due < self._next_warn_ns:
                 self._next_warn_ns = due
         self._overdue = [n for n in self._warned if self._checks[n]["state"] == "pending"]
-        self.holding = any(self._checks.get(n, {}).get("state") == "pending" for n in self.hold)
+        for n in self.hold:
+            c = self._checks.get(n)
+            if c is None or c["state"] != "pending" or n in self._hold_gave_up:
+                continue
+            due = self._first_ns[n] + self.hold_max_ns
+            if t_ns >= due:
+                self._hold_gave_up.add(n)
+                out.append(Event(t_ns, "mapping", "mapping_hold_ended", Severity.WARNING,
+                                 f"Mapping no longer waits for {c['title']} (still pending after "
+                                 f"{self.hold_max_ns * 1e-9:.0f} s): scans are fused unverified. {c['message']}".strip(),
+                                 {"check": n}))
+            elif self._next_warn_ns is None or due < self._next_warn_ns:
+                self._next_warn_ns = due
+        self.holding = any(self._checks.get(n, {}).get("state") == "pending" and n not in self._hold_gave_up
+                           for n in self.hold)
         self._status = self._build_status()
 
     @staticmethod
@@ -192,6 +227,7 @@ class MountGate:
             "failed": [{k: c[k] for k in ("name", "title", "message", "fix")} for c in failed],
             "pending_overdue": [{k: self._checks[n][k] for k in ("name", "title", "message")} for n in self._overdue],
             "checks": {n: c["state"] for n, c in self._checks.items()},
+            "advice": [{k: c[k] for k in ("name", "title", "message", "fix")} for c in self.advice()],
             "pauses_ns": [list(p) for p in self.pauses()],
             "pending_warn_s": self.pending_warn_ns * 1e-9,
         }
@@ -211,8 +247,9 @@ class GatedScans:
     ``HOLD_MAX_SCANS``, oldest dropped) and released once the check decides. A lidar mount
     check of the mapping thread is heard here whenever its verdict or fix changes."""
 
-    def __init__(self, gate: MountGate, counters: dict[str, int]):
+    def __init__(self, gate: MountGate, counters: dict[str, int], lidars: int = 1):
         self.gate = gate
+        self.max_held = HOLD_MAX_SCANS * max(1, int(lidars))
         self._counters = counters  # the mapper's: scans_paused, scans_held_dropped
         self._held: collections.deque = collections.deque()  # (scan, points)
         self._heard: dict[str, tuple] = {}  # what the gate last heard of each lidar check
@@ -224,7 +261,7 @@ class GatedScans:
             self.gate.scan_paused()
             return False
         if self.gate.holding:
-            if len(self._held) >= HOLD_MAX_SCANS:
+            if len(self._held) >= self.max_held:
                 self._held.popleft()
                 self._counters["scans_held_dropped"] += 1
                 self.gate.held_dropped()
@@ -238,10 +275,26 @@ class GatedScans:
         if not self._held or self.gate.holding:
             return []
         held, self._held = list(self._held), collections.deque()
+        before = self.gate.discard_held_before_ns()
+        if before is not None:  # passed, but the scans held before then were placed with a wrong heading
+            drop = [h for h in held if int(h[0].t_ns) < before]
+            held = [h for h in held if int(h[0].t_ns) >= before]
+            self._counters["scans_held_dropped"] += len(drop)
+            self.gate.held_dropped(len(drop))
         if self.gate.paused:
             self._counters["scans_paused"] += len(held)
             self.gate.scan_paused(len(held))
             return []
+        return held
+
+    def release_at_end(self) -> list:
+        """The data ended (a run's or a session's end) while a start-up check still decides and
+        none fails: the held (scan, points) to fuse now, the check unverified (a short run that
+        never drove straight would otherwise keep no map at all; a failed check drops them)."""
+        if not self._held or self.gate.paused or not self.gate.holding:
+            return []
+        held, self._held = list(self._held), collections.deque()
+        self._counters["scans_held_fused_unverified"] += len(held)
         return held
 
     def clear(self) -> None:
@@ -266,6 +319,9 @@ def gate_alerts(status: dict) -> list[dict]:
     if status.get("holding") and status.get("scans_held_dropped"):  # waiting longer than its buffer: scans lost
         waits = "; ".join(f"{c['title']}. {c['message']}" for c in status.get("holding_for", ()))
         out.append({"kind": "mapping_held", "severity": "warning", "message": f"Mapping waits for the mount check: {waits}"})
+    for c in status.get("advice", ()):
+        out.append({"kind": f"mount_advice_{c['name']}", "severity": "warning",
+                    "message": f"{c['title']}: {c['message']} Fix: {c['fix']}."})
     for c in status.get("pending_overdue", ()):
         out.append({"kind": f"mount_unverified_{c['name']}", "severity": "warning",
                     "message": f"Mount not verified: {c['title']}. {c['message']}".strip()})

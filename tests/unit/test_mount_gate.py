@@ -145,6 +145,33 @@ def test_scans_wait_for_the_start_up_check_and_are_fused_once_it_passes():
     np.testing.assert_allclose(m.snapshot().height_m[seen], 0.8, atol=1e-4)
 
 
+def test_scans_wait_for_the_heading_too_and_a_turned_imu_leaves_no_cell():
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    assert m.gate.holding  # gravity passed: the heading still decides
+    feed_scans(m, 0, 12, z0=7.8)
+    m.update(MountChecks(115 * MS, "selftest", (result("heading", "fail", "set [mounts.imu] yaw_deg = 90"),)))
+    assert m.counters["scans_fused"] == 0 and m.counters["scans_paused"] == 5
+    assert not np.isfinite(m.snapshot().height_m).any()
+
+
+def test_a_declination_passes_the_heading_but_its_held_scans_are_dropped_and_the_tablet_told():
+    from symeterd.pipeline.mount_gate import gate_alerts
+
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    feed_scans(m, 0, 12, z0=7.8)  # placed with the first (magnetic) heading, off by the declination
+    decl = {**result("heading", "pass", "set [imu] magnetic_declination_deg = -9.0", "IMU heading vs GNSS course",
+                     "the magnetic declination is -9.0° off"), "discard_held": True}
+    out = m.update(MountChecks(115 * MS, "selftest", (decl,)))
+    assert not m.gate.paused and not m.gate.holding and "mapping_paused" not in [e.kind for e in out]
+    assert m.counters["scans_fused"] == 0 and m.counters["scans_held_dropped"] == 5
+    feed_scans(m, 12, 24)  # the GNSS course has taken over the heading: mapped
+    assert m.counters["scans_fused"] == 5
+    [a] = [a for a in gate_alerts(m.gate.status()) if a["kind"] == "mount_advice_heading"]
+    assert a["severity"] == "warning" and "magnetic_declination_deg = -9.0" in a["message"]
+
+
 def test_held_scans_of_a_failed_start_up_check_never_reach_the_map(monkeypatch):
     import symeterd.pipeline.mount_gate as gate_module  # the hold buffer lives with the gate
 
@@ -269,3 +296,40 @@ def test_true_mount_errors_name_the_file_key_and_expected(tmp_path, toml, key, f
     e = err.value
     assert e.file == str(path) and e.key == key and found in e.found and expected in e.expected
     assert str(path) in str(e) and key in str(e)
+
+
+def test_a_run_that_ends_while_the_heading_decides_keeps_its_scans_unless_a_check_failed():
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    feed_scans(m, 0, 12)
+    assert m.counters["scans_fused"] == 0
+    out = m.end_of_data()  # a short run: the tractor never drove straight
+    assert m.counters["scans_fused"] == 5 and m.counters["scans_held_fused_unverified"] == 5
+    assert [e.kind for e in out] == ["scans_fused_unverified"] and "5 held scans" in out[0].message
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    feed_scans(m, 0, 12, z0=7.8)
+    m.update(MountChecks(115 * MS, "selftest", (result("lever_arm", "fail", "set [mounts.gnss] x_m = 1.9"),)))
+    assert m.end_of_data() == [] and m.counters["scans_fused"] == 0  # a failed check: nothing reaches the map
+
+
+def test_a_heading_that_never_decides_stops_holding_after_its_time_and_says_so():
+    gate, out = MountGate(hold=("gravity", "heading"), hold_max_s=120.0), []
+    gate.update("selftest", [result("gravity", "pass"), result("heading", "pending", title="IMU heading vs GNSS course")],
+                1 * S, out)
+    assert gate.holding
+    gate.tick(100 * S, out)
+    assert gate.holding and out == []
+    gate.tick(121 * S, out)  # the tractor never drove straight: mapping goes on, unverified
+    assert not gate.holding and [e.kind for e in out] == ["mapping_hold_ended"]
+    assert "IMU heading vs GNSS course" in out[0].message and not gate.paused
+
+
+def test_only_the_scans_held_before_the_course_set_the_heading_are_dropped():
+    m = Mapper(CFG)
+    m.update(MountChecks(0, "selftest", (result("gravity", "pass"), result("heading", "pending"))))
+    feed_scans(m, 0, 12)  # scans at 10, 30, 50, 70, 90 ms
+    off = {**result("heading", "pass", "", "IMU heading vs GNSS course", "8° off"), "discard_held": True,
+           "held_trusted_since_ns": 60 * MS}
+    m.update(MountChecks(115 * MS, "selftest", (off,)))
+    assert m.counters["scans_held_dropped"] == 3 and m.counters["scans_fused"] == 2
