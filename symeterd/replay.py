@@ -2,9 +2,11 @@
 
 The recording (docs/recording.md) holds every byte each device sent and every byte sent to
 it, stamped with the host time at the read or write, and the opening of each link. Replay
-stands up one *replay device* per recorded device on the transport its driver expects — a
-loopback TCP server for a lidar and the NTRIP caster, a pty for the IMU, the GNSS receiver and
-a base radio — starts the unchanged :class:`~symeterd.daemon.Daemon` on a
+stands up one *replay device* per recorded device, in the daemon's own process
+(:mod:`~symeterd.drivers.memlink`: a TCP peer for a lidar and the NTRIP caster, a serial port
+for the IMU, the GNSS receiver and a base radio, which the drivers open by the config's address
+and path through their unchanged read paths), starts the unchanged
+:class:`~symeterd.daemon.Daemon` on a
 :class:`~symeterd.timebase.VirtualClock` against them, and walks the recording in order:
 
 * ``rx`` (bytes the device sent): the clock is advanced to the recorded arrival time, the
@@ -51,9 +53,9 @@ from pathlib import Path
 import numpy as np
 
 from .config import Config, parse_config
+from .drivers import memlink
 from .messages import RawBytes
 from .pipeline.mount_gate import run_summary
-from .sim.devices.pty_link import PtyLink
 from .store.mcap_read import open_recording
 from .store.mcap_schemas import SILO_TOPIC
 from .store.mcap_parts import part_of
@@ -221,65 +223,6 @@ class TapWait:
             fut.set_result(value)
 
 
-class _TcpDevice:
-    """A loopback TCP server that writes what the recording says the device sent."""
-
-    def __init__(self):
-        self.server: asyncio.AbstractServer | None = None
-        self.writer: asyncio.StreamWriter | None = None
-        self.connections = 0
-
-    async def start(self) -> tuple[str, int]:
-        self.server = await asyncio.start_server(self._accept, "127.0.0.1", 0)
-        return self.server.sockets[0].getsockname()[:2]
-
-    async def _accept(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        if self.writer is not None:
-            self.writer.close()
-        self.writer = writer
-        self.connections += 1
-        try:
-            while await reader.read(65536):  # the driver's requests: counted by its own tap
-                pass
-        except (ConnectionError, OSError):
-            pass
-
-    def write(self, data: bytes) -> None:
-        if self.writer is not None and not self.writer.is_closing():
-            self.writer.write(data)
-
-    def close_link(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
-            self.writer = None
-
-    async def stop(self) -> None:
-        self.close_link()
-        if self.server is not None:
-            self.server.close()
-            await self.server.wait_closed()
-
-
-class _PtyDevice:
-    """A pty behind a symlink, written with what the recording says the device sent."""
-
-    def __init__(self, path: Path):
-        self.link = PtyLink(str(path), lambda data: None)
-
-    async def start(self) -> str:
-        self.link.open(asyncio.get_running_loop())
-        return self.link.path
-
-    def write(self, data: bytes) -> None:
-        self.link.write(data)
-
-    def close_link(self) -> None:
-        pass  # a serial port has no peer close; the driver sees silence
-
-    async def stop(self) -> None:
-        self.link.close()
-
-
 def recording_config(rec, override: Config | None = None) -> Config:
     """The recording's own config, or ``override`` with the recording's device sections (the
     drivers must ask the replay what they asked the devices)."""
@@ -303,7 +246,7 @@ class Replay:
         self.work = Path(tempfile.mkdtemp(prefix="symeter-replay-"))
         self.data_dir = Path(data_dir) if data_dir else self.work / "data"
         self.clock = VirtualClock()
-        self.devices: dict[str, _TcpDevice | _PtyDevice] = {}
+        self.devices: dict[str, memlink.MemoryTcpPeer | memlink.MemorySerialPort] = {}
         self.seen = collections.defaultdict(collections.Counter)  # device -> rx/tx bytes, opens the driver made
         self.fed = collections.defaultdict(collections.Counter)  # device -> what the recording said so far
         self.stalls = collections.Counter()
@@ -323,17 +266,18 @@ class Replay:
         self.observe = observe  # observe(daemon): a coroutine run beside the replay (a bench's probe, a test's task)
 
     async def _devices(self, names: set[str]) -> dict:
+        """One in-process replay device per recorded device (drivers/memlink.py): a TCP peer for
+        a lidar and the NTRIP caster at their recorded address, a serial port for the IMU, the
+        receiver and a base radio. The drivers open them as they would the OS's."""
         cfg, changes = self.cfg, {}
         for name in sorted(names):
             if name in ("lidar", "lidar2") or (name == "rtcm" and cfg.gnss.rtcm_source == "ntrip"):
-                dev = _TcpDevice()
-                host, port = await dev.start()
-                changes["ntrip" if name == "rtcm" else name] = {"host": host, "port": port}
+                section = getattr(cfg, "ntrip" if name == "rtcm" else name)  # the recorded address: requests as live
+                dev = memlink.MemoryTcpPeer(section.host, section.port)
             else:
-                dev = _PtyDevice(self.work / name)
-                path = await dev.start()
+                dev = memlink.MemorySerialPort(str(self.work / name))
                 key = {"imu": ("imu", "port"), "gnss": ("gnss", "port"), "rtcm": ("gnss", "rtcm_port")}[name]
-                changes.setdefault(key[0], {})[key[1]] = path
+                changes.setdefault(key[0], {})[key[1]] = dev.path
             self.devices[name] = dev
         return changes
 
@@ -421,8 +365,8 @@ class Replay:
                 await asyncio.gather(observer, return_exceptions=True)
             await d.shutdown()
             for dev in self.devices.values():
-                await dev.stop()
-            if self.work not in self.data_dir.parents:  # the ptys' links only: the session went elsewhere
+                dev.close()
+            if self.work not in self.data_dir.parents:  # the replay's own directory: the session went elsewhere
                 shutil.rmtree(self.work, ignore_errors=True)
 
     def _device_records(self):
@@ -480,6 +424,11 @@ class Replay:
             kind = "rx" if len(parts) == 3 else parts[3]
             if kind == "rx":
                 await self._advance(t_ns)
+                tx = self.fed[name]["tx"]
+                if self.seen[name]["tx"] < tx:
+                    # a reply at the same time as its request: the driver sends the request first (the
+                    # file's order), so it is written only once the driver has sent what it had then
+                    await self._wait(f"{name}_tx", lambda: self.seen[name]["tx"] >= tx)
                 self.fed[name]["rx"] += len(data)
                 want = self.fed[name]["rx"]
                 if next_record is not None and next_record[0] == f"/raw/{name}/tx" and next_record[1] > t_ns:

@@ -31,6 +31,7 @@ import numpy as np
 
 from symeterd.config import LidarConfig
 from symeterd.drivers import scip
+from symeterd.drivers import memlink  # (a replay's in-process peer; asyncio's otherwise)
 from symeterd.drivers._policy import START_S, Backoff, DriverEvents, DriverStatus, Outages, tap
 from symeterd.drivers._report import DataErrorReporter, deadline_sleep_s
 from symeterd.messages import LidarScan, Message, Severity
@@ -273,7 +274,7 @@ class HokuyoDriver:
         self._state = "connecting"
         self._detail = f"Connecting to the lidar at {cfg.host}:{cfg.port}."
         try:
-            reader, writer = await self._within(asyncio.open_connection(cfg.host, cfg.port), cfg.connect_timeout_s,
+            reader, writer = await self._within(memlink.open_connection(cfg.host, cfg.port), cfg.connect_timeout_s,
                                                 "connect")
         except (OSError, _Fault) as exc:
             self._counters["connect_failures"] += 1

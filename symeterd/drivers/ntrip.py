@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Awaitable, Callable, TypeVar
 
 from symeterd.config import NtripConfig
+from symeterd.drivers import memlink  # (a replay's in-process peer; asyncio's otherwise)
 from symeterd.drivers._policy import START_S, Backoff, DriverEvents, DriverStatus, Outages, tap
 from symeterd.messages import Message, Severity
 from symeterd.timebase import Clock
@@ -314,7 +315,7 @@ class NtripClient:
         self.state = "connecting"
         self.detail = f"connecting to {self.cfg.host}:{self.cfg.port}/{self.cfg.mountpoint}"
         reader, writer = await clock_timeout(
-            self.clock, asyncio.open_connection(self.cfg.host, self.cfg.port), self.connect_timeout_s)
+            self.clock, memlink.open_connection(self.cfg.host, self.cfg.port), self.connect_timeout_s)
         got_data = False
         self._raw("open")
         try:

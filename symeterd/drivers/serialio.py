@@ -14,6 +14,8 @@ import os
 
 import serial
 
+from symeterd.drivers import memlink
+
 
 # Bytes queued for a port that does not take them (a receiver that stopped reading, a
 # converter with flow control stuck): 64 KiB is > 5 s at 115200 bit/s; beyond it writes are
@@ -47,7 +49,11 @@ class SerialStream:
 
     @classmethod
     async def open(cls, path: str, baudrate: int) -> "SerialStream":
-        """Open ``path`` at ``baudrate`` 8N1, raw. Raises ``OSError`` when it is not there."""
+        """Open ``path`` at ``baudrate`` 8N1, raw. Raises ``OSError`` when it is not there.
+        A path a replay registered in :mod:`.memlink` opens its in-process port instead."""
+        mem = memlink.serial_port(path)
+        if mem is not None:
+            return MemorySerialStream(mem)
         try:
             port = serial.Serial()
             port.port = path
@@ -160,3 +166,46 @@ class SerialStream:
             self._port.close()
         except (OSError, serial.SerialException):
             pass
+
+
+class MemorySerialStream(SerialStream):
+    """A :class:`SerialStream` on an in-process port (:class:`.memlink.MemorySerialPort`, a
+    replay's): the device's chunks land in the same read buffer a tty read fills, and what the
+    driver writes goes to the device at once."""
+
+    def __init__(self, port: memlink.MemorySerialPort, max_out_bytes: int = MAX_OUT_BYTES):
+        self._mem = port
+        self.max_out_bytes = max_out_bytes
+        self.out_dropped_bytes = 0
+        self._loop = asyncio.get_running_loop()
+        self._inbuf = bytearray()
+        self._error: BaseException | None = None
+        self._waiter: asyncio.Future | None = None
+        self._out = bytearray()
+        self._closed = False
+        self._writer_registered = False
+        port.attach(self)
+
+    @property
+    def path(self) -> str:
+        return self._mem.path
+
+    def deliver(self, data: bytes) -> None:
+        """The device's bytes, as one read of the port."""
+        if not self._closed and self._error is None:
+            self._inbuf += data
+            self._wake()
+
+    def _unregister(self) -> None:
+        self._mem.detach(self)
+
+    def _flush(self) -> None:
+        if self._out:
+            data = bytes(self._out)
+            self._out.clear()
+            self._mem.on_bytes(data)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._unregister()
+            self._closed = True
