@@ -1,4 +1,4 @@
-/* Fusion kernel of the elevation grid (symeterd/pipeline/elevation.py; the rule is in that
+/* Fusion kernel of the elevation grid (and the pass counter's swept cells, at the end) (symeterd/pipeline/elevation.py; the rule is in that
  * module's docstring, the method in docs/mapping.md, "Fusion kernel").
  *
  * Plain C over the grid's numpy arrays: elevation.py lays out their addresses and the rule's
@@ -25,7 +25,7 @@
 #endif
 
 /* bump with any change of fusec_grid or of the function signatures (checked on load) */
-#define FUSEC_ABI 2
+#define FUSEC_ABI 3
 #define NO_SCAN (-(1 << 30))
 
 typedef struct {
@@ -471,6 +471,138 @@ done:
     return res;
 }
 
+/* ---- the pass counter's swept cells (passes.py, PassCounter._swept_cells) ----
+ * The per-tyre loop of that method over the candidate cells and the step's sub-positions, the
+ * same double operations in the same order (built with -ffp-contract=off: no fused
+ * multiply-add), so the cells are those the numpy expressions give: for tyre k and cell
+ * centre (cu, cv), du = cu - u[s], dv = cv - v[s], along = du*ca[s] + dv*sa[s],
+ * across = (-du)*sa[s] + dv*ca[s]; a hit for any s with the along test (a patch:
+ * |along| <= ha; a line: sign*along in (-ha, ha]) and |across| <= hb. */
+
+/* a C-contiguous buffer of n 8-byte items of kind 'd' (float64) or 'i' (int64) */
+static int get_flat(PyObject *o, Py_buffer *b, char kind, Py_ssize_t n)
+{
+    if (PyObject_GetBuffer(o, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        return -1;
+    const char *f = b->format ? b->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@')
+        f++;
+    if (b->itemsize != 8 || f[1] != 0 || !(kind == 'd' ? f[0] == 'd' : (f[0] == 'l' || f[0] == 'q'))
+        || b->len != n * 8) {
+        PyBuffer_Release(b);
+        PyErr_SetString(PyExc_TypeError, "swept_cells: C-contiguous float64 uv (S, 4, 2), ca, sa (S,), half (T, 2)");
+        return -1;
+    }
+    return 0;
+}
+
+/* swept_cells(uv, ca, sa, half, rad, tyres, grid, line, sign, ha_line) -> bytes of int64 flat
+ * cells, tyre by tyre, each tyre's in the order of numpy's meshgrid(iu, iv, indexing="ij");
+ * grid = (u0_m, v0_m, cell_m, nu, nv); rad (T,) the patches' half diagonals (math.hypot). */
+static PyObject *py_swept_cells(PyObject *self, PyObject *args)
+{
+    (void)self;
+    PyObject *o_uv, *o_ca, *o_sa, *o_half, *o_rad, *o_tyres;
+    double u0, v0, c, sign, ha_line;
+    long long nu, nv;
+    int line;
+    if (!PyArg_ParseTuple(args, "OOOOOO(dddLL)pdd", &o_uv, &o_ca, &o_sa, &o_half, &o_rad, &o_tyres, &u0, &v0, &c,
+                          &nu, &nv, &line, &sign, &ha_line))
+        return NULL;
+    PyObject *tyres = PySequence_Fast(o_tyres, "swept_cells: tyres must be a sequence of indices 0..3");
+    if (!tyres)
+        return NULL;
+    Py_ssize_t n_t = PySequence_Fast_GET_SIZE(tyres);
+    Py_buffer b_uv = {0}, b_ca = {0}, b_sa = {0}, b_half = {0}, b_rad = {0};
+    int got = 0;
+    PyObject *res = NULL;
+    int64_t *out = NULL;
+    Py_ssize_t n_out = 0, cap = 0;
+    Py_ssize_t S = PyObject_Length(o_ca);
+    if (S < 0)
+        goto done;
+    if (get_flat(o_ca, &b_ca, 'd', S) < 0) goto done;
+    got = 1;
+    if (get_flat(o_sa, &b_sa, 'd', S) < 0) goto done;
+    got = 2;
+    if (get_flat(o_uv, &b_uv, 'd', S * 8) < 0) goto done;
+    got = 3;
+    if (get_flat(o_half, &b_half, 'd', n_t * 2) < 0) goto done;
+    got = 4;
+    if (get_flat(o_rad, &b_rad, 'd', n_t) < 0) goto done;
+    got = 5;
+    const double *uv = b_uv.buf, *ca = b_ca.buf, *sa = b_sa.buf, *half = b_half.buf, *rad_t = b_rad.buf;
+    for (Py_ssize_t j = 0; j < n_t; j++) {
+        long k = PyLong_AsLong(PySequence_Fast_GET_ITEM(tyres, j));
+        if (k < 0 || k > 3) {
+            if (!PyErr_Occurred())
+                PyErr_SetString(PyExc_ValueError, "swept_cells: a tyre index is 0..3");
+            goto done;
+        }
+        double ha = line ? ha_line : half[2 * j], hb = half[2 * j + 1], rad = rad_t[j];
+        double lo_u = INFINITY, lo_v = INFINITY, hi_u = -INFINITY, hi_v = -INFINITY;
+        for (Py_ssize_t s = 0; s < S; s++) {
+            double u = uv[8 * s + 2 * k], v = uv[8 * s + 2 * k + 1];
+            lo_u = u < lo_u ? u : lo_u;
+            hi_u = u > hi_u ? u : hi_u;
+            lo_v = v < lo_v ? v : lo_v;
+            hi_v = v > hi_v ? v : hi_v;
+        }
+        lo_u -= rad; lo_v -= rad; hi_u += rad; hi_v += rad;
+        int64_t iu0 = (int64_t)floor((lo_u - u0) / c), iu1 = (int64_t)floor((hi_u - u0) / c);
+        int64_t iv0 = (int64_t)floor((lo_v - v0) / c), iv1 = (int64_t)floor((hi_v - v0) / c);
+        iu0 = iu0 < 0 ? 0 : iu0;
+        iv0 = iv0 < 0 ? 0 : iv0;
+        iu1 = iu1 > nu - 1 ? nu - 1 : iu1;
+        iv1 = iv1 > nv - 1 ? nv - 1 : iv1;
+        if (iu1 < iu0 || iv1 < iv0)
+            continue;
+        for (int64_t iu = iu0; iu <= iu1; iu++) {
+            double cu = u0 + ((double)iu + 0.5) * c;
+            for (int64_t iv = iv0; iv <= iv1; iv++) {
+                double cv = v0 + ((double)iv + 0.5) * c;
+                int hit = 0;
+                for (Py_ssize_t s = 0; s < S && !hit; s++) {
+                    double du = cu - uv[8 * s + 2 * k], dv = cv - uv[8 * s + 2 * k + 1];
+                    double along = du * ca[s] + dv * sa[s];
+                    double across = -du * sa[s] + dv * ca[s];
+                    int in_along;
+                    if (line) {
+                        along = along * sign;
+                        in_along = along > -ha && along <= ha;
+                    } else {
+                        in_along = fabs(along) <= ha;
+                    }
+                    hit = in_along && fabs(across) <= hb;
+                }
+                if (!hit)
+                    continue;
+                if (n_out == cap) {
+                    Py_ssize_t ncap = cap ? 2 * cap : 256;
+                    int64_t *p = PyMem_Realloc(out, ncap * sizeof(int64_t));
+                    if (!p) {
+                        PyErr_NoMemory();
+                        goto done;
+                    }
+                    out = p;
+                    cap = ncap;
+                }
+                out[n_out++] = iu * nv + iv;
+            }
+        }
+    }
+    res = PyBytes_FromStringAndSize((const char *)out, n_out * (Py_ssize_t)sizeof(int64_t));
+done:
+    if (got >= 1) PyBuffer_Release(&b_ca);
+    if (got >= 2) PyBuffer_Release(&b_sa);
+    if (got >= 3) PyBuffer_Release(&b_uv);
+    if (got >= 4) PyBuffer_Release(&b_half);
+    if (got >= 5) PyBuffer_Release(&b_rad);
+    PyMem_Free(out);
+    Py_DECREF(tyres);
+    return res;
+}
+
 static PyObject *py_grid_size(PyObject *self, PyObject *args)
 {
     (void)self;
@@ -480,6 +612,7 @@ static PyObject *py_grid_size(PyObject *self, PyObject *args)
 
 static PyMethodDef fusec_methods[] = {
     {"fuse", py_fuse, METH_VARARGS, "fuse(grid_address, scans, scan0) -> points fused (elevation.py)"},
+    {"swept_cells", py_swept_cells, METH_VARARGS, "swept_cells(uv, ca, sa, half, rad, tyres, grid, line, sign, ha_line) -> bytes of int64 cells (passes.py)"},
     {"grid_size", py_grid_size, METH_NOARGS, "sizeof(fusec_grid): checked against elevation.py's ctypes layout"},
     {NULL, NULL, 0, NULL},
 };

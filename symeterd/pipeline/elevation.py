@@ -84,7 +84,7 @@ SOFT_SUPPORT = 2
 TILE_CELLS = 32  # a power of two (the kernel shifts)
 
 _KERNEL_MODULE = __package__ + "._fusec"  # _fusec.c, built by setuptools (pyproject.toml)
-_KERNEL_ABI = 2  # the kernel's FUSEC_ABI
+_KERNEL_ABI = 3  # the kernel's FUSEC_ABI
 
 
 _i, _d, _p = ctypes.c_int64, ctypes.c_double, ctypes.c_void_p

@@ -132,9 +132,9 @@ class EskfLocalizer(AidedInertialFilter):
             self._reject_imu(t, out, "imu_no_inertial",
                              "IMU samples carry no calibrated acc/gyro; configure the MTi output to calibrated data")
             return
-        acc = [float(x) for x in s.acc_mps2]
-        gyr = [float(x) for x in s.gyro_radps]
-        q = None if s.quat_enu_wxyz is None else [float(x) for x in s.quat_enu_wxyz]
+        acc = _floats(s.acc_mps2)
+        gyr = _floats(s.gyro_radps)
+        q = None if s.quat_enu_wxyz is None else _floats(s.quat_enu_wxyz)
         if len(acc) != 3 or len(gyr) != 3 or not all(map(math.isfinite, acc + gyr)) or (
                 q is not None and (len(q) != 4 or not all(map(math.isfinite, q)))):
             self._reject_imu(t, out, "imu_invalid", "IMU sample with NaN/inf values ignored (check the serial link)")
@@ -281,6 +281,14 @@ class EskfLocalizer(AidedInertialFilter):
         out.append(Pose(t, pos, q, vel, pos_std.copy(), att_std.copy(), fix))
 
 
+
+
+def _floats(v) -> list:
+    """``[float(x) for x in v]``; a 1-d float array through ``tolist`` (the same floats, without a
+    numpy scalar per element: this runs for every IMU sample, twice with the shadow filter)."""
+    if type(v) is np.ndarray and v.ndim == 1 and v.dtype.kind == "f":
+        return v.tolist()
+    return [float(x) for x in v]
 
 
 def lever_arm_filter(mounts: MountsConfig, site: geo.SiteFrame, *, gnss: GnssConfig | None = None,

@@ -38,9 +38,13 @@ import math
 
 import numpy as np
 
+from .elevation import load_kernel
+
 from .. import geo
 from ..config import TractorConfig
 from ..messages import Pose
+
+_fusec = load_kernel()  # the swept cells' per-tyre test (_fusec.c; checked there)
 
 
 def _rotation(q) -> np.ndarray:
@@ -299,40 +303,58 @@ class PassCounter:
         uv = g.site_to_silo(cen)  # (S, 4, 2)
         a = hd - g.yaw_rad  # patch heading in the silo frame
         ca, sa = np.cos(a), np.sin(a)
-        out = []
-        for j, k in enumerate(tyres):
-            ha, hb = half[j]
-            if line:
-                ha = 0.5 * travel / n_sub
-            rad = math.hypot(ha, hb)
-            lo = uv[:, k, :].min(axis=0) - rad
-            hi = uv[:, k, :].max(axis=0) + rad
-            iu0 = max(0, int(math.floor((lo[0] - g.u0_m) / c)))
-            iu1 = min(g.nu - 1, int(math.floor((hi[0] - g.u0_m) / c)))
-            iv0 = max(0, int(math.floor((lo[1] - g.v0_m) / c)))
-            iv1 = min(g.nv - 1, int(math.floor((hi[1] - g.v0_m) / c)))
-            if iu1 < iu0 or iv1 < iv0:
-                continue
-            iu = np.arange(iu0, iu1 + 1)
-            iv = np.arange(iv0, iv1 + 1)
-            IU, IV = np.meshgrid(iu, iv, indexing="ij")
-            cu = (g.u0_m + (IU.ravel() + 0.5) * c)[:, None]  # (C, 1)
-            cv = (g.v0_m + (IV.ravel() + 0.5) * c)[:, None]
-            du = cu - uv[None, :, k, 0]  # (C, S)
-            dv = cv - uv[None, :, k, 1]
-            along = du * ca + dv * sa
-            across = -du * sa + dv * ca
-            if line:  # (-ha, ha] along the motion (reversing: the motion is -x)
-                along = along * (1.0 if (xy1 - xy0) @ np.array([ch[0], sh[0]]) >= 0 else -1.0)
-                in_along = (along > -ha) & (along <= ha)
-            else:
-                in_along = np.abs(along) <= ha
-            hit = (in_along & (np.abs(across) <= hb)).any(axis=1)
-            if hit.any():
-                out.append((IU.ravel() * g.nv + IV.ravel())[hit])
-        if not out:
+        ha_line = 0.5 * travel / n_sub  # a line's piece: (-ha, ha] along the motion
+        # reversing, the motion is -x
+        sign = (1.0 if (xy1 - xy0) @ np.array([ch[0], sh[0]]) >= 0 else -1.0) if line else 1.0
+        rad = np.array([math.hypot(ha_line if line else ha, hb) for ha, hb in half.tolist()])
+        # the per-tyre test over the candidate cells in the C kernel (the same double
+        # operations as _swept_cells_numpy below, which it replaces: ≈ 7 % of a replay's CPU)
+        cells = _fusec.swept_cells(np.ascontiguousarray(uv, dtype=float), ca, sa, np.ascontiguousarray(half, dtype=float),
+                                   rad, tyres, (g.u0_m, g.v0_m, c, g.nu, g.nv), line, sign, ha_line)
+        if not cells:
             return np.zeros(0, dtype=np.int64)
-        return np.unique(np.concatenate(out))
+        return np.unique(np.frombuffer(cells, dtype=np.int64))
+
+
+def _swept_cells_numpy(g, uv: np.ndarray, ca: np.ndarray, sa: np.ndarray, half: np.ndarray, tyres, line: bool,
+                       sign: float, ha_line: float) -> np.ndarray:
+    """The per-tyre part of :meth:`PassCounter._swept_cells` in numpy: the definition the C
+    kernel's ``swept_cells`` follows operation for operation (tests/unit compare the two)."""
+    c = g.cell_m
+    out = []
+    for j, k in enumerate(tyres):
+        ha, hb = half[j]
+        if line:
+            ha = ha_line
+        rad = math.hypot(ha, hb)
+        lo = uv[:, k, :].min(axis=0) - rad
+        hi = uv[:, k, :].max(axis=0) + rad
+        iu0 = max(0, int(math.floor((lo[0] - g.u0_m) / c)))
+        iu1 = min(g.nu - 1, int(math.floor((hi[0] - g.u0_m) / c)))
+        iv0 = max(0, int(math.floor((lo[1] - g.v0_m) / c)))
+        iv1 = min(g.nv - 1, int(math.floor((hi[1] - g.v0_m) / c)))
+        if iu1 < iu0 or iv1 < iv0:
+            continue
+        iu = np.arange(iu0, iu1 + 1)
+        iv = np.arange(iv0, iv1 + 1)
+        IU, IV = np.meshgrid(iu, iv, indexing="ij")
+        cu = (g.u0_m + (IU.ravel() + 0.5) * c)[:, None]  # (C, 1)
+        cv = (g.v0_m + (IV.ravel() + 0.5) * c)[:, None]
+        du = cu - uv[None, :, k, 0]  # (C, S)
+        dv = cv - uv[None, :, k, 1]
+        along = du * ca + dv * sa
+        across = -du * sa + dv * ca
+        if line:  # (-ha, ha] along the motion
+            along = along * sign
+            in_along = (along > -ha) & (along <= ha)
+        else:
+            in_along = np.abs(along) <= ha
+        hit = (in_along & (np.abs(across) <= hb)).any(axis=1)
+        if hit.any():
+            out.append((IU.ravel() * g.nv + IV.ravel())[hit])
+    if not out:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(np.concatenate(out))
 
 
 __all__ = ["PassCounter"]

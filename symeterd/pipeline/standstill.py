@@ -187,7 +187,8 @@ class StandstillDetector:
 
     def why(self) -> str:
         """What keeps the verdict at "moving", in words (empty while still)."""
-        return "" if self.still else ", ".join(self._reason)
+        # (the reasons are formatted here, not per sample: a moving tractor has some at every sample)
+        return "" if self.still else ", ".join(r if isinstance(r, str) else r[0].format(*r[1:]) for r in self._reason)
 
     # ------------------------------------------------------------------ the rule
 
@@ -222,22 +223,22 @@ class StandstillDetector:
         rate = math.sqrt(wx * wx + wy * wy + wz * wz)
         spread = self.spread_f
         if speed is not None and speed > self.moving_speed_mps:
-            reason.append(f"GNSS speed {speed:.2f} m/s")
+            reason.append(("GNSS speed {:.2f} m/s", speed))
         if rate >= lim_w:
-            reason.append(f"turning at {math.degrees(rate):.1f} °/s")
+            reason.append(("turning at {:.1f} °/s", math.degrees(rate)))
         if speed is not None and speed <= self.moving_speed_mps and rate < lim_w and n >= WINDOW_SAMPLES:
             # the GNSS says it stands: the spread now is the vibration floor at this mount
             fl = self.floor_mps2
             self.floor_mps2 = spread if fl is None else fl + self._floor_alpha * (spread - fl)
         lim_f = self.acc_limit_mps2
         if spread >= lim_f:
-            reason.append(f"acceleration spread {spread:.2f} m/s² (rest below {lim_f:.2f})")
+            reason.append(("acceleration spread {:.2f} m/s² (rest below {:.2f})", spread, lim_f))
         if self.run_n >= WINDOW_SAMPLES:
             mf, rf = self.mean_f, self.run_mean_f
             d = math.sqrt((mf[0] - rf[0]) ** 2 + (mf[1] - rf[1]) ** 2 + (mf[2] - rf[2]) ** 2)
             lim_m = self.mean_tolerance_mps2(MEAN_STEADY_MPS2)
             if d >= lim_m:
-                reason.append(f"acceleration changing by {d:.2f} m/s²")
+                reason.append(("acceleration changing by {:.2f} m/s²", d))
         self._reason = reason
         return not reason
 
