@@ -50,6 +50,8 @@ import numpy as np
 
 from ..config import MountConfig, TractorConfig
 from ..messages import Event, FixType, LidarScan, Pose, Severity
+from .lidar_overlap import WINDOW_S as OVERLAP_WINDOW_S
+from .lidar_overlap import OverlapSamples, fit_overlap
 from .pose_history import PoseHistory
 
 CELL_M = 0.2  # contact-height map cell: a tyre track is 0.65 m wide
@@ -99,6 +101,13 @@ SOLVE_EVERY = 40  # samples between fits (the fit costs ~1 ms at MAX_SAMPLES)
 #: stay what they are with every scan (tests/unit/test_lidar_mount.py). ``calibrate`` takes every scan.
 SCAN_EVERY = 4
 SOFT_ABOVE_FLOOR_M = 0.1  # a contact this far above the floor stands on forage
+#: the lidar against itself (lidar_overlap.py: no rut offset, so tight on forage too): a pitch
+#: or roll beyond this by 2σ fails; the fit counts once it has this many samples and σ below
+#: ``OVERLAP_DETERMINED_DEG``. On the simulator's filling day a correct mount reads 0.2 ± 0.15°
+#: of roll and 0.2 ± 0.2° of pitch after 90 s (docs/mapping.md)
+OVERLAP_TOL_DEG = 0.5
+OVERLAP_MIN_SAMPLES = 60
+OVERLAP_DETERMINED_DEG = 0.4
 
 NOT_SEPARATED = (" (level ground so far: the lidar cannot tell pitch from height; if the pitch was measured, "
                  "measure the lidar's height instead, or drive up the heap's ramp and read the fix again)")
@@ -163,9 +172,14 @@ class LidarMountCheck:
 
     def __init__(self, mount: MountConfig, tractor: TractorConfig | None = None, name: str = "lidar", *,
                  floor_z: Callable[[np.ndarray], np.ndarray] | None = None, window_s: float = WINDOW_S,
-                 scan_every: int = SCAN_EVERY):
+                 scan_every: int = SCAN_EVERY, inner: Callable[[np.ndarray], np.ndarray] | None = None):
         self.mount = mount
         self._floor_z = floor_z  # site (E, N) -> floor height: contacts above it stand on forage
+        # site (E, N) -> inside the walls, off their faces: where two readings of the ground are compared
+        self._inner = inner
+        # the lidar against itself (lidar_overlap.py); as long a memory as the contacts' where that is longer
+        self.overlap = OverlapSamples(window_s=max(OVERLAP_WINDOW_S, window_s))
+        self._overlap_est: dict | None = None
         self.name = name
         self.test_name = f"{name}_mount"
         tr = tractor or TractorConfig()
@@ -186,6 +200,7 @@ class LidarMountCheck:
         self._est: dict | None = None
         self._last: dict | None = None
         self._bad: list[str] = []  # what a failed check found off
+        self._from_overlap: set[str] = set()  # of them, what the overlap of passes found (its value is the fix)
         self.scans_used = 0
         self._res = {"name": self.test_name, "title": TITLE if name == "lidar" else f"{TITLE} ({name})",
                      "state": "pending", "message": WAITING, "fix": ""}
@@ -200,6 +215,7 @@ class LidarMountCheck:
         c = np.asarray(pose.position_m, dtype=float) + off @ R.T
         soft = (c[:, 2] - self._floor_z(c[:, :2]) > SOFT_ABOVE_FLOOR_M) if self._floor_z is not None else np.zeros(2, bool)
         self._contacts.add(int(pose.t_ns), c, soft)
+        self.overlap.on_contacts(int(pose.t_ns), c[:, :2])
 
     def on_scan(self, scan: LidarScan, poses: PoseHistory, out: list) -> None:
         """One scan of this lidar, the pose history covering it (the mapper's)."""
@@ -211,22 +227,28 @@ class LidarMountCheck:
         r = np.asarray(scan.range_m, dtype=float)
         with np.errstate(invalid="ignore"):
             p = self._t_L + r[:, None] * d
-            y_off = np.abs(np.abs(p[:, 1]) - self._half_track)
-            sel = np.isfinite(r) & (p[:, 0] > AHEAD_MIN_M) & (y_off < TRACK_BAND_M) & (np.abs(p[:, 2]) < MAX_UP_M)
-        idx = np.flatnonzero(sel)
-        if idx.size < 2 * MIN_POINTS:
+            ground = np.isfinite(r) & (p[:, 0] > AHEAD_MIN_M) & (np.abs(p[:, 2]) < MAX_UP_M)
+        gidx = np.flatnonzero(ground)
+        if gidx.size < 2 * MIN_POINTS:
             return
-        p_V = p[idx]
-        t = scan.t_ns + np.round(scan.beam_dt_ns * idx).astype(np.int64)
+        p_V = p[gidx]
+        t = scan.t_ns + np.round(scan.beam_dt_ns * gidx).astype(np.int64)
         smp = poses.sample(t)
         if not smp.valid.all():
             return
         p_S = smp.position_m + np.einsum("nij,nj->ni", smp.rotation, p_V)
+        J = np.einsum("nj,njk->nk", smp.rotation[:, 2, :], mount_jacobian(self.mount, p_V))  # site-z rows
+        inner = self._inner(p_S[:, :2]) if self._inner is not None else np.ones(len(p_S), bool)
+        if np.any(inner) and (self._offered - 1) % SCAN_EVERY == 0:  # every scan adds next to nothing (lidar_overlap.py)
+            self.overlap.add_scan(int(scan.t_ns), p_S[inner], J[inner], p_V[inner, 1])
+        track = np.abs(np.abs(p_V[:, 1]) - self._half_track) < TRACK_BAND_M
+        if np.count_nonzero(track) < 2 * MIN_POINTS:
+            return
+        p_V, p_S, J, t = p_V[track], p_S[track], J[track], t[track]
         t_c, z_c, soft = self._contacts.lookup(p_S[:, :2])
         ok = (t_c >= 0) & (t_c < t) & (t - t_c <= self._contacts.window_ns)
         if np.count_nonzero(ok) < MIN_POINTS:
             return
-        J = np.einsum("nj,njk->nk", smp.rotation[:, 2, :], mount_jacobian(self.mount, p_V))  # site-z rows
         res = p_S[:, 2] - z_c
         took = False
         for side in (p_V[:, 1] > 0, p_V[:, 1] < 0):
@@ -265,6 +287,8 @@ class LidarMountCheck:
     # ------------------------------------------------------------------ the fit
 
     def _solve(self) -> None:
+        J, r = self.overlap.samples()
+        self._overlap_est = fit_overlap(J, r) if len(r) >= OVERLAP_MIN_SAMPLES else None
         m = min(self._n, self._max_samples)
         if m < 3:
             return
@@ -294,7 +318,22 @@ class LidarMountCheck:
             "level_error_m": round(e["level_error_m"], 4), "level_error_std_m": round(e["level_error_std_m"], 4),
             "level_dz_dpitch_m": round(e["level_dz_dpitch_m"], 3), "level_on_hard_ground": e["n_hard"] >= self._min_samples,
             "determined": e["determined"], "samples": e["n"], "samples_hard": e["n_hard"],
+            "overlap": self._overlap_estimate(),
         }
+
+    def _overlap_estimate(self) -> dict | None:
+        """The pitch and roll the lidar's readings of the same ground from different places
+        give (lidar_overlap.py), with 1σ and which of them are determined; None before
+        ``OVERLAP_MIN_SAMPLES``."""
+        o = self._overlap_est
+        if o is None:
+            return None
+        m = self.mount
+        sd = [math.degrees(v) for v in o["sd"]]
+        return {"pitch_deg": round(m.pitch_deg - math.degrees(o["x"][0]), 3), "pitch_std_deg": round(sd[0], 3),
+                "roll_deg": round(m.roll_deg - math.degrees(o["x"][1]), 3), "roll_std_deg": round(sd[1], 3),
+                "determined": {"pitch": sd[0] < OVERLAP_DETERMINED_DEG, "roll": sd[1] < OVERLAP_DETERMINED_DEG},
+                "samples": o["n"], "rms_m": round(o["rms_m"], 4)}
 
     # ------------------------------------------------------------------ verdict
 
@@ -308,13 +347,17 @@ class LidarMountCheck:
         m = self.mount
         bad = ["pitch", "roll", "height"] if bad is None else bad
         vals = {}
+        o = e.get("overlap")
         if "pitch" in bad or "level" in bad:
             p = e["pitch_deg"]
-            if "pitch" not in bad and not e["determined"]["pitch"] and e["level_dz_dpitch_m"]:
+            if "pitch" in self._from_overlap and o is not None:
+                p = o["pitch_deg"]  # the lidar against itself: no rut offset
+            elif "pitch" not in bad and not e["determined"]["pitch"] and e["level_dz_dpitch_m"]:
                 p = m.pitch_deg - math.degrees(e["level_error_m"] / e["level_dz_dpitch_m"])
             vals["pitch_deg"] = f"{p:.1f}"
         if "roll" in bad:
-            vals["roll_deg"] = f"{e['roll_deg']:.1f}"
+            r = o["roll_deg"] if "roll" in self._from_overlap and o is not None else e["roll_deg"]
+            vals["roll_deg"] = f"{r:.1f}"
         if "height" in bad:
             vals["z_m"] = f"{e['z_m']:.2f}"
         if not vals:
@@ -333,6 +376,15 @@ class LidarMountCheck:
                  ("level", abs(e["level_error_m"]), e["level_error_std_m"],
                   LEVEL_ERROR_TOL_M if hard else LEVEL_ERROR_FORAGE_TOL_M, det["level"])]
         bad = [n for n, v, sd, tol, ok in tests if ok and v - SIGMAS * sd > tol]
+        o = e.get("overlap")
+        if o is not None:  # the lidar against itself (no rut offset): pitch and roll on forage too
+            for n in ("pitch", "roll"):
+                off = abs(getattr(m, f"{n}_deg") - o[f"{n}_deg"])
+                if o["determined"][n] and off - SIGMAS * o[f"{n}_std_deg"] > OVERLAP_TOL_DEG:
+                    if n not in bad or not hard:  # its value is the fix (on hard ground the tyres' is as good)
+                        self._from_overlap.add(n)
+                    if n not in bad:
+                        bad.append(n)
         good = det["roll"] and (det["pitch"] or det["level"]) and all(  # roll: seen on hard ground
             v + SIGMAS * sd <= tol for n, v, sd, tol, ok in tests if ok)
         return bad, good
@@ -444,12 +496,13 @@ def _rotation(q) -> np.ndarray:
 def estimate_lidar_mount(messages: Iterable, mount: MountConfig, tractor: TractorConfig | None = None,
                          name: str = "lidar", *, floor_z: Callable[[np.ndarray], np.ndarray] | None = None,
                          events: list | None = None, window_s: float = CALIBRATE_WINDOW_S,
-                         scan_every: int = 1) -> dict | None:
+                         scan_every: int = 1, inner: Callable[[np.ndarray], np.ndarray] | None = None) -> dict | None:
     """`symeterd calibrate`'s lidar mount from a drive: ``messages`` are the recording's
     :class:`Pose` s and :class:`LidarScan` s (of lidar ``name``) in time order; the estimate
     (:meth:`LidarMountCheck.estimate`) plus the check's verdict, or None when the lidar never
     saw a track the tyres had driven. ``scan_every``: every scan (offline), or as the live check."""
-    check = LidarMountCheck(mount, tractor, name, floor_z=floor_z, window_s=window_s, scan_every=scan_every)
+    check = LidarMountCheck(mount, tractor, name, floor_z=floor_z, window_s=window_s, scan_every=scan_every,
+                            inner=inner)
     poses = PoseHistory(8192)
     waiting: list[LidarScan] = []
     out: list = [] if events is None else events

@@ -25,6 +25,7 @@ from .elevation import TILE_CELLS, ElevationGrid
 from .guidance import LaneGuide, pose_in_silo
 from .mount_gate import GatedScans, MountChecks, MountGate
 from .lidar_mount import LidarMountCheck
+from .lidar_overlap import off_the_walls
 from .pose_history import PoseHistory
 from .scan_points import BodyMask, scans_to_points
 from .tyre_contact import AXLES, ContactCalibration
@@ -102,7 +103,8 @@ class Mapper:
         self.compaction = CompactionState(self.grid, cfg.compaction)
         self.guide = LaneGuide(self.grid, cfg.tractor, cfg.guidance, cfg.compaction.target_passes) if cfg.guidance.enabled else None
         g = self.grid  # the lidar mount checks (lidar_mount.py), one per fitted lidar
-        self.mount_checks = {name: LidarMountCheck(m, cfg.tractor, name, floor_z=lambda en: g.floor_z(g.site_to_silo(en)[..., 0]))
+        self.mount_checks = {name: LidarMountCheck(m, cfg.tractor, name, floor_z=lambda en: g.floor_z(g.site_to_silo(en)[..., 0]),
+                                                   inner=off_the_walls(g))
                              for name, _, m in cfg.lidars()} if cfg.localization.selftests else {}
         # the layers of the last snapshot, and the pass tiles changed since (see snapshot())
         self._published: dict[str, TiledLayer] = {}

@@ -16,6 +16,7 @@ from symeterd.config import Config
 from symeterd.messages import FixType, LidarScan, Pose
 from symeterd.pipeline.mapper import Mapper
 from symeterd.pipeline.lidar_mount import LidarMountCheck, estimate_lidar_mount, mount_jacobian
+from symeterd.pipeline.lidar_overlap import off_the_walls
 from symeterd.sim.measurements import SimLidarScan
 from symeterd.sim.scenario import Simulation
 from symeterd.sim.sensors import LidarModel
@@ -55,7 +56,7 @@ def check(msgs, cfg: Config, events=None, **configured) -> dict:
     g = geo.SiloGrid.from_config(cfg.silo)
     mount = dataclasses.replace(Config().mounts.lidar, **configured)
     return estimate_lidar_mount(msgs, mount, cfg.tractor, floor_z=lambda en: g.floor_z(g.site_to_silo(en)[..., 0]),
-                                events=events)
+                                events=events, inner=off_the_walls(g))  # as the mapper
 
 
 @pytest.fixture(scope="module")
@@ -70,12 +71,13 @@ def test_pitch_27_where_the_config_says_30_fails_with_its_fix_and_the_fix_applie
     assert est["state"] == "fail"
     assert [e.kind for e in events] == ["lidar_mount_failed"] and events[0].source == "selftest"
     assert est["pitch_deg"] == pytest.approx(27.0, abs=0.3)
-    assert "[mounts.lidar] pitch_deg = 27." in est["fix"]
-    # the printed fix, applied
+    # the printed fix (on forage the overlap of passes' pitch: no rut offset)
     fixed = dict(kv.split(" = ") for kv in est["fix"].split("] ", 1)[1].split(" (")[0].split(", "))
+    assert float(fixed["pitch_deg"]) == pytest.approx(27.0, abs=0.3)
     again = check(msgs, cfg, **{k: float(v) for k, v in fixed.items()})
     assert again["state"] != "fail", again["message"]
-    assert again["pitch_deg"] == pytest.approx(float(fixed["pitch_deg"]), abs=0.3)
+    # the tyre reference reads within its forage bias (the ruts) of the applied fix
+    assert again["pitch_deg"] == pytest.approx(float(fixed["pitch_deg"]), abs=0.5)
     assert abs(again["level_error_m"]) < abs(est["level_error_m"]) / 5
 
 
@@ -164,7 +166,7 @@ def test_sampling_every_4th_scan_fails_27_degrees_as_soon_and_as_sure_as_every_s
         (ev,) = [e for e in events if e.kind == "lidar_mount_failed"]
         got[every] = (est, ev.t_ns)
     (all_est, all_t), (sub_est, sub_t) = got[1], got[SCAN_EVERY]
-    assert SCAN_EVERY > 1 and sub_est["state"] == "fail" and "[mounts.lidar] pitch_deg = 27." in sub_est["fix"]
+    assert SCAN_EVERY > 1 and sub_est["state"] == "fail" and "[mounts.lidar] pitch_deg = 2" in sub_est["fix"]
     assert sub_est["pitch_deg"] == pytest.approx(all_est["pitch_deg"], abs=0.2)
     assert sub_est["pitch_std_deg"] == pytest.approx(all_est["pitch_std_deg"], rel=0.5)
     assert abs(sub_t - all_t) <= 3e9  # the verdict within 3 s of the one on every scan
@@ -194,3 +196,31 @@ def test_calibrate_prints_the_lidar_parameters_the_drive_determined_and_says_wha
     # nothing determined: no value, only the comment
     est["determined"] = {"pitch": False, "roll": False, "height": False, "level": False}
     assert tomllib.loads("\n".join(lidar_lines({"lines": calibrate_lines(est, mount)}))).get("mounts") is None
+
+
+def _fix_of(est: dict) -> dict:
+    return {k: float(v) for k, v in (kv.split(" = ") for kv in est["fix"].split("] ", 1)[1].split(" (")[0].split(", "))}
+
+
+def test_one_degree_of_pitch_on_forage_is_found_by_the_overlap_of_passes(pitched_27, configured=28.0):
+    """On forage the tyre reference tolerates 1.6° (the ruts); the lidar's own readings of the
+    same cells from two lanes and from the ramp do not carry the ruts' offset (lidar_overlap.py)."""
+    msgs, cfg = pitched_27
+    est = check(msgs, cfg, pitch_deg=configured)
+    assert est["samples_hard"] < 0.8 * est["samples"]  # forage: the tyre check's wide tolerances
+    assert est["state"] == "fail", est["message"]
+    assert est["overlap"]["pitch_deg"] == pytest.approx(27.0, abs=0.3)
+    fixed = _fix_of(est)
+    assert fixed["pitch_deg"] == pytest.approx(27.0, abs=0.3)
+    assert check(msgs, cfg, **fixed)["state"] != "fail"  # the printed fix, applied
+
+
+def test_one_degree_of_roll_on_forage_is_found_by_the_overlap_of_passes(pitched_27, roll=-1.0):
+    """A roll error ε reads ε·y across the tractor: a cell seen from two lanes d apart differs by ε·d."""
+    msgs, cfg = pitched_27
+    est = check(msgs, cfg, pitch_deg=27.0, roll_deg=roll)
+    assert est["state"] == "fail", est["message"]
+    assert "roll" in est["message"].split("(")[1]
+    fixed = _fix_of(est)
+    assert fixed["roll_deg"] == pytest.approx(0.0, abs=0.3)
+    assert est["overlap"]["roll_deg"] == pytest.approx(0.0, abs=0.3)
