@@ -52,6 +52,7 @@ from ..config import MountConfig, TractorConfig
 from ..messages import Event, FixType, LidarScan, Pose, Severity
 from .lidar_overlap import WINDOW_S as OVERLAP_WINDOW_S
 from .lidar_overlap import OverlapSamples, fit_overlap
+from .lidar_walls import WallSamples, fit_walls, MIN_ABOVE_TRACTOR_M
 from .pose_history import PoseHistory
 
 CELL_M = 0.2  # contact-height map cell: a tyre track is 0.65 m wide
@@ -108,6 +109,10 @@ SOFT_ABOVE_FLOOR_M = 0.1  # a contact this far above the floor stands on forage
 OVERLAP_TOL_DEG = 0.5
 OVERLAP_MIN_SAMPLES = 60
 OVERLAP_DETERMINED_DEG = 0.4
+#: the yaw from the side walls (lidar_walls.py): beyond this by 2σ fails
+YAW_TOL_DEG = 0.7  # the filter's heading error reads as the lidar's yaw (a correct mount read -0.95 ± 0.28° at 40 s)
+WALLS_MIN_SAMPLES = 60
+WALLS_DETERMINED_DEG = 0.4
 
 NOT_SEPARATED = (" (level ground so far: the lidar cannot tell pitch from height; if the pitch was measured, "
                  "measure the lidar's height instead, or drive up the heap's ramp and read the fix again)")
@@ -172,7 +177,8 @@ class LidarMountCheck:
 
     def __init__(self, mount: MountConfig, tractor: TractorConfig | None = None, name: str = "lidar", *,
                  floor_z: Callable[[np.ndarray], np.ndarray] | None = None, window_s: float = WINDOW_S,
-                 scan_every: int = SCAN_EVERY, inner: Callable[[np.ndarray], np.ndarray] | None = None):
+                 scan_every: int = SCAN_EVERY, inner: Callable[[np.ndarray], np.ndarray] | None = None,
+                 walls=None):
         self.mount = mount
         self._floor_z = floor_z  # site (E, N) -> floor height: contacts above it stand on forage
         # site (E, N) -> inside the walls, off their faces: where two readings of the ground are compared
@@ -180,6 +186,9 @@ class LidarMountCheck:
         # the lidar against itself (lidar_overlap.py); as long a memory as the contacts' where that is longer
         self.overlap = OverlapSamples(window_s=max(OVERLAP_WINDOW_S, window_s))
         self._overlap_est: dict | None = None
+        # the side walls of this silo grid (a geo.SiloGrid; None: none to see): the yaw (lidar_walls.py)
+        self.walls = WallSamples(walls) if walls is not None else None
+        self._walls_est: dict | None = None
         self.name = name
         self.test_name = f"{name}_mount"
         tr = tractor or TractorConfig()
@@ -228,8 +237,10 @@ class LidarMountCheck:
         with np.errstate(invalid="ignore"):
             p = self._t_L + r[:, None] * d
             ground = np.isfinite(r) & (p[:, 0] > AHEAD_MIN_M) & (np.abs(p[:, 2]) < MAX_UP_M)
-        gidx = np.flatnonzero(ground)
-        if gidx.size < 2 * MIN_POINTS:
+            wall = (np.isfinite(r) & (p[:, 0] > self._t_L[0]) & (p[:, 2] > MIN_ABOVE_TRACTOR_M)
+                    if self.walls is not None and (self._offered - 1) % SCAN_EVERY == 0 else np.zeros(n, bool))
+        gidx = np.flatnonzero(ground | wall)
+        if np.count_nonzero(ground) < 2 * MIN_POINTS:
             return
         p_V = p[gidx]
         t = scan.t_ns + np.round(scan.beam_dt_ns * gidx).astype(np.int64)
@@ -237,10 +248,15 @@ class LidarMountCheck:
         if not smp.valid.all():
             return
         p_S = smp.position_m + np.einsum("nij,nj->ni", smp.rotation, p_V)
-        J = np.einsum("nj,njk->nk", smp.rotation[:, 2, :], mount_jacobian(self.mount, p_V))  # site-z rows
+        w = wall[gidx]
+        if np.any(w):
+            self.walls.add_scan(p_S[w], p_V[w], smp.rotation[w], self._t_L, float(np.max(smp.att_std_rad[w, 2])))
+        g = ground[gidx]
+        p_V, p_S, t, R = p_V[g], p_S[g], t[g], smp.rotation[g]
+        J = np.einsum("nj,njk->nk", R[:, 2, :], mount_jacobian(self.mount, p_V))  # site-z rows
         inner = self._inner(p_S[:, :2]) if self._inner is not None else np.ones(len(p_S), bool)
         if np.any(inner) and (self._offered - 1) % SCAN_EVERY == 0:  # every scan adds next to nothing (lidar_overlap.py)
-            self.overlap.add_scan(int(scan.t_ns), p_S[inner], J[inner], p_V[inner, 1])
+            self.overlap.add_scan(int(scan.t_ns), p_S[inner], J[inner], p_V[inner, 1], float(np.median(smp.pos_std_m[g, 2])))
         track = np.abs(np.abs(p_V[:, 1]) - self._half_track) < TRACK_BAND_M
         if np.count_nonzero(track) < 2 * MIN_POINTS:
             return
@@ -288,7 +304,11 @@ class LidarMountCheck:
 
     def _solve(self) -> None:
         J, r = self.overlap.samples()
-        self._overlap_est = fit_overlap(J, r) if len(r) >= OVERLAP_MIN_SAMPLES else None
+        self._overlap_est = fit_overlap(J, r, blocks=self.overlap.pose_blocks()) if len(r) >= OVERLAP_MIN_SAMPLES else None
+        if self.walls is not None:
+            J, r = self.walls.samples()
+            self._walls_est = (fit_walls(J, r, pose_yaw_std_rad=self.walls.pose_yaw_std_rad())
+                               if len(r) >= WALLS_MIN_SAMPLES else None)
         m = min(self._n, self._max_samples)
         if m < 3:
             return
@@ -319,7 +339,19 @@ class LidarMountCheck:
             "level_dz_dpitch_m": round(e["level_dz_dpitch_m"], 3), "level_on_hard_ground": e["n_hard"] >= self._min_samples,
             "determined": e["determined"], "samples": e["n"], "samples_hard": e["n_hard"],
             "overlap": self._overlap_estimate(),
+            "walls": self._walls_estimate(),
         }
+
+    def _walls_estimate(self) -> dict | None:
+        """The yaw the side walls give (lidar_walls.py), with 1σ, whether determined, and the
+        sideways offset fitted with it; None before ``WALLS_MIN_SAMPLES``."""
+        w = self._walls_est
+        if w is None:
+            return None
+        sd = math.degrees(w["sd"][0])
+        return {"yaw_deg": round(self.mount.yaw_deg - math.degrees(w["x"][0]), 3), "yaw_std_deg": round(sd, 3),
+                "determined": sd < WALLS_DETERMINED_DEG, "offset_m": round(float(w["x"][1]), 3),
+                "samples": w["n"], "rms_m": round(w["rms_m"], 4)}
 
     def _overlap_estimate(self) -> dict | None:
         """The pitch and roll the lidar's readings of the same ground from different places
@@ -358,6 +390,8 @@ class LidarMountCheck:
         if "roll" in bad:
             r = o["roll_deg"] if "roll" in self._from_overlap and o is not None else e["roll_deg"]
             vals["roll_deg"] = f"{r:.1f}"
+        if "yaw" in bad and e.get("walls"):
+            vals["yaw_deg"] = f"{e['walls']['yaw_deg']:.1f}"
         if "height" in bad:
             vals["z_m"] = f"{e['z_m']:.2f}"
         if not vals:
@@ -385,6 +419,9 @@ class LidarMountCheck:
                         self._from_overlap.add(n)
                     if n not in bad:
                         bad.append(n)
+        wl = e.get("walls")
+        if wl is not None and wl["determined"] and abs(m.yaw_deg - wl["yaw_deg"]) - SIGMAS * wl["yaw_std_deg"] > YAW_TOL_DEG:
+            bad.append("yaw")
         good = det["roll"] and (det["pitch"] or det["level"]) and all(  # roll: seen on hard ground
             v + SIGMAS * sd <= tol for n, v, sd, tol, ok in tests if ok)
         return bad, good
@@ -496,13 +533,14 @@ def _rotation(q) -> np.ndarray:
 def estimate_lidar_mount(messages: Iterable, mount: MountConfig, tractor: TractorConfig | None = None,
                          name: str = "lidar", *, floor_z: Callable[[np.ndarray], np.ndarray] | None = None,
                          events: list | None = None, window_s: float = CALIBRATE_WINDOW_S,
-                         scan_every: int = 1, inner: Callable[[np.ndarray], np.ndarray] | None = None) -> dict | None:
+                         scan_every: int = 1, inner: Callable[[np.ndarray], np.ndarray] | None = None,
+                         walls=None) -> dict | None:
     """`symeterd calibrate`'s lidar mount from a drive: ``messages`` are the recording's
     :class:`Pose` s and :class:`LidarScan` s (of lidar ``name``) in time order; the estimate
     (:meth:`LidarMountCheck.estimate`) plus the check's verdict, or None when the lidar never
     saw a track the tyres had driven. ``scan_every``: every scan (offline), or as the live check."""
     check = LidarMountCheck(mount, tractor, name, floor_z=floor_z, window_s=window_s, scan_every=scan_every,
-                            inner=inner)
+                            inner=inner, walls=walls)
     poses = PoseHistory(8192)
     waiting: list[LidarScan] = []
     out: list = [] if events is None else events

@@ -50,6 +50,11 @@ CORRELATED_SAMPLES = 5  # consecutive sampled scans see neighbouring cells: this
 PRIOR_PITCH_DEG = 10.0
 PRIOR_ROLL_DEG = 10.0
 MAX_SAMPLES = 6000
+#: the pose's height error is common to a stretch of scans (the RTK height wanders over
+#: seconds): every this many seconds of samples share one, which does not average down over
+#: cells. On one lane change (all cells 1.4 m further across) a 1 cm height difference between
+#: the passes is 0.4° of roll: the fit's σ has this floor (fit_overlap)
+POSE_BLOCK_S = 10.0
 WALL_CLEAR_M = 0.5  # cells this near a wall face are left out: its face and top leak into them
 
 
@@ -76,12 +81,26 @@ class OverlapSamples:
         self._pruned_ns = 0
         self.J = np.zeros((MAX_SAMPLES, 2))
         self.r = np.zeros(MAX_SAMPLES)
+        self.up_std = np.zeros(MAX_SAMPLES)  # the poses' height 1σ of each sample's difference
+        self.t_ns = np.zeros(MAX_SAMPLES, dtype=np.int64)
         self.n = 0  # samples ever taken (ring index n % MAX_SAMPLES)
         self._bands: list[list] = [[] for _ in BANDS_M[1:]]  # cells compared, per band, not yet a sample
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
         m = min(self.n, MAX_SAMPLES)
         return self.J[:m], self.r[:m]
+
+    def pose_blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per ``POSE_BLOCK_S`` of samples: their mean J and the poses' height 1σ of a
+        difference (``fit_overlap``'s floor)."""
+        m = min(self.n, MAX_SAMPLES)
+        if m == 0:
+            return np.zeros((0, 2)), np.zeros(0)
+        b = self.t_ns[:m] // int(POSE_BLOCK_S * 1e9)
+        keys, inv = np.unique(b, return_inverse=True)
+        cnt = np.bincount(inv).astype(float)
+        Jb = np.column_stack([np.bincount(inv, self.J[:m, k]) / cnt for k in range(2)])
+        return Jb, np.bincount(inv, self.up_std[:m]) / cnt
 
     def on_contacts(self, t_ns: int, xy: np.ndarray) -> None:
         """The rear tyres' contacts (site E, N) of one pose: their cells are driven over."""
@@ -92,10 +111,10 @@ class OverlapSamples:
                 for j in range(math.floor((y - pad) / c), math.floor((y + pad) / c) + 1):
                     self._driven[(i, j)] = t_ns
 
-    def add_scan(self, t_ns: int, p_S: np.ndarray, J: np.ndarray, y_V: np.ndarray) -> int:
+    def add_scan(self, t_ns: int, p_S: np.ndarray, J: np.ndarray, y_V: np.ndarray, up_std_m: float = 0.0) -> int:
         """One scan's ground returns: site points ``p_S`` (N, 3), their site-z mount rows ``J``
-        (N, ≥2: pitch, roll per radian) and cross offsets ``y_V`` (vehicle frame, m). Returns
-        the samples made."""
+        (N, ≥2: pitch, roll per radian) and cross offsets ``y_V`` (vehicle frame, m), the pose's
+        height 1σ. Returns the samples made."""
         if len(p_S) == 0:
             return 0
         keys = np.floor(p_S[:, :2] / self.cell_m).astype(np.int64)
@@ -113,7 +132,7 @@ class OverlapSamples:
         yc = np.add.reduceat(y_V[order], starts) / cnt
         cells = [tuple(x) for x in k[starts].tolist()]
         made = 0
-        diffs: list[tuple[float, float, float, float]] = []  # (y, dJp, dJr, dz)
+        diffs: list[tuple[float, float, float, float, float]] = []  # (y, dJp, dJr, dz, pose height σ of dz)
         old = t_ns - self.window_ns
         seen, driven = self._seen, self._driven
         half = 0.5 * self.cell_m
@@ -126,10 +145,10 @@ class OverlapSamples:
                 if abs(djr) >= MIN_DJ_ROLL_M or abs(djp) >= MIN_DJ_PITCH_M:
                     dz = z - prev[3]
                     if abs(dz) <= MAX_DIFF_M:
-                        diffs.append((y, djp, djr, dz))
-                    seen[c] = (t_ns, x, yy, z, jp, jr)  # the newer reading is the reference from now on
+                        diffs.append((y, djp, djr, dz, math.hypot(up_std_m, prev[6])))
+                    seen[c] = (t_ns, x, yy, z, jp, jr, up_std_m)  # the newer reading is the reference from now on
                 continue  # the same place again (the same pass): the first reading stays
-            seen[c] = (t_ns, x, yy, z, jp, jr)
+            seen[c] = (t_ns, x, yy, z, jp, jr, up_std_m)
         if diffs:
             d = np.array(diffs)
             band = np.searchsorted(BANDS_M, d[:, 0]) - 1
@@ -144,6 +163,8 @@ class OverlapSamples:
                     i = self.n % MAX_SAMPLES
                     self.J[i] = a[:, 1:3].mean(axis=0)
                     self.r[i] = float(np.median(a[:, 3]))
+                    self.up_std[i] = float(np.mean(a[:, 4]))
+                    self.t_ns[i] = t_ns
                     self.n += 1
                     made += 1
                     buf.clear()
@@ -154,10 +175,12 @@ class OverlapSamples:
         return made
 
 
-def fit_overlap(J: np.ndarray, r: np.ndarray, correlated: float = CORRELATED_SAMPLES) -> dict | None:
+def fit_overlap(J: np.ndarray, r: np.ndarray, correlated: float = CORRELATED_SAMPLES,
+                blocks: tuple[np.ndarray, np.ndarray] | None = None) -> dict | None:
     """Robust least squares of r = J·x, x = (pitch rad, roll rad; configured − true), weak
-    priors; x, its 1σ (``correlated`` consecutive samples counted as one), the samples; None
-    before 3 samples."""
+    priors; x, its 1σ (``correlated`` consecutive samples counted as one; with ``blocks``,
+    :meth:`OverlapSamples.pose_blocks`, the poses' height error per block added), the
+    samples; None before 3 samples."""
     if len(r) < 3:
         return None
     J = np.asarray(J, dtype=float)[:, :2]
@@ -173,6 +196,9 @@ def fit_overlap(J: np.ndarray, r: np.ndarray, correlated: float = CORRELATED_SAM
         a = np.abs(e) / (1.5 * math.sqrt(s2))
         w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
     cov = np.linalg.inv(A / s2 / correlated + P)
+    if blocks is not None and len(blocks[1]) and np.all(blocks[1] > 0):
+        Jb, sb = blocks  # one height error per block, common to its samples
+        cov = cov + np.linalg.inv((Jb / sb[:, None] ** 2).T @ Jb + P)
     return {"x": x, "sd": np.sqrt(np.diag(cov)), "n": int(r.size), "rms_m": math.sqrt(s2)}
 
 

@@ -104,7 +104,7 @@ class Mapper:
         self.guide = LaneGuide(self.grid, cfg.tractor, cfg.guidance, cfg.compaction.target_passes) if cfg.guidance.enabled else None
         g = self.grid  # the lidar mount checks (lidar_mount.py), one per fitted lidar
         self.mount_checks = {name: LidarMountCheck(m, cfg.tractor, name, floor_z=lambda en: g.floor_z(g.site_to_silo(en)[..., 0]),
-                                                   inner=off_the_walls(g))
+                                                   inner=off_the_walls(g), walls=g)
                              for name, _, m in cfg.lidars()} if cfg.localization.selftests else {}
         # the layers of the last snapshot, and the pass tiles changed since (see snapshot())
         self._published: dict[str, TiledLayer] = {}

@@ -42,7 +42,7 @@ def drive(scenario: str, seconds: float, **true_mount) -> tuple[list, Config]:
         k = sim.tractor.kinematics(sim.sim_s(ts))
         for i, tp in enumerate(ts):
             msgs.append(Pose(int(tp), k["pos_enu"][i].copy(), geo.matrix_to_quat(k["rot"][i]), k["vel_enu"][i].copy(),
-                             np.array((0.01, 0.01, 0.015)), np.full(3, 1e-3), FixType.RTK_FIXED))
+                             np.array((0.005, 0.005, 0.005)), np.full(3, 1e-3), FixType.RTK_FIXED))  # exact: the truth
         for m in ms:
             if isinstance(m, SimLidarScan):
                 r = m.range_mm.astype(np.float32) * np.float32(1e-3)
