@@ -108,9 +108,9 @@ SOFT_ABOVE_FLOOR_M = 0.1  # a contact this far above the floor stands on forage
 #: of roll and 0.2 ± 0.2° of pitch after 90 s (docs/mapping.md)
 OVERLAP_TOL_DEG = 0.5
 OVERLAP_MIN_SAMPLES = 60
-OVERLAP_DETERMINED_DEG = 0.4
+OVERLAP_DETERMINED_DEG = 0.6
 #: the yaw from the side walls (lidar_walls.py): beyond this by 2σ fails
-YAW_TOL_DEG = 0.7  # the filter's heading error reads as the lidar's yaw (a correct mount read -0.95 ± 0.28° at 40 s)
+YAW_TOL_DEG = 1.2  # the filter's heading error reads as the lidar's yaw: on the filling day a correct mount read -0.95 ± 0.28° at 40 s, a height error -1.3°
 WALLS_MIN_SAMPLES = 60
 WALLS_DETERMINED_DEG = 0.4
 

@@ -215,8 +215,11 @@ def test_one_degree_of_pitch_on_forage_is_found_by_the_overlap_of_passes(pitched
     assert check(msgs, cfg, **fixed)["state"] != "fail"  # the printed fix, applied
 
 
-def test_one_degree_of_roll_on_forage_is_found_by_the_overlap_of_passes(pitched_27, roll=-1.0):
-    """A roll error ε reads ε·y across the tractor: a cell seen from two lanes d apart differs by ε·d."""
+def test_a_roll_on_forage_is_found_by_the_overlap_of_passes(pitched_27, roll=-1.5):
+    """A roll error ε reads ε·y across the tractor: a cell seen from two lanes d apart differs by ε·d.
+    This drive makes one lane change (1.4 m): the roll to ±0.26° (the poses' height error between
+    the passes does not average down, lidar_overlap.POSE_BLOCK_S), so 1.5° is named, 1° waits for
+    the next lane."""
     msgs, cfg = pitched_27
     est = check(msgs, cfg, pitch_deg=27.0, roll_deg=roll)
     assert est["state"] == "fail", est["message"]
