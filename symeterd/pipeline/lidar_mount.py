@@ -114,6 +114,7 @@ YAW_TOL_DEG = 1.2  # the filter's heading error reads as the lidar's yaw: on the
 WALLS_MIN_SAMPLES = 60
 WALLS_DETERMINED_DEG = 0.4
 
+OVERLAP_SEEN_BY = "its own readings of the same ground from two places"
 NOT_SEPARATED = (" (level ground so far: the lidar cannot tell pitch from height; if the pitch was measured, "
                  "measure the lidar's height instead, or drive up the heap's ramp and read the fix again)")
 TITLE = "Lidar mount (ground under the tyres)"
@@ -209,6 +210,7 @@ class LidarMountCheck:
         self._est: dict | None = None
         self._last: dict | None = None
         self._bad: list[str] = []  # what a failed check found off
+        self._seen_by: list[str] = []  # what showed the failed check's error (the message)
         self._from_overlap: set[str] = set()  # of them, what the overlap of passes found (its value is the fix)
         self.scans_used = 0
         self._res = {"name": self.test_name, "title": TITLE if name == "lidar" else f"{TITLE} ({name})",
@@ -410,6 +412,7 @@ class LidarMountCheck:
                  ("level", abs(e["level_error_m"]), e["level_error_std_m"],
                   LEVEL_ERROR_TOL_M if hard else LEVEL_ERROR_FORAGE_TOL_M, det["level"])]
         bad = [n for n, v, sd, tol, ok in tests if ok and v - SIGMAS * sd > tol]
+        seen_by = ["the ground where the tyres stood"] if bad else []
         o = e.get("overlap")
         if o is not None:  # the lidar against itself (no rut offset): pitch and roll on forage too
             for n in ("pitch", "roll"):
@@ -419,9 +422,13 @@ class LidarMountCheck:
                         self._from_overlap.add(n)
                     if n not in bad:
                         bad.append(n)
+                    if OVERLAP_SEEN_BY not in seen_by:
+                        seen_by.append(OVERLAP_SEEN_BY)
         wl = e.get("walls")
         if wl is not None and wl["determined"] and abs(m.yaw_deg - wl["yaw_deg"]) - SIGMAS * wl["yaw_std_deg"] > YAW_TOL_DEG:
             bad.append("yaw")
+            seen_by.append("the side walls (turned against the GNSS track)")
+        self._seen_by = seen_by
         good = det["roll"] and (det["pitch"] or det["level"]) and all(  # roll: seen on hard ground
             v + SIGMAS * sd <= tol for n, v, sd, tol, ok in tests if ok)
         return bad, good
@@ -441,9 +448,9 @@ class LidarMountCheck:
         self._bad = bad
         if bad:
             fix = self.fix_lines(e, bad)
-            if not e["determined"]["pitch"]:
+            if not e["determined"]["pitch"] and "pitch" not in self._from_overlap and ("pitch" in bad or "level" in bad):
                 fix += NOT_SEPARATED
-            msg = (f"The lidar does not see the ground where the tyres stood ({', '.join(bad)} off): "
+            msg = (f"The lidar does not fit {' nor '.join(self._seen_by or ['the ground'])} ({', '.join(bad)} off): "
                    f"[mounts.{self.name}] is wrong (configured pitch {m.pitch_deg:g}°, roll {m.roll_deg:g}°, "
                    f"height {m.z_m:g} m; the lidar says {seen}).")
             self._set(False, t_ns, msg, fix, out, data)
@@ -462,7 +469,7 @@ class LidarMountCheck:
         bad, _ = self._verdicts(e)
         self._bad = sorted(set(self._bad) | set(bad))  # what was off stays named
         fix = self.fix_lines(e, self._bad)
-        if not e["determined"]["pitch"]:
+        if not e["determined"]["pitch"] and "pitch" not in self._from_overlap and ("pitch" in self._bad or "level" in self._bad):
             fix += NOT_SEPARATED
         self._res = {**self._res, "fix": fix}
 
@@ -596,7 +603,12 @@ def calibrate_lines(est: dict, mount: MountConfig) -> list[str]:
             left.append("pitch_deg")
     else:
         left.append("pitch_deg")
-    if det["roll"] and est["roll_std_deg"] <= CALIBRATE_ROLL_STD_DEG:
+    o = est.get("overlap")
+    if (o is not None and o["roll_std_deg"] <= CALIBRATE_ROLL_STD_DEG
+            and not (det["roll"] and est["roll_std_deg"] <= o["roll_std_deg"])):
+        # the lidar against itself: every cell read from two places, not only the tyre tracks
+        lines.append(f"roll_deg = {o['roll_deg']:.2f}    # ± {o['roll_std_deg']:.2f} (the same ground read twice)")
+    elif det["roll"] and est["roll_std_deg"] <= CALIBRATE_ROLL_STD_DEG:
         lines.append(f"roll_deg = {est['roll_deg']:.2f}    # ± {est['roll_std_deg']:.2f}")
     else:
         left.append("roll_deg")
