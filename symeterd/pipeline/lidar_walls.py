@@ -26,6 +26,7 @@ MIN_ABOVE_FLOOR_M = 0.4  # and this far above the floor, and above the tractor's
 MIN_ABOVE_TRACTOR_M = 0.3  # (the forage heaped at the wall's foot is not the face)
 BELOW_TOP_M = 0.1  # returns this near the wall's top are of its edge
 END_CLEAR_M = 1.0  # returns this near the wall's ends (the open end, the back wall) are left out
+MIN_FACE_SPAN_M = 0.5  # a face's returns in one scan span this much height (10th to 90th percentile)
 MIN_POINTS = 6  # returns of a face in one half of a scan that make a sample
 HUBER_M = 0.02
 CORRELATED_SAMPLES = 5  # consecutive sampled scans see the same stretch of wall
@@ -88,6 +89,9 @@ class WallSamples:
             k = side == s
             if np.count_nonzero(k) < 2 * MIN_POINTS:
                 continue
+            zk = p_S[on][k, 2]
+            if float(np.percentile(zk, 90) - np.percentile(zk, 10)) < MIN_FACE_SPAN_M:
+                continue  # no upright face there (a wall-less pile's flank: 0.15 m over the band)
             mid = float(np.median(ahead[k]))
             for half in (ahead[k] <= mid, ahead[k] > mid):  # nearer and further: the turn apart from the offset
                 idx = np.flatnonzero(k)[half]
