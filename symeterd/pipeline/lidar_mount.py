@@ -39,6 +39,11 @@ down where only every ``SCAN_EVERY``-th scan is sampled, as live). The verdict:
   fix being the ``[mounts.lidar]`` lines of configured − x;
 * pass when all determined ones are within it by 2σ (the roll and the pitch or the level
   error among them) after ``MIN_SAMPLES`` samples.
+
+Two more references, with no rut offset, judged beside it (each fails on its own, its value
+the fix): the lidar against itself where it reads the same ground from two places
+(:mod:`.lidar_overlap`: pitch and roll, ``OVERLAP_TOL_DEG``) and the silo's side walls
+(:mod:`.lidar_walls`: the yaw, ``YAW_TOL_DEG``).
 """
 
 from __future__ import annotations

@@ -36,7 +36,8 @@ import numpy as np
 CELL_M = 0.2  # the cells compared (texture and slope inside a cell read as a difference)
 #: a cell's reading counts when its median return is this near the cell's centre: forwards the
 #: scan line first touches a cell's near edge, in reverse its far edge, and on the heap's 1:4
-#: flanks a 0.2 m cell's edges are 5 cm apart in height, which would read as a pitch error  (0.1 m: a verdict in 50 s, 0.07 m in 80 s)
+#: flanks a 0.2 m cell's edges are 5 cm apart in height, which would read as a pitch error
+#: (0.1 m: a 1° verdict at about 50 s with exact poses; 0.07 m: 80 s)
 NEAR_M = 0.1
 WINDOW_S = 120.0  # a reading this old is no reference (a load tipped, strips spread, settling)
 MIN_DJ_ROLL_M = 0.5  # the cross offset changed by this much between the two readings (a lane change)
