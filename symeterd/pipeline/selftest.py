@@ -44,6 +44,7 @@ pending test may never decide on the present driving, else "").
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Callable, Protocol
 
 import numpy as np
@@ -113,6 +114,7 @@ TILT_TOL_DEG = 0.7
 TILT_MIN_SPEED_MPS = 0.8  # the velocity's direction is measured to ~1° per epoch above this
 TILT_MAX_PITCH_RATE_DPS = 1.0  # the body pitching (a ramp's foot or top): the rear axle leaves the body's x axis
 TILT_NHC_FIXES = 200  # 20 s of driving at the receiver's 10 Hz
+TILT_NHC_KEPT = 3000  # the newest 5 min of driving: a test left pending all day stays bounded
 TILT_BINS = 12  # heading bins of 30° for the opposite-heading roll
 TILT_BIN_FIXES = 10  # 1 s of driving in a bin (and in the opposite one)
 TILT_MAX_GROUND_DEG = 6.0  # the opposite-heading roll uses level-ish ground only (not the ramp)
@@ -244,7 +246,8 @@ class TiltCheck:
       lifts: the non-holonomic constraint), so its velocity in the filter's vehicle frame is
       along E e_x; a pitch error δ gives v_z ≈ v sin δ, on a ramp as on the level. Epochs
       while the body pitches (a ramp's foot or top, where the rear axle's path and the body
-      part) are left out; the median of atan2(v_z, v_x) over ``TILT_NHC_FIXES`` is the error.
+      part) are left out; the median of atan2(v_z, v_x) over ``TILT_NHC_FIXES`` (up to the newest
+      ``TILT_NHC_KEPT``) is the error.
     * roll: the velocity says nothing about a rotation about x; the ground's cross slope
       changes sign with the heading and the bracket's roll does not, so the mean of the
       filter's roll over opposite headings (a turn on level ground, standstills facing both
@@ -252,7 +255,7 @@ class TiltCheck:
     """
 
     def __init__(self):
-        self._nhc: list[float] = []
+        self._nhc: deque[float] = deque(maxlen=TILT_NHC_KEPT)  # bounded: the test may stay pending all day
         self._bins = np.zeros((TILT_BINS, 3))  # n, Σ roll, Σ pitch (deg) per heading bin
 
     def add(self, f: GnssFix, est: MainFilter) -> bool:

@@ -102,3 +102,30 @@ print(json.dumps({"held": r1 - r0, "released": got, "after": rss_bytes() - r0, "
     assert r["held"] > 60e6  # freed, and still resident
     assert r["released"] > 60e6 and r["after"] < 10e6  # given back
     assert r["status"]["trims"] == 1 and r["status"]["released_mb"] > 60
+
+
+class _DrivingFilter:
+    """The three estimator outputs the tilt check reads: driving straight at 2 m/s on a bracket
+    pitched 1° more than configured (so v_z / v_x = tan 1°), level, no pitching."""
+
+    body_rate_radps = np.zeros(3)
+    vehicle_attitude = np.array([1.0, 0.0, 0.0, 0.0])
+
+    def body_velocity_mps(self) -> np.ndarray:
+        return np.array([2.0, 0.0, 2.0 * np.tan(np.radians(1.0))])
+
+
+def test_the_imu_tilt_check_left_pending_keeps_its_newest_epochs_only():
+    # a test the driving never decides (no turn for the roll) runs all day: it kept every 10 Hz
+    # epoch (36 000 floats an hour), and its caller takes their median at every fix
+    from symeterd.messages import FixType, GnssFix
+    from symeterd.pipeline.selftest import TILT_NHC_FIXES, TILT_NHC_KEPT, TiltCheck
+
+    tc, est = TiltCheck(), _DrivingFilter()
+    fix = GnssFix(t_ns=0, utc_ns=0, fix=FixType.RTK_FIXED, lat_deg=0.0, lon_deg=0.0, alt_msl_m=0.0, geoid_sep_m=0.0,
+                  speed_mps=2.0)
+    for _ in range(8000):  # 13 min of driving
+        assert tc.add(fix, est)
+    assert TILT_NHC_FIXES <= len(tc._nhc) <= TILT_NHC_KEPT <= 6000
+    pitch, sd = tc.pitch_error_deg()
+    assert abs(pitch - 1.0) < 1e-9 and sd == 0.0
