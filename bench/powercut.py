@@ -4,10 +4,17 @@ the same command on ``D``.
 
     .venv/bin/python bench/powercut.py [--cuts 5] [--min-s 8] [--max-s 25] [--seed 1] [--warmup-s 0]
 
-Per cut, just before the kill: the session id, the volume and the sum of the pass counts the
-dashboard shows (``/api/status``, ``/api/map``); then ``kill -9``; ``PRAGMA integrity_check``
-on the database; the map work lost (``map_lost_s``: from the last checkpoint committed to the
-kill, target <= 10); the restart's first published map: ``resumed`` (same session id), the
+Each cut comes after a checkpoint of the running process beyond its first keyframe (the
+session's first keyframe, or the one a restart writes), then ``--min-s``..``--max-s`` wall s
+later. Per cut, just before the kill: the session id, the volume and the sum of the pass counts
+the dashboard shows (``/api/status``, ``/api/map``) and the newest data the map holds
+(``/api/status`` ``clock.map_newest_s``, the session's clock: virtual, paced to the wall clock,
+so it runs behind it on a loaded machine); then ``kill -9``; ``PRAGMA integrity_check`` on the
+database; the map work lost (``map_lost_s``, target <= 10: the session time from the newest
+data in the last checkpoint committed to the newest data in the map at the kill; the same
+process's clock, as the cut waits for one of its checkpoints; ``map_lost_wall_s``: wall time
+from that checkpoint's commit to the kill; ``kill_lag_ms``: wall time between the figures read
+and the kill, the work of which is not counted); the restart's first published map: ``resumed`` (same session id), the
 volume and pass-count differences against the moment before the kill (the passes summed over
 the dashboard's map: block minima where it decimates the grid), and the gap the ``resumed``
 event reports. The simulated world restarts with the demo (its tractor starts its
@@ -73,13 +80,25 @@ def live_figures(base: str) -> dict | None:
     if not s.get("session") or not s.get("volume"):
         return None
     return {"session_id": s["session"]["id"], "volume_m3": s["volume"]["volume_m3"], "passes": passes_sum(base),
-            "events": s["events"]}
+            "events": s["events"], "map_newest_s": s["clock"]["map_newest_s"]}
 
 
-def last_checkpoint_wall_s(db: Path) -> float | None:
+def last_checkpoint(db: Path) -> dict | None:
+    """The newest checkpoint: its map's newest data (session clock s) and its commit (wall s)."""
     with sqlite3.connect(db, timeout=10) as c:
-        row = c.execute("select max(wall_ns) from checkpoints").fetchone()
-    return None if row[0] is None else row[0] * 1e-9
+        row = c.execute("select t_ns, wall_ns from checkpoints order by id desc limit 1").fetchone()
+    return None if row is None else {"t_s": row[0] * 1e-9, "wall_s": row[1] * 1e-9}
+
+
+def checkpointed_since(db: Path, wall_s: float) -> bool:
+    """A checkpoint committed after ``wall_s`` beyond the first one then (a delta after the
+    keyframe a session's start or a restart writes)."""
+    if not db.exists():
+        return False
+    with sqlite3.connect(db, timeout=10) as c:
+        n, deltas = c.execute("select count(*), coalesce(sum(keyframe = 0), 0) from checkpoints where wall_ns > ?",
+                              [int(wall_s * 1e9)]).fetchone()
+    return n >= 2 or deltas >= 1
 
 
 def integrity(db: Path) -> bool:
@@ -107,24 +126,32 @@ def main() -> None:
         base = f"http://127.0.0.1:{port}"
         cuts = []
         first_sid = None
+        t_start = time.time()
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             wait(lambda: live_figures(base), 300, proc, "a first map")
             time.sleep(args.warmup_s)
             for i in range(args.cuts):
+                wait(lambda: checkpointed_since(db, t_start), 300, proc, "a checkpoint beyond this run's keyframe")
                 time.sleep(rng.uniform(args.min_s, args.max_s))
-                before = wait(lambda: live_figures(base), 120, proc, "the map before the cut")
+                wait(lambda: live_figures(base), 120, proc, "the map before the cut")
+                t_read = time.time()
+                before = live_figures(base)  # read right before the kill: its clock is the kill's
                 first_sid = first_sid or before["session_id"]
                 proc.send_signal(signal.SIGKILL)
                 t_kill = time.time()
                 proc.wait(timeout=30)
                 ok = integrity(db)
-                ck = last_checkpoint_wall_s(db)
+                ck = last_checkpoint(db)
+                t_start = time.time()
                 proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
                 after = wait(lambda: live_figures(base), 300, proc, "the map after the restart")
                 gap = [e for e in after["events"] if e["kind"] == "resumed"]
                 cut = {"cut": i + 1, "resumed": after["session_id"] == before["session_id"] == first_sid,
-                       "integrity_ok": ok, "map_lost_s": None if ck is None else round(t_kill - ck, 2),
+                       "integrity_ok": ok,
+                       "map_lost_s": None if ck is None else round(before["map_newest_s"] - ck["t_s"], 2),
+                       "map_lost_wall_s": None if ck is None else round(t_kill - ck["wall_s"], 2),
+                       "kill_lag_ms": round((t_kill - t_read) * 1e3, 1),
                        "volume_before_m3": round(before["volume_m3"], 2), "volume_after_m3": round(after["volume_m3"], 2),
                        "volume_diff_pct": round(100 * abs(after["volume_m3"] - before["volume_m3"]) /
                                                 max(before["volume_m3"], 1e-9), 3),
@@ -144,10 +171,13 @@ def main() -> None:
         with sqlite3.connect(db) as c:
             sessions = c.execute("select count(*) from sessions").fetchone()[0]
     lost = [c["map_lost_s"] for c in cuts if c["map_lost_s"] is not None]
+    lost_wall = [c["map_lost_wall_s"] for c in cuts if c["map_lost_wall_s"] is not None]
     print(json.dumps({
         "cuts": len(cuts), "resumed_all": all(c["resumed"] for c in cuts), "sessions": sessions,
         "integrity_ok_all": all(c["integrity_ok"] for c in cuts),
         "map_lost_s_max": max(lost) if lost else None,
+        "map_lost_wall_s_max": max(lost_wall) if lost_wall else None,
+        "kill_lag_ms_max": max(c["kill_lag_ms"] for c in cuts) if cuts else None,
         "volume_diff_pct_max": max(c["volume_diff_pct"] for c in cuts) if cuts else None,
         "passes_diff_min": min(c["passes_diff"] for c in cuts) if cuts else None,
         "passes_diff_max": max(c["passes_diff"] for c in cuts) if cuts else None,

@@ -279,6 +279,9 @@ class Daemon:
             "settings": self.session.settings_status(),
             "storage": self.session.storage.status(),
             "memory": self.memory.status(),
+            # the session's time (the daemon's clock; virtual in a demo) and the newest data in the
+            # map: what a power cut's lost map work is measured in (bench/powercut.py)
+            "clock": {"now_s": self.clock.now_ns() * 1e-9, "map_newest_s": self.mapper._newest_ns * 1e-9},
         }
 
     # -------------------------------------------------------------- pipeline flow control
