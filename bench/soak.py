@@ -28,7 +28,8 @@ first half grew beyond the steady rate: the cells seen for the first time, once 
 ``checkpoint_ms_p95``, ``queue_drops`` (target 0), ``samples`` and the session's volume figures;
 ``rss_second_half_mb_per_h`` (the slope over the run's second half, once the silo is covered),
 ``cpu_s_per_sim_s`` (the process's CPU seconds, all threads, per simulated second: the cost of a
-run whatever the machine's load). Each sample also carries the anonymous and file-backed
+run whatever the machine's load; ``cpu_s_per_sim_s_second_half``: the same over the second half,
+so a cost that grows with the session's length shows). Each sample also carries the anonymous and file-backed
 resident memory (``/proc/self/smaps_rollup``) and glibc's heap in use, free but held, and
 mmapped (``mallinfo2``): ``anon_mb_per_h``, ``heap_in_use_mb_per_h`` are their slopes after the
 warm-up, so a growth of the RSS can be told apart from free memory the allocator holds.
@@ -127,7 +128,10 @@ def census(root, *, limit_objects: int = 400_000) -> dict:
     """The numpy arrays and the long containers reachable from ``root`` (the daemon) through
     attributes, dict values and sequence items, by owner path (indices and keys as ``[*]``):
     ``{path: [array bytes, arrays, container items]}``. Each array's memory is counted once
-    (a view's base is counted where it is first reached)."""
+    (a view's base is counted where it is first reached). The walk's own memory (the ids seen,
+    the queue) is freed at the end but part of it stays with the allocators: a run with
+    ``--census`` held ≈ 25 MB more RSS after a few samples (docs/benchmarks.md, "Soak"), so its
+    RSS slope is not the daemon's."""
     seen: set[int] = set()
     counted: set[int] = set()
     out: dict = collections.defaultdict(lambda: [0, 0, 0])
@@ -336,6 +340,9 @@ def main() -> None:
         "wall_hours": round(wall_s / 3600.0, 3),
         "sim_s_per_wall_s": round(smp[-1]["sim_s"] / wall_s, 3),
         "cpu_s_per_sim_s": round(cpu_s() / max(smp[-1]["sim_s"], 1e-9), 3),  # both cores' work, whatever the load
+        # a cost that grows with the session's length shows as a steeper second half
+        "cpu_s_per_sim_s_second_half": rounded(slope_per_h(smp, "cpu_s", half_s) / 3600.0
+                                               if slope_per_h(smp, "cpu_s", half_s) is not None else None, 3),
         "stopped_early": bool(summary.get("stopped_early")),
         "loadavg": [round(x, 2) for x in os.getloadavg()],
         "rss_start_mb": warm[0]["rss_mb"],
