@@ -161,7 +161,10 @@ async def test_delivery_rate_adds_mass_over_the_session_and_is_stored(tmp_path):
         out = await daemon.set_inputs(delivery_t_h=36.0)  # 36 t/h = 10 kg/s
         assert out["delivery_t_h"] == 36.0
         app.clock.advance_to(t0 + 600_000_000_000)  # 10 min
-        inputs = daemon.status()["inputs"]
+        status = daemon.status()
+        inputs = status["inputs"]
+        # the session's time is the daemon's clock (a power cut's lost map work is measured in it)
+        assert status["clock"]["now_s"] == pytest.approx((t0 + 600_000_000_000) * 1e-9)
         assert inputs["loads_t"] == pytest.approx(12.5) and inputs["rate_t"] == pytest.approx(6.0)
         assert inputs["delivered_t"] == pytest.approx(18.5) and inputs["delivery_t_h"] == 36.0
         await daemon.set_inputs(delivery_t_h=0.0)  # stopped: the 6 t stay
