@@ -130,7 +130,7 @@ def census(root, *, limit_objects: int = 400_000) -> dict:
     ``{path: [array bytes, arrays, container items]}``. Each array's memory is counted once
     (a view's base is counted where it is first reached). The walk's own memory (the ids seen,
     the queue) is freed at the end but part of it stays with the allocators: a run with
-    ``--census`` held ≈ 25 MB more RSS after a few samples (docs/benchmarks.md, "Soak"), so its
+    ``--census`` held ≈ 20 MB more RSS at 720 simulated s than one without (docs/benchmarks.md, "Soak"), so its
     RSS slope is not the daemon's."""
     seen: set[int] = set()
     counted: set[int] = set()
