@@ -207,6 +207,14 @@ async def fleet_run(n: int, sim_s: float, cut_s: float, base_cfg, tmp: Path) -> 
             "shares": links["t1"].fleet.contributions(), "wall_s": round(time.monotonic() - t_wall, 1),
             "cpu_s": round(cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime, 1),
             "disconnects": {k: lk.counts.get("disconnects", 0) for k, lk in links.items()},
+            # per tractor: what its bytes were (kbit per simulated second, payload + topic), the
+            # buckets it took again (repair), what it merged, its outbox and link at the end
+            "kbit_s_by_kind": {k: {c[6:]: round(8 * v / 1000 / sim_s, 1) for c, v in sorted(lk.counts.items())
+                                   if c.startswith("bytes_") and c != "bytes_published"} for k, lk in links.items()},
+            "repair_buckets": {k: lk.counts.get("repair_buckets", 0) for k, lk in links.items()},
+            "tiles_merged": {k: lk.counts.get("tiles_merged", 0) for k, lk in links.items()},
+            "end": {k: {"outbox": len(lk.outbox), "connected": lk.connected, "deltas": len(lk.fleet.state)}
+                    for k, lk in links.items()},
             "volume_error_pct": [r.get("volume_error_pct") for r in results]}
 
 

@@ -45,6 +45,19 @@ log = logging.getLogger(__name__)
 _SURFACE_LAYERS = ("height_m", "variance_m2", "last_seen_ns")
 _COMPACTION_LAYERS = ("layer_passes", "layer_thickness_m", "settlement_m")  # a snapshot's, when it has a compaction state
 _PUBLISH_BATCH = 16  # QoS 1 publishes in flight at once (paho's default window is 20)
+#: a bucket of another tractor's tiles taken again at most this often (daemon clock), and at
+#: most this many buckets at once: each is a handful of retained tiles, well inside a broker's
+#: queue for one client (Mosquitto's max_queued_messages, 1000 by default)
+REPAIR_EVERY_S, REPAIR_BUCKETS = 5.0, 4
+
+
+def _cancel_kept() -> None:
+    """Raise the cancellation an awaited call swallowed: Python 3.11's ``asyncio.wait_for``
+    (aiomqtt's timeouts) returns the result when it completes as the caller is cancelled, and
+    a link being stopped would go on for ever."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
 
 
 def utc_ms() -> int:
@@ -213,6 +226,10 @@ class FleetLink:
         self.diff = TileDiff(self.name, self.epoch, grid.nu, grid.nv, self.grid_digest, fc.height_deadband_mm / 1000.0,
                              math.ceil(fc.refine_s / fc.publish_s - 1e-9))
         self.outbox: dict[str, tuple[bytes, int]] = {}  # topic -> (payload, qos): newest only, until acknowledged
+        self.acked: dict[tuple[str, int], int] = {}  # (layer, tile) -> seq of its newest payload the broker holds
+        self._manifests: dict[str, tuple[int, bytes]] = {}  # source -> (epoch, manifest) of its last status
+        self._repair_due: dict[tuple[str, int], int] = {}  # (source, bucket) -> daemon ns before which not again
+        self._repair: dict[tuple[str, int], None] = {}  # (source, bucket) to take again, in order
         self.counts: collections.Counter = collections.Counter()
         self.connected = False
         self.members = Members(int(fc.member_expiry_s * 1000))
@@ -271,7 +288,8 @@ class FleetLink:
         session = self.session_key()
         self.outbox[wire.status_topic(self.uid, self.name)] = (wire.encode_status(
             self.name, now_ms + offset_ms, session=session, driver=self.driver(), passes=mine, mapping=bool(session),
-            lane_v_m=float(lane["v_m"]) if lane else None, lane_number=int(lane["number"]) if lane else None), 0)
+            lane_v_m=float(lane["v_m"]) if lane else None, lane_number=int(lane["number"]) if lane else None,
+            epoch=self.epoch, manifest=wire.manifest(self.acked, self.fleet.n_tiles)), 0)
         if self.others_lanes is not None:
             self.others_lanes(self.lanes_of_others())
 
@@ -296,12 +314,22 @@ class FleetLink:
         while True:
             await self._wake.wait()
             self._wake.clear()
+            if self._repair:
+                await self._take_again(client)
             while self.outbox:
+                if self._repair:  # between batches too: a long outbox must not hold a repair back
+                    await self._take_again(client)
                 batch = list(self.outbox.items())[:_PUBLISH_BATCH]
                 await asyncio.gather(*(client.publish(t, p, qos=q, retain=True) for t, (p, q) in batch))
+                _cancel_kept()
                 for t, item in batch:
                     if self.outbox.get(t) is item:  # not replaced by newer content meanwhile
                         del self.outbox[t]
+                    parsed = wire.parse_topic(self.uid, t)
+                    if parsed is not None and parsed[0] == "tiles":  # held by the broker now: in the manifest
+                        self.acked[(parsed[2], parsed[3])] = wire.peek_version(item[0])[1]
+                    if parsed is not None:  # what the bytes are (docs/fleet.md, "The link's load")
+                        self.counts[f"bytes_{parsed[2] or parsed[0]}"] += len(item[0]) + len(t)
                 self.counts["published"] += len(batch)
                 self.counts["bytes_published"] += sum(len(p) for _, (p, _) in batch)
 
@@ -343,6 +371,8 @@ class FleetLink:
             elif kind == "status":
                 st = wire.decode_status(payload)
                 self._member(source, self.members.status, st, st["utc_ms"])
+                if "manifest" in st and "epoch" in st:
+                    self._compare_manifest(source, st["epoch"], st["manifest"])
             else:
                 m = wire.decode_member(payload)
                 self._member(source, self.members.signed, m, m["utc_ms"])
@@ -356,6 +386,57 @@ class FleetLink:
             self._report(source, "receive_error", f"A message from tractor {source} could not be merged "
                          f"({type(exc).__name__}: {exc}); it was dropped.")
             return False
+
+    def held_manifest(self, source: str, epoch: int) -> bytes:
+        """The manifest of the tiles of ``source``'s run ``epoch`` that this tractor holds."""
+        seqs = {(d.layer, d.tile): d.seq for d in self.fleet.state if d.source == source and d.epoch == epoch}
+        return wire.manifest(seqs, self.fleet.n_tiles)
+
+    def _compare_manifest(self, source: str, epoch: int, theirs: bytes) -> None:
+        """Repair: a bucket of ``source``'s tiles that it has not changed since its last status
+        and that this tractor holds otherwise is taken again from the broker's retained tiles.
+        Whatever the broker dropped (its queue for one client is bounded: a catch-up of every
+        retained tile at a reconnect, a receiver that fell behind) is found this way and
+        fetched, so the tractors' states become equal without a reset (docs/fleet.md, "Repair")."""
+        prev = self._manifests.get(source)
+        self._manifests[source] = (epoch, theirs)
+        if prev is None or prev[0] != epoch:
+            return
+        B = wire.MANIFEST_BUCKETS
+        steady = [b for b in range(B) if theirs[4 * b:4 * b + 4] == prev[1][4 * b:4 * b + 4]]
+        if not steady:
+            return
+        mine = self.held_manifest(source, epoch)
+        now = self.clock.now_ns()
+        for b in steady:
+            if mine[4 * b:4 * b + 4] != theirs[4 * b:4 * b + 4] and now >= self._repair_due.get((source, b), 0):
+                self._repair[(source, b)] = None
+        if self._repair:
+            self._wake.set()
+
+    async def _take_again(self, client) -> None:
+        """Subscribe to the tiles of a few buckets to be repaired (retain handling 0: their
+        retained payloads come again), then drop those subscriptions (the silo's one stays)."""
+        from paho.mqtt.subscribeoptions import SubscribeOptions
+
+        now = self.clock.now_ns()
+        picked = list(self._repair)[:REPAIR_BUCKETS]
+        filters = []
+        for source, b in picked:
+            del self._repair[(source, b)]
+            self._repair_due[(source, b)] = now + int(REPAIR_EVERY_S * 1e9)
+            filters += [f"{wire.silo_topic(self.uid)}/tiles/{source}/+/{k}"
+                        for k in wire.bucket_tiles(b, self.fleet.n_tiles)]
+        if not filters:
+            return
+        opts = SubscribeOptions(qos=1, noLocal=True, retainHandling=0)
+        await client.subscribe([(f, opts) for f in filters])
+        _cancel_kept()
+        await client.unsubscribe(filters)
+        _cancel_kept()
+        self.counts["repair_buckets"] += len(picked)
+        if self._repair:
+            self._wake.set()
 
     def _member(self, source: str, take: Callable[..., str | None], payload: dict, utc: int) -> None:
         """A member's message, heard as old as it says (a retained one of a tractor gone long

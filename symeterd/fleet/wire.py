@@ -41,6 +41,7 @@ with unknown codes, bench/fleet_link.py).
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import json
 import math
@@ -317,7 +318,45 @@ def decode_member(buf: bytes) -> dict:
 
 #: what a status payload may carry besides its identity (anything else is dropped on decoding)
 _STATUS_KEYS = {"session": int, "driver": str, "lane_v_m": float, "lane_number": int, "passes": int,
-                "mapping": bool}
+                "mapping": bool, "epoch": int, "manifest": bytes}
+
+#: a manifest's buckets: the tiles of the grid cut in this many runs of consecutive tile numbers
+MANIFEST_BUCKETS = 32
+_MAN_ITEM = struct.Struct("<BIQ")
+
+
+def bucket_of(tile: int, n_tiles: int, buckets: int = MANIFEST_BUCKETS) -> int:
+    return int(tile) * buckets // max(1, int(n_tiles))
+
+
+def bucket_tiles(bucket: int, n_tiles: int, buckets: int = MANIFEST_BUCKETS) -> range:
+    """The tile numbers of one bucket (``bucket_of`` inverted)."""
+    lo = -(-int(bucket) * n_tiles // buckets)
+    hi = -(-(int(bucket) + 1) * n_tiles // buckets)
+    return range(lo, hi)
+
+
+def manifest(seqs: dict[tuple[str, int], int], n_tiles: int, buckets: int = MANIFEST_BUCKETS) -> bytes:
+    """Which version of each tile a source's run holds on the broker, in ``buckets`` CRC-32s
+    (4 bytes each, little-endian): ``seqs`` maps (layer, tile) to the round (``seq``) of the
+    tile's newest acknowledged payload. A receiver computes the same from the deltas of that
+    run it holds; a bucket that differs names the tiles to take again (docs/fleet.md, "Repair")."""
+    items: list[list[tuple[int, int, int]]] = [[] for _ in range(buckets)]
+    for (layer, tile), seq in seqs.items():
+        items[bucket_of(tile, n_tiles, buckets)].append((_LAYER_CODE[layer], int(tile), int(seq)))
+    out = bytearray()
+    for its in items:
+        crc = 0
+        for it in sorted(its):
+            crc = zlib.crc32(_MAN_ITEM.pack(*it), crc)
+        out += struct.pack("<I", crc)
+    return bytes(out)
+
+
+def peek_version(buf: bytes) -> tuple[int, int]:
+    """(epoch, seq) of a tile payload (its header only; the payload was made by this tractor)."""
+    epoch, seq = struct.unpack_from("<QQ", buf, 16)
+    return epoch, seq
 
 
 def encode_status(source: str, utc_ms: int, **fields) -> bytes:
@@ -325,6 +364,8 @@ def encode_status(source: str, utc_ms: int, **fields) -> bytes:
     ``member_expiry_s`` is stale): its session, driver, the lane it claims, its passes. JSON."""
     body = {"v": VERSION, "source": source, "utc_ms": int(utc_ms)}
     body.update({k: fields[k] for k in _STATUS_KEYS if fields.get(k) is not None})
+    if "manifest" in body:  # its run's tiles on the broker (``manifest``), base64
+        body["manifest"] = base64.b64encode(body["manifest"]).decode()
     return json.dumps(body, separators=(",", ":")).encode()
 
 
@@ -341,7 +382,15 @@ def decode_status(buf: bytes) -> dict:
         x = m.get(k)
         if x is None:
             continue
-        if kind is float and isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x):
+        if kind is bytes and isinstance(x, str):
+            try:
+                raw = base64.b64decode(x, validate=True)
+            except ValueError:
+                raw = b""
+            if len(raw) != 4 * MANIFEST_BUCKETS:
+                raise WireError("a status payload's manifest is not one of this version")
+            out[k] = raw
+        elif kind is float and isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x):
             out[k] = float(x)
         elif kind is int and isinstance(x, int) and not isinstance(x, bool):
             out[k] = x
@@ -352,6 +401,6 @@ def decode_status(buf: bytes) -> dict:
     return out
 
 
-__all__ = ["decode_status", "encode_status", "status_topic", "NAME_RE", "TIME_UNIT_MS", "VERSION", "WireError", "decode_member", "decode_pose", "decode_tile", "encode_member",
+__all__ = ["MANIFEST_BUCKETS", "bucket_of", "bucket_tiles", "manifest", "peek_version", "decode_status", "encode_status", "status_topic", "NAME_RE", "TIME_UNIT_MS", "VERSION", "WireError", "decode_member", "decode_pose", "decode_tile", "encode_member",
            "encode_pose", "encode_tile", "grid_digest", "member_topic", "parse_topic", "peek_grid", "pose_topic",
            "quantise", "silo_topic", "silo_uid", "tile_topic"]

@@ -296,3 +296,63 @@ async def test_the_daemon_shares_its_own_map_and_signs_off(broker, tmp_path):
     finally:
         await peer.stop()
         await app.close()
+
+
+async def test_three_tractors_converge_past_a_full_broker_queue(tmp_path):
+    """Three tractors, a broker whose queue for one client (max_queued_messages + the 20 in
+    flight) is smaller than what each must receive: the catch-up of the retained tiles at a
+    reconnect loses some for good (bench/fleet.py's 18 tiles with three tractors); the
+    manifests in the heartbeats name them and the tractors take them again."""
+    b = Broker(tmp_path)
+    b.conf.write_text(b.conf.read_text() + "max_queued_messages 4\n")
+    await b.start()
+    silo = dict(length_m=12.0, width_m=6.0, cell_m=0.1, margin_m=1.0)  # 5 x 2 tiles of 32 cells
+    trs = [Tractor(_cfg(tmp_path, b.port, n).replace(silo=silo), n) for n in ("t1", "t2", "t3")]
+    rounds_on = True
+
+    async def rounds() -> None:  # every tractor's publish rounds (each sends its status with its manifest)
+        while rounds_on:
+            for t in trs:
+                await t.link.publish_round()
+            await asyncio.sleep(0.2)
+
+    def settled(passes_sum: int) -> bool:  # the same state everywhere, every outbox acknowledged
+        if any(t.link.outbox or not t.link.connected for t in trs):
+            return False
+        if len({t.link.fleet.state.digest() for t in trs}) != 1 or len(trs[0].link.fleet.state) != 3 * 2 * n_tiles:
+            return False
+        return bool((trs[0].link.fleet.view()["passes"] == passes_sum).all())
+
+    ticker = None
+    n_tiles = trs[0].link.fleet.n_tiles
+    try:
+        for i, t in enumerate(trs):
+            t.start()
+            # each its own surface over the whole silo and its passes: every tile of both layers
+            t.see(slice(0, None), slice(0, None), 1.0 + 0.01 * i)
+            t.passes[:, :] = i + 1
+        await until(lambda: all(t.link.connected for t in trs), "three connected")
+        ticker = asyncio.get_running_loop().create_task(rounds())
+        await until(lambda: settled(1 + 2 + 3), "the first exchange settled", 30)
+        # the broker goes down while every tractor changes every tile; at the reconnect each
+        # sends its 20 tiles and takes every retained tile again: 40 of the others' (besides the
+        # live ones) for a queue of 4 + 20 in flight, shared with the live traffic
+        b.stop()
+        await until(lambda: not any(t.link.connected for t in trs), "three see the broker gone")
+        for i, t in enumerate(trs):
+            t.see(slice(0, None), slice(0, None), 1.1 + 0.01 * i)
+            t.passes[:, :] = i + 2
+        await asyncio.sleep(0.5)  # a round or two: the changes wait in the outboxes
+        await b.start()
+        await until(lambda: settled(2 + 3 + 4), "three states equal after the restart", 30)
+        views = [t.link.fleet.view() for t in trs]
+        assert all(views_equal(views[0], v) for v in views[1:])
+        assert np.allclose(views[0]["height_m"][np.isfinite(views[0]["height_m"])], 1.11, atol=0.011)
+        assert sum(t.link.counts["repair_buckets"] for t in trs) > 0  # the broker did drop some
+    finally:
+        rounds_on = False
+        if ticker is not None:
+            await ticker
+        for t in trs:
+            await t.stop()
+        b.stop()

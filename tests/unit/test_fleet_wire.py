@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -96,3 +98,28 @@ def test_pose_and_membership_payloads():
             wire.decode_member(bad)
     with pytest.raises(wire.WireError):
         wire.decode_pose(buf[:-5])
+
+
+def test_a_manifest_names_the_bucket_of_a_missing_or_older_tile():
+    n = 161  # the shipped silo's tiles
+    buckets = [wire.bucket_tiles(b, n) for b in range(wire.MANIFEST_BUCKETS)]
+    assert [k for r in buckets for k in r] == list(range(n))  # every tile in exactly one bucket
+    assert all(wire.bucket_of(k, n) == b for b, r in enumerate(buckets) for k in r)
+    sent = {(layer, k): 7 + k for k in range(n) for layer in ("surface", "passes")}
+    full = wire.manifest(sent, n)
+    assert len(full) == 4 * wire.MANIFEST_BUCKETS and wire.manifest(dict(reversed(sent.items())), n) == full
+    held = dict(sent)
+    del held[("passes", 100)]  # one dropped
+    held[("surface", 3)] = 1  # one older
+    diff = [b for b in range(wire.MANIFEST_BUCKETS) if full[4 * b:4 * b + 4] != wire.manifest(held, n)[4 * b:4 * b + 4]]
+    assert diff == sorted({wire.bucket_of(100, n), wire.bucket_of(3, n)})
+
+
+def test_a_status_carries_its_manifest_and_refuses_a_bad_one():
+    man = bytes(range(4 * wire.MANIFEST_BUCKETS))
+    st = wire.decode_status(wire.encode_status("t1", 5, epoch=2**41, manifest=man, session=3))
+    assert st["manifest"] == man and st["epoch"] == 2**41
+    bad = json.loads(wire.encode_status("t1", 5, manifest=man))
+    bad["manifest"] = bad["manifest"][:-8]
+    with pytest.raises(wire.WireError):
+        wire.decode_status(json.dumps(bad).encode())
