@@ -89,6 +89,10 @@ class TileDiff:
     #: a cell whose estimate moved by more than this many of its sent sigmas (and the deadband)
     #: changed beyond its noise: a real change of the surface, sent at the next round
     CHANGE_SIGMAS = 3.0
+    #: a changed surface tile goes at most every this many rounds (4 s at the default publish_s):
+    #: the cells under the tyres change every round; half of those sends carried nothing the
+    #: others' guidance or tablet needed sooner (docs/fleet.md, "The link's load")
+    CHANGE_ROUNDS = 2
 
     def __init__(self, source: str, epoch: int, nu: int, nv: int, grid_digest: int, deadband_m: float,
                  refine_rounds: int = 1, tile: int = TILE_CELLS):
@@ -96,6 +100,8 @@ class TileDiff:
         self.tile, self.deadband_m, self.refine_rounds = int(tile), float(deadband_m), max(1, int(refine_rounds))
         self._pending: set[int] = set()  # surface tiles with a refinement not sent yet
         self._sent_seq: dict[int, int] = {}  # surface tile -> the round it was last sent in
+        self._comp_pending: set[int] = set()  # compaction tiles likewise
+        self._comp_sent_seq: dict[int, int] = {}
         self.ntu, self.ntv = -(-nu // self.tile), -(-nv // self.tile)
         self.seq = 0
         self.sent: dict[tuple[str, int], TileDelta] = {}
@@ -138,6 +144,10 @@ class TileDiff:
             d = TileDelta(self.source, SURFACE, k, self.epoch, self.seq, session, height_m=h, variance_m2=var,
                           seen_ms=seen)
             kind = self._surface_change(k, d)
+            if kind == "change" and (SURFACE, k) in self.sent and \
+                    self.seq - self._sent_seq.get(k, -self.CHANGE_ROUNDS) < self.CHANGE_ROUNDS:
+                self._pending.add(k)  # sent at its next round allowed
+                continue
             if kind == "refine" and self.seq - self._sent_seq.get(k, -self.refine_rounds) < self.refine_rounds:
                 self._pending.add(k)  # looked at again every round until it is sent
                 continue
@@ -152,29 +162,40 @@ class TileDiff:
                                                   and np.array_equal(prev.passes, p)):
                 continue
             out.append(self._sent(TileDelta(self.source, PASSES, k, self.epoch, self.seq, session, passes=p)))
-        for k in sorted(comp):
+        for k in sorted(comp | self._comp_pending):
             lp, th, st = (_tile_of(src[n], k, ntv, T, BY_NAME[n].unknown) for n in _COMPACTION_LAYERS)
             d = TileDelta(self.source, COMPACTION, k, self.epoch, self.seq, session, layer_passes=lp.astype(np.int32),
                           thickness_m=th, settlement_m=st)
-            if self._compaction_changed(d):
+            kind = self._compaction_change(d)
+            if kind == "refine" and self.seq - self._comp_sent_seq.get(k, -self.refine_rounds) < self.refine_rounds:
+                self._comp_pending.add(k)  # as a surface tile's refinement: looked at every round until sent
+                continue
+            self._comp_pending.discard(k)
+            if kind is not None:
+                self._comp_sent_seq[k] = self.seq
                 out.append(self._sent(d))
         return out
 
-    def _compaction_changed(self, d: TileDelta) -> bool:
-        """A compaction tile goes when a layer pass count changed, a layer appeared or went, or
-        a thickness or settlement moved beyond the deadband (and at a new session)."""
+    def _compaction_change(self, d: TileDelta) -> str | None:
+        """``"change"``: a layer pass count changed, a cell's layer went (or a new session): sent
+        at once. ``"refine"``: cells' layers newly known, or a thickness or settlement moved beyond the deadband:
+        sent at most every ``refine_rounds``, like a surface tile's refinement (these follow the
+        surface under the tyres every round; bench/fleet.py's first minutes sent more
+        compaction tiles than surface tiles, a third of the link's bytes). None: nothing."""
         prev = self.sent.get((COMPACTION, d.tile))
         if prev is None:
-            return bool(d.layer_passes.any() or np.isfinite(d.thickness_m).any())
+            return "change" if (d.layer_passes.any() or np.isfinite(d.thickness_m).any()) else None
         if prev.session != d.session or not np.array_equal(prev.layer_passes, d.layer_passes):
-            return True
+            return "change"
+        moved = False
         for a, b in ((d.thickness_m, prev.thickness_m), (d.settlement_m, prev.settlement_m)):
-            if not np.array_equal(np.isfinite(a), np.isfinite(b)):
-                return True
-            both = np.isfinite(a) & np.isfinite(b)
-            if (np.abs(a[both].astype(np.float64) - b[both]) > max(self.deadband_m, 0.001)).any():
-                return True
-        return False
+            now, before = np.isfinite(a), np.isfinite(b)
+            if (before & ~now).any():  # a layer went (a cut, a reset): at once
+                return "change"
+            both = now & before
+            moved |= bool((now & ~before).any())  # cells newly known: a refinement, as for the surface
+            moved |= bool((np.abs(a[both].astype(np.float64) - b[both]) > max(self.deadband_m, 0.001)).any())
+        return "refine" if moved else None
 
     def _surface_change(self, k: int, d: TileDelta) -> str | None:
         """``"change"``: a cell moved beyond its noise (and the deadband), or was lost: sent at

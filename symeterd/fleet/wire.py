@@ -47,6 +47,7 @@ import json
 import math
 import re
 import struct
+import threading
 import zlib
 
 import numpy as np
@@ -68,6 +69,9 @@ _H_SPAN_MM = 32767  # heights within a tile span at most this above its lowest (
 TIME_UNIT_MS = 100  # observation times: 0.1 s (they only order the tractors' observations)
 #: a tractor's name in topics and payloads: a topic level, no wildcards, short
 NAME_RE = re.compile(TRACTOR_NAME_RE)
+#: level 9: 2-9 % smaller tiles than the default 3 for a fraction of a millisecond each (docs/fleet.md);
+#: one compressor per thread (a compressor is not safe to share between threads)
+_ZSTD = threading.local()
 MAX_PAYLOAD = 64 * 1024  # a tile's body is at most 8 T² bytes (8 KiB at T = 32); anything larger is not ours
 
 
@@ -169,7 +173,10 @@ def encode_tile(d: TileDelta, grid: int) -> bytes:
         raise WireError(f"layer {d.layer!r} is not one of {sorted(_LAYER_CODE)}")
     head = _HEAD.pack(MAGIC, VERSION, _LAYER_CODE[d.layer], T, d.tile, grid, d.epoch, d.seq, d.session, t_ref,
                       len(name))
-    return head + name + zstandard.ZstdCompressor(level=3).compress(body)
+    z = getattr(_ZSTD, "c", None)
+    if z is None:
+        z = _ZSTD.c = zstandard.ZstdCompressor(level=9)
+    return head + name + z.compress(body)
 
 
 def _mm_code(a: np.ndarray) -> np.ndarray:

@@ -134,4 +134,10 @@ def test_refinements_wait_for_their_round_and_changes_go_at_once():
     sent = diff.collect(layers(h, var, last, passes), 0, 0)  # round 4: three rounds after the last send
     assert [d.tile for d, _ in sent] == [0] and np.isfinite(sent[0][0].height_m[10, 0])
     h[5, 5] = 1.05  # 5 cm: beyond 3 sigma (1 cm) and the deadband: a change of the surface
-    assert [d.tile for d, _ in diff.collect(layers(h, var, last, passes), 0, 0)] == [0]  # round 5: at once
+    # round 5: the tile went at round 4, a change waits for its next round allowed (CHANGE_ROUNDS = 2)
+    assert diff.collect(layers(h, var, last, passes), 0, 0) == []
+    sent = diff.collect(layers(h, var, last, passes), 0, 0)  # round 6: goes, without a change since
+    assert [d.tile for d, _ in sent] == [0] and sent[0][0].height_m[5, 5] == np.float32(1.05)
+    assert diff.collect(layers(h, var, last, passes), 0, 0) == []  # round 7: nothing new
+    h[6, 6] = 1.05  # another change, two rounds after the last send: at once
+    assert [d.tile for d, _ in diff.collect(layers(h, var, last, passes), 0, 0)] == [0]  # round 8

@@ -94,6 +94,23 @@ def test_a_round_sends_the_compaction_tiles_on_change():
     assert diff.collect(lay(), 0, 0) == []
     arrays["layer_passes"][40, 5] = 2
     assert [(d.layer, d.tile) for d, _ in diff.collect(lay(), 0, 0)] == [(COMPACTION, 2)]
+    # refinements wait for their round (refine_rounds, here 3): a thickness
+    # moved beyond the deadband, cells whose layer became known
+    arrays["layer_thickness_m"][51, 33] = np.nan
+    diff = TileDiff("t1", 1, g.nu, g.nv, 0, deadband_m=0.005, refine_rounds=3)
+    assert {(d.layer, d.tile) for d, _ in diff.collect(lay(), 0, 0) if d.layer == COMPACTION} == {(COMPACTION, 2),
+                                                                                                 (COMPACTION, 3)}
+    arrays["layer_thickness_m"][40, 5] = 0.15  # 3 cm: a refinement
+    arrays["layer_thickness_m"][51, 33] = 0.10  # a cell's layer newly known: a refinement
+    assert diff.collect(lay(), 0, 0) == [] and diff.collect(lay(), 0, 0) == []  # rounds 2, 3: wait
+    sent = diff.collect(lay(), 0, 0)  # round 4
+    assert sorted(d.tile for d, _ in sent) == [2, 3]
+    t2, t3 = sorted((d for d, _ in sent), key=lambda d: d.tile)
+    assert abs(t2.thickness_m[8, 5] - 0.15) < 1e-3 and abs(t3.thickness_m[19, 1] - 0.10) < 1e-3
+    arrays["layer_thickness_m"][51, 33] = np.nan  # a cell's layer went: at once
+    assert [(d.layer, d.tile) for d, _ in diff.collect(lay(), 0, 0)] == [(COMPACTION, 3)]
+    arrays["layer_passes"][40, 6] = 1  # a pass on the layer: at once
+    assert [(d.layer, d.tile) for d, _ in diff.collect(lay(), 0, 0)] == [(COMPACTION, 2)]
 
 
 def test_members_join_expire_and_leave():
