@@ -26,6 +26,12 @@ Last line, one JSON object (the issue's figures of the largest fleet run; ``runs
                               once every tractor's run ended and the links settled (``converge_s``:
                               wall seconds from the end of the runs to equal states; None: not
                               within 300 s)
+
+Each run's line also has, per tractor, ``kbit_s_by_kind`` (its bytes by kind of topic: surface,
+passes and compaction tiles, status, pose, members), ``repair_buckets`` (buckets of another's
+tiles it took again: what the broker had dropped, docs/fleet.md "Repair"), ``tiles_merged``
+and ``end`` (its outbox, link and deltas held when the run was scored). The broker has
+Mosquitto's default queue for one client (``max_queued_messages`` 1000), not the shipped 20000.
 """
 
 from __future__ import annotations
