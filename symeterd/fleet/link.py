@@ -89,7 +89,7 @@ class TileDiff:
     #: a cell whose estimate moved by more than this many of its sent sigmas (and the deadband)
     #: changed beyond its noise: a real change of the surface, sent at the next round
     CHANGE_SIGMAS = 3.0
-    #: a changed surface tile goes at most every this many rounds (4 s at the default publish_s):
+    #: a changed surface or compaction tile goes at most every this many rounds (4 s at the default publish_s):
     #: the cells under the tyres change every round; half of those sends carried nothing the
     #: others' guidance or tablet needed sooner (docs/fleet.md, "The link's load")
     CHANGE_ROUNDS = 2
@@ -167,6 +167,10 @@ class TileDiff:
             d = TileDelta(self.source, COMPACTION, k, self.epoch, self.seq, session, layer_passes=lp.astype(np.int32),
                           thickness_m=th, settlement_m=st)
             kind = self._compaction_change(d)
+            if kind == "change" and (COMPACTION, k) in self.sent and \
+                    self.seq - self._comp_sent_seq.get(k, -self.CHANGE_ROUNDS) < self.CHANGE_ROUNDS:
+                self._comp_pending.add(k)  # a layer pass under the tyres: as a changed surface tile
+                continue
             if kind == "refine" and self.seq - self._comp_sent_seq.get(k, -self.refine_rounds) < self.refine_rounds:
                 self._comp_pending.add(k)  # as a surface tile's refinement: looked at every round until sent
                 continue

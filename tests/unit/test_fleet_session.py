@@ -107,10 +107,15 @@ def test_a_round_sends_the_compaction_tiles_on_change():
     assert sorted(d.tile for d, _ in sent) == [2, 3]
     t2, t3 = sorted((d for d, _ in sent), key=lambda d: d.tile)
     assert abs(t2.thickness_m[8, 5] - 0.15) < 1e-3 and abs(t3.thickness_m[19, 1] - 0.10) < 1e-3
-    arrays["layer_thickness_m"][51, 33] = np.nan  # a cell's layer went: at once
-    assert [(d.layer, d.tile) for d, _ in diff.collect(lay(), 0, 0)] == [(COMPACTION, 3)]
-    arrays["layer_passes"][40, 6] = 1  # a pass on the layer: at once
-    assert [(d.layer, d.tile) for d, _ in diff.collect(lay(), 0, 0)] == [(COMPACTION, 2)]
+    # a change (a cell's layer went, a pass on the layer) goes at the next round, but at most
+    # every CHANGE_ROUNDS (2) rounds per tile
+    arrays["layer_thickness_m"][51, 33] = np.nan
+    arrays["layer_passes"][40, 6] = 1
+    assert diff.collect(lay(), 0, 0) == []  # round 5: both tiles went at round 4
+    assert sorted(d.tile for d, _ in diff.collect(lay(), 0, 0)) == [2, 3]  # round 6
+    assert diff.collect(lay(), 0, 0) == []  # round 7: nothing new
+    arrays["layer_passes"][40, 7] = 1
+    assert [(d.layer, d.tile) for d, _ in diff.collect(lay(), 0, 0)] == [(COMPACTION, 2)]  # round 8: at once
 
 
 def test_members_join_expire_and_leave():
