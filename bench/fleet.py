@@ -26,6 +26,12 @@ Last line, one JSON object (the issue's figures of the largest fleet run; ``runs
                               once every tractor's run ended and the links settled (``converge_s``:
                               wall seconds from the end of the runs to equal states; None: not
                               within 300 s)
+
+Each run's line also has, per tractor, ``kbit_s_by_kind`` (its bytes by kind of topic: surface,
+passes and compaction tiles, status, pose, members), ``repair_buckets`` (buckets of another's
+tiles it took again: what the broker had dropped, docs/fleet.md "Repair"), ``tiles_merged``
+and ``end`` (its outbox, link and deltas held when the run was scored). The broker has
+Mosquitto's default queue for one client (``max_queued_messages`` 1000), not the shipped 20000.
 """
 
 from __future__ import annotations
@@ -207,6 +213,14 @@ async def fleet_run(n: int, sim_s: float, cut_s: float, base_cfg, tmp: Path) -> 
             "shares": links["t1"].fleet.contributions(), "wall_s": round(time.monotonic() - t_wall, 1),
             "cpu_s": round(cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime, 1),
             "disconnects": {k: lk.counts.get("disconnects", 0) for k, lk in links.items()},
+            # per tractor: what its bytes were (kbit per simulated second, payload + topic), the
+            # buckets it took again (repair), what it merged, its outbox and link at the end
+            "kbit_s_by_kind": {k: {c[6:]: round(8 * v / 1000 / sim_s, 1) for c, v in sorted(lk.counts.items())
+                                   if c.startswith("bytes_") and c != "bytes_published"} for k, lk in links.items()},
+            "repair_buckets": {k: lk.counts.get("repair_buckets", 0) for k, lk in links.items()},
+            "tiles_merged": {k: lk.counts.get("tiles_merged", 0) for k, lk in links.items()},
+            "end": {k: {"outbox": len(lk.outbox), "connected": lk.connected, "deltas": len(lk.fleet.state)}
+                    for k, lk in links.items()},
             "volume_error_pct": [r.get("volume_error_pct") for r in results]}
 
 

@@ -45,6 +45,19 @@ log = logging.getLogger(__name__)
 _SURFACE_LAYERS = ("height_m", "variance_m2", "last_seen_ns")
 _COMPACTION_LAYERS = ("layer_passes", "layer_thickness_m", "settlement_m")  # a snapshot's, when it has a compaction state
 _PUBLISH_BATCH = 16  # QoS 1 publishes in flight at once (paho's default window is 20)
+#: a bucket of another tractor's tiles taken again at most this often (daemon clock), and at
+#: most this many buckets at once: each is a handful of retained tiles, well inside a broker's
+#: queue for one client (Mosquitto's max_queued_messages, 1000 by default)
+REPAIR_EVERY_S, REPAIR_BUCKETS = 5.0, 4
+
+
+def _cancel_kept() -> None:
+    """Raise the cancellation an awaited call swallowed: Python 3.11's ``asyncio.wait_for``
+    (aiomqtt's timeouts) returns the result when it completes as the caller is cancelled, and
+    a link being stopped would go on for ever."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
 
 
 def utc_ms() -> int:
@@ -76,6 +89,10 @@ class TileDiff:
     #: a cell whose estimate moved by more than this many of its sent sigmas (and the deadband)
     #: changed beyond its noise: a real change of the surface, sent at the next round
     CHANGE_SIGMAS = 3.0
+    #: a changed surface or compaction tile goes at most every this many rounds (4 s at the default publish_s):
+    #: the cells under the tyres change every round; half of those sends carried nothing the
+    #: others' guidance or tablet needed sooner (docs/fleet.md, "The link's load")
+    CHANGE_ROUNDS = 2
 
     def __init__(self, source: str, epoch: int, nu: int, nv: int, grid_digest: int, deadband_m: float,
                  refine_rounds: int = 1, tile: int = TILE_CELLS):
@@ -83,6 +100,8 @@ class TileDiff:
         self.tile, self.deadband_m, self.refine_rounds = int(tile), float(deadband_m), max(1, int(refine_rounds))
         self._pending: set[int] = set()  # surface tiles with a refinement not sent yet
         self._sent_seq: dict[int, int] = {}  # surface tile -> the round it was last sent in
+        self._comp_pending: set[int] = set()  # compaction tiles likewise
+        self._comp_sent_seq: dict[int, int] = {}
         self.ntu, self.ntv = -(-nu // self.tile), -(-nv // self.tile)
         self.seq = 0
         self.sent: dict[tuple[str, int], TileDelta] = {}
@@ -125,6 +144,10 @@ class TileDiff:
             d = TileDelta(self.source, SURFACE, k, self.epoch, self.seq, session, height_m=h, variance_m2=var,
                           seen_ms=seen)
             kind = self._surface_change(k, d)
+            if kind == "change" and (SURFACE, k) in self.sent and \
+                    self.seq - self._sent_seq.get(k, -self.CHANGE_ROUNDS) < self.CHANGE_ROUNDS:
+                self._pending.add(k)  # sent at its next round allowed
+                continue
             if kind == "refine" and self.seq - self._sent_seq.get(k, -self.refine_rounds) < self.refine_rounds:
                 self._pending.add(k)  # looked at again every round until it is sent
                 continue
@@ -139,29 +162,44 @@ class TileDiff:
                                                   and np.array_equal(prev.passes, p)):
                 continue
             out.append(self._sent(TileDelta(self.source, PASSES, k, self.epoch, self.seq, session, passes=p)))
-        for k in sorted(comp):
+        for k in sorted(comp | self._comp_pending):
             lp, th, st = (_tile_of(src[n], k, ntv, T, BY_NAME[n].unknown) for n in _COMPACTION_LAYERS)
             d = TileDelta(self.source, COMPACTION, k, self.epoch, self.seq, session, layer_passes=lp.astype(np.int32),
                           thickness_m=th, settlement_m=st)
-            if self._compaction_changed(d):
+            kind = self._compaction_change(d)
+            if kind == "change" and (COMPACTION, k) in self.sent and \
+                    self.seq - self._comp_sent_seq.get(k, -self.CHANGE_ROUNDS) < self.CHANGE_ROUNDS:
+                self._comp_pending.add(k)  # a layer pass under the tyres: as a changed surface tile
+                continue
+            if kind == "refine" and self.seq - self._comp_sent_seq.get(k, -self.refine_rounds) < self.refine_rounds:
+                self._comp_pending.add(k)  # as a surface tile's refinement: looked at every round until sent
+                continue
+            self._comp_pending.discard(k)
+            if kind is not None:
+                self._comp_sent_seq[k] = self.seq
                 out.append(self._sent(d))
         return out
 
-    def _compaction_changed(self, d: TileDelta) -> bool:
-        """A compaction tile goes when a layer pass count changed, a layer appeared or went, or
-        a thickness or settlement moved beyond the deadband (and at a new session)."""
+    def _compaction_change(self, d: TileDelta) -> str | None:
+        """``"change"``: a layer pass count changed, a cell's layer went (or a new session): sent
+        at once. ``"refine"``: cells' layers newly known, or a thickness or settlement moved beyond the deadband:
+        sent at most every ``refine_rounds``, like a surface tile's refinement (these follow the
+        surface under the tyres every round; bench/fleet.py's first minutes sent more
+        compaction tiles than surface tiles, a third of the link's bytes). None: nothing."""
         prev = self.sent.get((COMPACTION, d.tile))
         if prev is None:
-            return bool(d.layer_passes.any() or np.isfinite(d.thickness_m).any())
+            return "change" if (d.layer_passes.any() or np.isfinite(d.thickness_m).any()) else None
         if prev.session != d.session or not np.array_equal(prev.layer_passes, d.layer_passes):
-            return True
+            return "change"
+        moved = False
         for a, b in ((d.thickness_m, prev.thickness_m), (d.settlement_m, prev.settlement_m)):
-            if not np.array_equal(np.isfinite(a), np.isfinite(b)):
-                return True
-            both = np.isfinite(a) & np.isfinite(b)
-            if (np.abs(a[both].astype(np.float64) - b[both]) > max(self.deadband_m, 0.001)).any():
-                return True
-        return False
+            now, before = np.isfinite(a), np.isfinite(b)
+            if (before & ~now).any():  # a layer went (a cut, a reset): at once
+                return "change"
+            both = now & before
+            moved |= bool((now & ~before).any())  # cells newly known: a refinement, as for the surface
+            moved |= bool((np.abs(a[both].astype(np.float64) - b[both]) > max(self.deadband_m, 0.001)).any())
+        return "refine" if moved else None
 
     def _surface_change(self, k: int, d: TileDelta) -> str | None:
         """``"change"``: a cell moved beyond its noise (and the deadband), or was lost: sent at
@@ -213,6 +251,10 @@ class FleetLink:
         self.diff = TileDiff(self.name, self.epoch, grid.nu, grid.nv, self.grid_digest, fc.height_deadband_mm / 1000.0,
                              math.ceil(fc.refine_s / fc.publish_s - 1e-9))
         self.outbox: dict[str, tuple[bytes, int]] = {}  # topic -> (payload, qos): newest only, until acknowledged
+        self.acked: dict[tuple[str, int], int] = {}  # (layer, tile) -> seq of its newest payload the broker holds
+        self._manifests: dict[str, tuple[int, bytes]] = {}  # source -> (epoch, manifest) of its last status
+        self._repair_due: dict[tuple[str, int], int] = {}  # (source, bucket) -> daemon ns before which not again
+        self._repair: dict[tuple[str, int], None] = {}  # (source, bucket) to take again, in order
         self.counts: collections.Counter = collections.Counter()
         self.connected = False
         self.members = Members(int(fc.member_expiry_s * 1000))
@@ -271,7 +313,8 @@ class FleetLink:
         session = self.session_key()
         self.outbox[wire.status_topic(self.uid, self.name)] = (wire.encode_status(
             self.name, now_ms + offset_ms, session=session, driver=self.driver(), passes=mine, mapping=bool(session),
-            lane_v_m=float(lane["v_m"]) if lane else None, lane_number=int(lane["number"]) if lane else None), 0)
+            lane_v_m=float(lane["v_m"]) if lane else None, lane_number=int(lane["number"]) if lane else None,
+            epoch=self.epoch, manifest=wire.manifest(self.acked, self.fleet.n_tiles)), 0)
         if self.others_lanes is not None:
             self.others_lanes(self.lanes_of_others())
 
@@ -296,12 +339,22 @@ class FleetLink:
         while True:
             await self._wake.wait()
             self._wake.clear()
+            if self._repair:
+                await self._take_again(client)
             while self.outbox:
+                if self._repair:  # between batches too: a long outbox must not hold a repair back
+                    await self._take_again(client)
                 batch = list(self.outbox.items())[:_PUBLISH_BATCH]
                 await asyncio.gather(*(client.publish(t, p, qos=q, retain=True) for t, (p, q) in batch))
+                _cancel_kept()
                 for t, item in batch:
                     if self.outbox.get(t) is item:  # not replaced by newer content meanwhile
                         del self.outbox[t]
+                    parsed = wire.parse_topic(self.uid, t)
+                    if parsed is not None and parsed[0] == "tiles":  # held by the broker now: in the manifest
+                        self.acked[(parsed[2], parsed[3])] = wire.peek_version(item[0])[1]
+                    if parsed is not None:  # what the bytes are (docs/fleet.md, "The link's load")
+                        self.counts[f"bytes_{parsed[2] or parsed[0]}"] += len(item[0]) + len(t)
                 self.counts["published"] += len(batch)
                 self.counts["bytes_published"] += sum(len(p) for _, (p, _) in batch)
 
@@ -343,6 +396,8 @@ class FleetLink:
             elif kind == "status":
                 st = wire.decode_status(payload)
                 self._member(source, self.members.status, st, st["utc_ms"])
+                if "manifest" in st and "epoch" in st:
+                    self._compare_manifest(source, st["epoch"], st["manifest"])
             else:
                 m = wire.decode_member(payload)
                 self._member(source, self.members.signed, m, m["utc_ms"])
@@ -356,6 +411,57 @@ class FleetLink:
             self._report(source, "receive_error", f"A message from tractor {source} could not be merged "
                          f"({type(exc).__name__}: {exc}); it was dropped.")
             return False
+
+    def held_manifest(self, source: str, epoch: int) -> bytes:
+        """The manifest of the tiles of ``source``'s run ``epoch`` that this tractor holds."""
+        seqs = {(d.layer, d.tile): d.seq for d in self.fleet.state if d.source == source and d.epoch == epoch}
+        return wire.manifest(seqs, self.fleet.n_tiles)
+
+    def _compare_manifest(self, source: str, epoch: int, theirs: bytes) -> None:
+        """Repair: a bucket of ``source``'s tiles that it has not changed since its last status
+        and that this tractor holds otherwise is taken again from the broker's retained tiles.
+        Whatever the broker dropped (its queue for one client is bounded: a catch-up of every
+        retained tile at a reconnect, a receiver that fell behind) is found this way and
+        fetched, so the tractors' states become equal without a reset (docs/fleet.md, "Repair")."""
+        prev = self._manifests.get(source)
+        self._manifests[source] = (epoch, theirs)
+        if prev is None or prev[0] != epoch:
+            return
+        B = wire.MANIFEST_BUCKETS
+        steady = [b for b in range(B) if theirs[4 * b:4 * b + 4] == prev[1][4 * b:4 * b + 4]]
+        if not steady:
+            return
+        mine = self.held_manifest(source, epoch)
+        now = self.clock.now_ns()
+        for b in steady:
+            if mine[4 * b:4 * b + 4] != theirs[4 * b:4 * b + 4] and now >= self._repair_due.get((source, b), 0):
+                self._repair[(source, b)] = None
+        if self._repair:
+            self._wake.set()
+
+    async def _take_again(self, client) -> None:
+        """Subscribe to the tiles of a few buckets to be repaired (retain handling 0: their
+        retained payloads come again), then drop those subscriptions (the silo's one stays)."""
+        from paho.mqtt.subscribeoptions import SubscribeOptions
+
+        now = self.clock.now_ns()
+        picked = list(self._repair)[:REPAIR_BUCKETS]
+        filters = []
+        for source, b in picked:
+            del self._repair[(source, b)]
+            self._repair_due[(source, b)] = now + int(REPAIR_EVERY_S * 1e9)
+            filters += [f"{wire.silo_topic(self.uid)}/tiles/{source}/+/{k}"
+                        for k in wire.bucket_tiles(b, self.fleet.n_tiles)]
+        if not filters:
+            return
+        opts = SubscribeOptions(qos=1, noLocal=True, retainHandling=0)
+        await client.subscribe([(f, opts) for f in filters])
+        _cancel_kept()
+        await client.unsubscribe(filters)
+        _cancel_kept()
+        self.counts["repair_buckets"] += len(picked)
+        if self._repair:
+            self._wake.set()
 
     def _member(self, source: str, take: Callable[..., str | None], payload: dict, utc: int) -> None:
         """A member's message, heard as old as it says (a retained one of a tractor gone long
