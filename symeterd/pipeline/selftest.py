@@ -113,10 +113,12 @@ TEST_NAMES = ("gravity", "heading", "lever_arm", "imu_tilt")
 TILT_TOL_DEG = 0.7
 TILT_MIN_SPEED_MPS = 0.8  # the velocity's direction is measured to ~1° per epoch above this
 TILT_MAX_PITCH_RATE_DPS = 1.0  # the body pitching (a ramp's foot or top): the rear axle leaves the body's x axis
-TILT_NHC_FIXES = 200  # 20 s of driving at the receiver's 10 Hz
-TILT_NHC_KEPT = 3000  # the newest 5 min of driving: a test left pending all day stays bounded
+TILT_NHC_S = 20.0  # seconds of driving (whatever the receiver's rate: 200 fixes at 10 Hz, 400 at 20 Hz)
+#: fixes closer than this are not independent errors (the filter's velocity): the σ counts one per 0.1 s
+TILT_NHC_INDEPENDENT_S = 0.1
+TILT_NHC_KEPT = 3000  # the newest epochs (5 min at 10 Hz): a test left pending all day stays bounded
 TILT_BINS = 12  # heading bins of 30° for the opposite-heading roll
-TILT_BIN_FIXES = 10  # 1 s of driving in a bin (and in the opposite one)
+TILT_BIN_S = 1.0  # seconds of driving in a bin (and in the opposite one)
 TILT_MAX_GROUND_DEG = 6.0  # the opposite-heading roll uses level-ish ground only (not the ramp)
 TILT_ROLL_WAIT_S = 30.0  # a pitch error waits this long for the roll, so the fix names both
 TILT_UNVERIFIED_S = 150.0  # no roll after this much driving: a warning (needs a turn)
@@ -246,8 +248,10 @@ class TiltCheck:
       lifts: the non-holonomic constraint), so its velocity in the filter's vehicle frame is
       along E e_x; a pitch error δ gives v_z ≈ v sin δ, on a ramp as on the level. Epochs
       while the body pitches (a ramp's foot or top, where the rear axle's path and the body
-      part) are left out; the median of atan2(v_z, v_x) over ``TILT_NHC_FIXES`` (up to the newest
-      ``TILT_NHC_KEPT``) is the error.
+      part) are left out; the median of atan2(v_z, v_x) over ``TILT_NHC_S`` of driving (up to
+      the newest ``TILT_NHC_KEPT`` epochs) is the error. Each epoch counts for the time since
+      the previous one: a 20 Hz receiver's epochs are not twice the evidence (200 of them, 10 s,
+      failed a correct mount at +0.7° and paused the map).
     * roll: the velocity says nothing about a rotation about x; the ground's cross slope
       changes sign with the heading and the bracket's roll does not, so the mean of the
       filter's roll over opposite headings (a turn on level ground, standstills facing both
@@ -256,10 +260,12 @@ class TiltCheck:
 
     def __init__(self):
         self._nhc: deque[float] = deque(maxlen=TILT_NHC_KEPT)  # bounded: the test may stay pending all day
+        self._nhc_s = 0.0  # driving time behind them
         self._bins = np.zeros((TILT_BINS, 3))  # n, Σ roll, Σ pitch (deg) per heading bin
 
-    def add(self, f: GnssFix, est: MainFilter) -> bool:
-        """One GNSS epoch; True if it counted (driving above ``TILT_MIN_SPEED_MPS``)."""
+    def add(self, f: GnssFix, est: MainFilter, dt_s: float = 0.1) -> bool:
+        """One GNSS epoch, ``dt_s`` after the previous one; True if it counted (driving above
+        ``TILT_MIN_SPEED_MPS``)."""
         vb = est.body_velocity_mps() if hasattr(est, "body_velocity_mps") else None
         q = est.vehicle_attitude if vb is not None else None
         if q is None or not (math.isfinite(f.speed_mps) and f.speed_mps > TILT_MIN_SPEED_MPS):
@@ -268,27 +274,29 @@ class TiltCheck:
         if abs(float(w[1])) < math.radians(TILT_MAX_PITCH_RATE_DPS) and abs(float(vb[0])) > 0.5 * TILT_MIN_SPEED_MPS:
             s = 1.0 if vb[0] > 0 else -1.0  # reversing: the velocity is along -x
             self._nhc.append(math.degrees(math.atan2(s * float(vb[2]), s * float(vb[0]))))
+            self._nhc_s += dt_s
         roll, pitch, yaw = (math.degrees(float(x)) for x in geo.quat_to_euler(q))
         if abs(roll) < TILT_MAX_GROUND_DEG and abs(pitch) < TILT_MAX_GROUND_DEG:
             k = int((yaw % 360.0) / (360.0 / TILT_BINS)) % TILT_BINS
-            self._bins[k] += (1.0, roll, pitch)
+            self._bins[k] += (dt_s, roll * dt_s, pitch * dt_s)
         return True
 
     def pitch_error_deg(self) -> tuple[float, float] | None:
-        """(true − configured pitch, its 1-sigma) in degrees, None before ``TILT_NHC_FIXES``."""
-        if len(self._nhc) < TILT_NHC_FIXES:
+        """(true − configured pitch, its 1-sigma) in degrees, None before ``TILT_NHC_S``."""
+        if self._nhc_s < TILT_NHC_S - 1e-6:
             return None
         x = np.array(self._nhc)
         med = float(np.median(x))
         mad = 1.4826 * float(np.median(np.abs(x - med)))
-        return med, 1.2533 * mad / math.sqrt(len(x))
+        n_independent = min(len(x), max(1.0, self._nhc_s / TILT_NHC_INDEPENDENT_S))
+        return med, 1.2533 * mad / math.sqrt(n_independent)
 
     def roll_error_deg(self) -> tuple[float, float, int] | None:
         """(true − configured roll, pitch) in degrees from opposite headings and the number of
-        bin pairs, None before one pair has ``TILT_BIN_FIXES`` each way."""
+        bin pairs, None before one pair has ``TILT_BIN_S`` each way."""
         b = self._bins
         h = TILT_BINS // 2
-        pairs = [(i, i + h) for i in range(h) if b[i, 0] >= TILT_BIN_FIXES and b[i + h, 0] >= TILT_BIN_FIXES]
+        pairs = [(i, i + h) for i in range(h) if b[i, 0] >= TILT_BIN_S - 1e-6 and b[i + h, 0] >= TILT_BIN_S - 1e-6]
         if not pairs:
             return None
         r = [0.5 * (b[i, 1] / b[i, 0] + b[j, 1] / b[j, 0]) for i, j in pairs]
@@ -399,6 +407,7 @@ class SelfTests:
         self._tilt = TiltCheck()
         self._tilt_shadow = TiltCheck()  # the same on the shadow filter, which estimates the lever arm
         self._tilt_s = 0.0
+        self._fix_dt_s = 0.0  # time since the fix before the present one
         self._fixed_since_ns: int | None = None  # RTK fixed without a break since then
         self._health: list[tuple[int, int, int]] = []  # per fix: (used, rejected, diverged) deltas
         self._counts_last: tuple[int, int, int] | None = None
@@ -460,6 +469,8 @@ class SelfTests:
                 self._decl.add_imu(msg, self._R_m, est)
         elif isinstance(msg, GnssFix):
             self._still.add_speed(msg.t_ns, msg.speed_mps)
+            # the epoch's share of time (≤ 1 s: a gap is no driving seen)
+            self._fix_dt_s = min(max((msg.t_ns - self._last_fix_t) * 1e-9, 0.0), 1.0) if self._last_fix_t is not None else 0.0
             if self._last_fix_t is not None and math.isfinite(msg.speed_mps) and msg.speed_mps > 0.5:
                 self._moving_s += (msg.t_ns - self._last_fix_t) * 1e-9
             self._last_fix_t = msg.t_ns
@@ -487,7 +498,7 @@ class SelfTests:
                 self._shadow = None
             if (self._res["imu_tilt"]["state"] == "pending" and self._shadow is not None and self._shadow.initialised
                     and self._fixed_since_ns is not None and msg.t_ns - self._fixed_since_ns >= TILT_FIXED_SETTLE_S * 1e9):
-                self._tilt_shadow.add(msg, self._shadow)  # on the same epochs as the main filter's (RTK fixed)
+                self._tilt_shadow.add(msg, self._shadow, self._fix_dt_s)  # on the same epochs as the main filter's (RTK fixed)
             if self._res["imu_tilt"]["state"] == "pending" and est is not None:
                 self._imu_tilt(msg, est, out)
 
@@ -648,8 +659,8 @@ class SelfTests:
             if self._tilt.pitch_error_deg() is None:
                 self._res["imu_tilt"]["message"] = "Waiting for RTK fixed: the tilt is measured on it only."
             return
-        if self._last_fix_t is not None and tc.add(f, est):
-            self._tilt_s += 0.1
+        if self._last_fix_t is not None and tc.add(f, est, self._fix_dt_s):
+            self._tilt_s += self._fix_dt_s
         p = tc.pitch_error_deg()
         if p is None:
             return

@@ -119,13 +119,13 @@ def test_the_imu_tilt_check_left_pending_keeps_its_newest_epochs_only():
     # a test the driving never decides (no turn for the roll) runs all day: it kept every 10 Hz
     # epoch (36 000 floats an hour), and its caller takes their median at every fix
     from symeterd.messages import FixType, GnssFix
-    from symeterd.pipeline.selftest import TILT_NHC_FIXES, TILT_NHC_KEPT, TiltCheck
+    from symeterd.pipeline.selftest import TILT_NHC_KEPT, TILT_NHC_S, TiltCheck
 
     tc, est = TiltCheck(), _DrivingFilter()
     fix = GnssFix(t_ns=0, utc_ns=0, fix=FixType.RTK_FIXED, lat_deg=0.0, lon_deg=0.0, alt_msl_m=0.0, geoid_sep_m=0.0,
                   speed_mps=2.0)
     for _ in range(8000):  # 13 min of driving
         assert tc.add(fix, est)
-    assert TILT_NHC_FIXES <= len(tc._nhc) <= TILT_NHC_KEPT <= 6000
+    assert TILT_NHC_S / 0.1 <= len(tc._nhc) <= TILT_NHC_KEPT <= 6000
     pitch, sd = tc.pitch_error_deg()
     assert abs(pitch - 1.0) < 1e-9 and sd == 0.0

@@ -273,3 +273,24 @@ def test_heading_offsets_near_90_degrees_do_not_average_to_zero():
     m = median_mod_180_deg(turned)
     assert abs(abs(m) - 90.0) < 6.0, m
     assert median_mod_180_deg([1.0, 2.0, -3.0, 2.5]) == pytest.approx(1.5, abs=0.01)
+
+
+def test_the_tilt_is_judged_on_seconds_of_driving_whatever_the_receiver_rate():
+    """A 20 Hz receiver's 200 epochs are 10 s of driving, not the 20 s the tilt's median needs
+    (counted in fixes, a correct mount failed at +0.7° and paused the map); a 1 Hz receiver's
+    20 epochs are 20 s. The σ counts one independent error per 0.1 s."""
+    from symeterd.messages import FixType, GnssFix
+    from symeterd.pipeline.selftest import TILT_NHC_S, TiltCheck
+    from tests.unit.test_bounded_memory import _DrivingFilter
+
+    fix = GnssFix(t_ns=0, utc_ns=0, fix=FixType.RTK_FIXED, lat_deg=0.0, lon_deg=0.0, alt_msl_m=0.0, geoid_sep_m=0.0,
+                  speed_mps=2.0)
+    for rate_hz in (20.0, 10.0, 1.0):
+        tc, est = TiltCheck(), _DrivingFilter()
+        n = round(TILT_NHC_S * rate_hz)
+        for _ in range(n - 1):
+            assert tc.add(fix, est, 1.0 / rate_hz)
+        assert tc.pitch_error_deg() is None, rate_hz  # a fix short of 20 s
+        tc.add(fix, est, 1.0 / rate_hz)
+        pitch, _ = tc.pitch_error_deg()
+        assert abs(pitch - 1.0) < 1e-9, rate_hz

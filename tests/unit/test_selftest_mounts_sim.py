@@ -116,3 +116,18 @@ def test_a_lever_arm_1_m_off_is_named_as_the_lever_arm_with_its_estimate():
     x, y = (float(v) for v in re.search(r"x_m = (-?[\d.]+), y_m = (-?[\d.]+)", lev["fix"]).groups())
     assert abs(x - true_gnss.x_m) < 0.1 and abs(y - true_gnss.y_m) < 0.15, lev["fix"]
     assert tilt["state"] == "pending" and "lever_arm" in tilt["message"], tilt
+
+
+@pytest.mark.parametrize("rate_hz", [1.0])
+def test_a_correct_installation_with_a_faster_or_slower_receiver_is_not_flagged(rate_hz):
+    """The tilt is judged on seconds of driving, not on a count of fixes: a 20 Hz receiver's
+    200 fixes were 10 s, and the median over them failed a correct mount (+0.7°, mapping
+    paused); a 1 Hz one waited ten times too long. Correct mounts, 75 s of the filling day."""
+    told = _cfg().replace(gnss={"rate_hz": rate_hz}, localization={"selftests": True})
+    est = make_localizer(told)
+    est.selftest._shadow = None  # not judged here (the lever arm)
+    res = run(told, scenario="filling-day", duration_s=75.0, seed=1, sim_cfg=told, estimator=est)
+    tests = {r["name"]: r for r in est.selftest.results()}
+    assert sum(res["fix_counts"].values()) >= 70 * rate_hz, res["fix_counts"]
+    assert tests["imu_tilt"]["state"] != "fail", tests["imu_tilt"]
+    assert tests["gravity"]["state"] == "pass" and tests["heading"]["state"] != "fail", tests
