@@ -44,14 +44,22 @@ pending test may never decide on the present driving, else "").
 from __future__ import annotations
 
 import math
-from collections import deque
-from typing import Callable, Protocol
+from typing import Callable
 
 import numpy as np
 
 from .. import geo
 from ..config import LocalizationConfig
 from ..messages import Event, FixType, GnssFix, ImuSample, Severity
+# the tilt and declination checks and the lever-arm steps live in their own modules; their
+# names are this module's too (the tests, the bench and eskf_aiding's notes import them here)
+from .imu_mount_checks import (  # noqa: F401
+    DECL_MAX_RATE_DPS, DECL_MAX_STD_DEG, DECL_MIN_DV_MPS, DECL_MIN_WINDOWS, DECL_MOUNT_TOL_DEG, DECL_WINDOW_FIXES,
+    TILT_BIN_S, TILT_BINS, TILT_FIXED_SETTLE_S, TILT_LEVER_DIFF_DEG, TILT_MAX_GROUND_DEG, TILT_MAX_PITCH_RATE_DPS,
+    TILT_MIN_SPEED_MPS, TILT_NHC_INDEPENDENT_S, TILT_NHC_KEPT, TILT_NHC_S, TILT_ROLL_WAIT_S, TILT_TOL_DEG,
+    TILT_UNVERIFIED_S, DeclinationCheck, MainFilter, TiltCheck, tilt_is_lever_arm)
+from .lever_arm_checks import (  # noqa: F401
+    LEVER_DECIDE_STD_M, LEVER_GIVE_UP_S, LEVER_TILT_M, LEVER_TOL_M, LEVER_UNVERIFIED_S, LeverArmChecks, LeverArmFilter)
 from .standstill import StandstillDetector
 
 GRAVITY_TOL_DEG = 15.0
@@ -71,25 +79,10 @@ HEADING_QUICK_TOL_DEG = 5.0
 #: straight epoch (−8.9° declination: −7.2° standing, −2.4° at 0.6 m/s, +0.1° 2 s later): scans
 #: held from before then are dropped when the heading was found that far off (``discard_held``)
 HEADING_SETTLE_S = 2.0
-#: the declination apart from the yaw mount (:class:`DeclinationCheck`): velocity increments over
-#: this many GNSS epochs, straight ones only (no antenna lever term), ...
-DECL_WINDOW_FIXES = 10
-DECL_MAX_RATE_DPS = 3.0
-DECL_MIN_DV_MPS = 0.2  # ... a window counts when the GNSS velocity changed this much (accelerating, braking)
-DECL_MIN_WINDOWS = 20
-DECL_MAX_STD_DEG = 3.0  # the increments' angle must be this well determined to name a declination (2° typical at 15 s)
-#: a heading offset is the declination's when the yaw mount, with the declination taken off, is within this
-DECL_MOUNT_TOL_DEG = 3.0
 HEADING_DECL_WAIT_S = 60.0  # an offset beyond the tolerance waits this much driving for the increments ...
 DECL_MAX_DEG = 20.0  # ... if a declination could be it (farmland's reach ±20°; the bench draws ±15°)
 NIS_FIXES = 200
 NIS_MAX_MEAN = 12.0  # 4x the expectation of a chi-square with 3 degrees of freedom
-LEVER_TOL_M = 0.10  # horizontal difference to the shadow estimate that fails the test ...
-LEVER_DECIDE_STD_M = 0.04  # ... once its 1-sigma (x and y) is below this
-LEVER_GIVE_UP_S = 900.0  # no verdict after this much driving: the shadow filter is dropped
-#: an axis of the lever arm still unobserved after this much driving: the installer is told
-#: the present driving cannot verify it (a few minutes of the packing pattern, issue 17)
-LEVER_UNVERIFIED_S = 150.0
 #: the main filter's rejected share of the GNSS fixes above which no mount test may pass ...
 REJECT_MAX_FRACTION = 0.05
 #: ... and above which the lever-arm test fails (single-epoch jumps are a few per cent at most)
@@ -105,67 +98,6 @@ WAITING = {"gravity": "Waiting for 1 s standing still.",
            "lever_arm": "Waiting for driving (reversals, ramps or turns).",
            "imu_tilt": "Waiting for driving above 0.8 m/s."}
 TEST_NAMES = ("gravity", "heading", "lever_arm", "imu_tilt")
-
-
-#: the IMU tilt test (:class:`TiltCheck`)
-#: a bracket tilt beyond this fails: the estimate's floor on a correct mount is 0.05° ± 0.1°, but
-#: a lever arm 0.6 m wrong tilts the filter itself by 0.5° (docs/localization.md, "Self-tests")
-TILT_TOL_DEG = 0.7
-TILT_MIN_SPEED_MPS = 0.8  # the velocity's direction is measured to ~1° per epoch above this
-TILT_MAX_PITCH_RATE_DPS = 1.0  # the body pitching (a ramp's foot or top): the rear axle leaves the body's x axis
-TILT_NHC_S = 20.0  # seconds of driving (whatever the receiver's rate: 200 fixes at 10 Hz, 400 at 20 Hz)
-#: fixes closer than this are not independent errors (the filter's velocity): the σ counts one per 0.1 s
-TILT_NHC_INDEPENDENT_S = 0.1
-TILT_NHC_KEPT = 3000  # the newest epochs (5 min at 10 Hz): a test left pending all day stays bounded
-TILT_BINS = 12  # heading bins of 30° for the opposite-heading roll
-TILT_BIN_S = 1.0  # seconds of driving in a bin (and in the opposite one)
-TILT_MAX_GROUND_DEG = 6.0  # the opposite-heading roll uses level-ish ground only (not the ramp)
-TILT_ROLL_WAIT_S = 30.0  # a pitch error waits this long for the roll, so the fix names both
-TILT_UNVERIFIED_S = 150.0  # no roll after this much driving: a warning (needs a turn)
-#: the tilt is measured on RTK fixed only, from this long after the fix came (back): an RTK float
-#: error drifts over ~10 s and twice as much vertically (the walls' multipath), and the filter's
-#: climb that follows it reads as a bracket pitch (+0.9° on a correct mount by the wall)
-TILT_FIXED_SETTLE_S = 2.0
-#: a lever arm wrong by 1 m tilts the main filter by ~1–2° (docs/localization.md, "Self-tests"); the shadow
-#: filter, which estimates the lever arm, is not tilted by it. A tilt the shadow does not share is the
-#: lever arm's once the two differ by this much (and by 3σ) and the shadow's is within TILT_TOL_DEG
-TILT_LEVER_DIFF_DEG = 0.5
-#: conversely a bracket tilt θ moves the shadow's lever arm by ≈ θ × the antenna's height (2–3 m: 0.16 m
-#: for 3.5°): a lever-arm difference below this waits for the tilt to be measured on that axis
-LEVER_TILT_M = 0.3
-
-
-class MainFilter(Protocol):
-    """What the heading, tilt and innovation tests read from the main filter (``EskfLocalizer``)."""
-
-    counters: dict
-
-    @property
-    def imu_attitude(self) -> np.ndarray | None: ...
-
-    @property
-    def yaw_rate_radps(self) -> float: ...
-
-    @property
-    def body_rate_radps(self) -> np.ndarray: ...
-
-    @property
-    def vehicle_attitude(self) -> np.ndarray | None: ...
-
-    def body_velocity_mps(self) -> np.ndarray | None: ...
-
-    def recent_nis(self) -> list[float]: ...
-
-
-class LeverArmFilter(Protocol):
-    """The shadow filter of the lever-arm test (``eskf.lever_arm_filter``)."""
-
-    @property
-    def initialised(self) -> bool: ...
-
-    def update(self, msg) -> list: ...
-
-    def lever_arm_estimate(self) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 def level_mount_from_gravity(f_s) -> tuple[float, float]:
@@ -211,26 +143,6 @@ def median_mod_180_deg(offsets_deg) -> float:
     return (m + 90.0) % 180.0 - 90.0
 
 
-def tilt_is_lever_arm(pitch_deg: float, pitch_sd_deg: float, shadow_pitch_deg: float, shadow_pitch_sd_deg: float,
-                      roll_deg: float | None = None, shadow_roll_deg: float | None = None) -> bool:
-    """Whether a tilt the main filter shows (beyond ``TILT_TOL_DEG``) is a wrong lever arm's: the
-    shadow filter, which estimates the lever arm, does not share it. A bracket tilt tilts both
-    alike (filling day: 1° pitch, main 0.97°, shadow 0.97°; 3.5°/3.5°: 3.10°/3.41°), a lever arm
-    1 m wrong the main one only (main −1.67°, shadow +0.06°; main +1.21°, shadow −0.02°)."""
-    d_sd = 3.0 * math.hypot(pitch_sd_deg, shadow_pitch_sd_deg)
-    pitch_lever = (abs(shadow_pitch_deg) <= TILT_TOL_DEG
-                   and abs(pitch_deg - shadow_pitch_deg) > max(TILT_LEVER_DIFF_DEG, d_sd))
-    if abs(pitch_deg) > TILT_TOL_DEG and not pitch_lever:
-        return False  # the shadow is pitched as well: the bracket
-    if roll_deg is not None and abs(roll_deg) > TILT_TOL_DEG:
-        if shadow_roll_deg is None:
-            return pitch_lever
-        if not (abs(shadow_roll_deg) <= TILT_TOL_DEG and abs(roll_deg - shadow_roll_deg) > TILT_LEVER_DIFF_DEG):
-            return False
-        return True
-    return pitch_lever
-
-
 def describe_up_axis(f_s) -> str:
     """Which sensor axis points up, in words ("+z", "-z", ...)."""
     f = np.asarray(f_s, dtype=float)
@@ -238,149 +150,7 @@ def describe_up_axis(f_s) -> str:
     return ("+" if f[i] > 0 else "-") + "xyz"[i]
 
 
-class TiltCheck:
-    """The IMU bracket's tilt apart from the ground's slope, from the main filter's state.
-
-    With the mount error E = R_configured R_trueᵀ the filter's vehicle frame is the true one
-    turned by Eᵀ, whatever the ground does:
-
-    * pitch: the rear axle moves along the vehicle's x axis (no wheel slips sideways or
-      lifts: the non-holonomic constraint), so its velocity in the filter's vehicle frame is
-      along E e_x; a pitch error δ gives v_z ≈ v sin δ, on a ramp as on the level. Epochs
-      while the body pitches (a ramp's foot or top, where the rear axle's path and the body
-      part) are left out; the median of atan2(v_z, v_x) over ``TILT_NHC_S`` of driving (up to
-      the newest ``TILT_NHC_KEPT`` epochs) is the error. Each epoch counts for the time since
-      the previous one: a 20 Hz receiver's epochs are not twice the evidence (200 of them, 10 s,
-      failed a correct mount at +0.7° and paused the map).
-    * roll: the velocity says nothing about a rotation about x; the ground's cross slope
-      changes sign with the heading and the bracket's roll does not, so the mean of the
-      filter's roll over opposite headings (a turn on level ground, standstills facing both
-      ways) is the bracket's roll error. The filter's pitch there checks the first estimate.
-    """
-
-    def __init__(self):
-        self._nhc: deque[float] = deque(maxlen=TILT_NHC_KEPT)  # bounded: the test may stay pending all day
-        self._nhc_s = 0.0  # driving time behind them
-        self._bins = np.zeros((TILT_BINS, 3))  # n, Σ roll, Σ pitch (deg) per heading bin
-
-    def add(self, f: GnssFix, est: MainFilter, dt_s: float = 0.1) -> bool:
-        """One GNSS epoch, ``dt_s`` after the previous one; True if it counted (driving above
-        ``TILT_MIN_SPEED_MPS``)."""
-        vb = est.body_velocity_mps() if hasattr(est, "body_velocity_mps") else None
-        q = est.vehicle_attitude if vb is not None else None
-        if q is None or not (math.isfinite(f.speed_mps) and f.speed_mps > TILT_MIN_SPEED_MPS):
-            return False
-        w = est.body_rate_radps
-        if abs(float(w[1])) < math.radians(TILT_MAX_PITCH_RATE_DPS) and abs(float(vb[0])) > 0.5 * TILT_MIN_SPEED_MPS:
-            s = 1.0 if vb[0] > 0 else -1.0  # reversing: the velocity is along -x
-            self._nhc.append(math.degrees(math.atan2(s * float(vb[2]), s * float(vb[0]))))
-            self._nhc_s += dt_s
-        roll, pitch, yaw = (math.degrees(float(x)) for x in geo.quat_to_euler(q))
-        if abs(roll) < TILT_MAX_GROUND_DEG and abs(pitch) < TILT_MAX_GROUND_DEG:
-            k = int((yaw % 360.0) / (360.0 / TILT_BINS)) % TILT_BINS
-            self._bins[k] += (dt_s, roll * dt_s, pitch * dt_s)
-        return True
-
-    def pitch_error_deg(self) -> tuple[float, float] | None:
-        """(true − configured pitch, its 1-sigma) in degrees, None before ``TILT_NHC_S``."""
-        if self._nhc_s < TILT_NHC_S - 1e-6:
-            return None
-        x = np.array(self._nhc)
-        med = float(np.median(x))
-        mad = 1.4826 * float(np.median(np.abs(x - med)))
-        n_independent = min(len(x), max(1.0, self._nhc_s / TILT_NHC_INDEPENDENT_S))
-        return med, 1.2533 * mad / math.sqrt(n_independent)
-
-    def roll_error_deg(self) -> tuple[float, float, int] | None:
-        """(true − configured roll, pitch) in degrees from opposite headings and the number of
-        bin pairs, None before one pair has ``TILT_BIN_S`` each way."""
-        b = self._bins
-        h = TILT_BINS // 2
-        pairs = [(i, i + h) for i in range(h) if b[i, 0] >= TILT_BIN_S - 1e-6 and b[i + h, 0] >= TILT_BIN_S - 1e-6]
-        if not pairs:
-            return None
-        r = [0.5 * (b[i, 1] / b[i, 0] + b[j, 1] / b[j, 0]) for i, j in pairs]
-        p = [0.5 * (b[i, 2] / b[i, 0] + b[j, 2] / b[j, 0]) for i, j in pairs]
-        return float(np.mean(r)), float(np.mean(p)), len(pairs)
-
-
-class DeclinationCheck:
-    """How far the IMU's (magnetic) heading output is off true north, apart from the yaw mount.
-
-    The heading test compares the output's heading, turned into the vehicle frame by
-    ``[mounts.imu]``, with the GNSS course: a yaw mount error and a declination error add up
-    there. The output's orientation turns the *sensor's* specific force into the site frame
-    without the mount, so velocity increments (``DECL_WINDOW_FIXES`` epochs) of that force
-    against those of the GNSS velocity differ by the output's heading error alone (the
-    declination's, plus the unit's own and the walls'): the angle between the two sets,
-    atan2(Σ Δv_imu × Δv_gnss, Σ Δv_imu · Δv_gnss), as ``symeterd calibrate`` measures it
-    (pipeline/calibrate.py) but on straight driving only (no antenna lever term in turns). The
-    tilt comes from the main filter (the output's own roll/pitch tilt under acceleration); its
-    heading from the output: f_site = Rz(ψ_output − ψ_filter) R_filter f_vehicle."""
-
-    def __init__(self):
-        self._v = np.zeros(2)  # the specific force's horizontal integral (m/s), site frame
-        self._t_ns: int | None = None
-        self._fixes: list[tuple[float, float, float, float, float]] = []  # v_imu e, n; v_gnss e, n; |yaw rate|
-        self.cross = 0.0
-        self.dot = 0.0
-        self._parts: list[tuple[float, float]] = []  # (cross, dot) per window, for the spread
-
-    def add_imu(self, s: ImuSample, r_mount: np.ndarray, est: MainFilter) -> None:
-        q_f, q_o = est.vehicle_attitude, est.imu_attitude
-        t = int(s.t_ns)
-        if q_f is None or q_o is None or s.acc_mps2 is None:
-            self._t_ns = None
-            return
-        dt = (t - self._t_ns) * 1e-9 if self._t_ns is not None else 0.0
-        self._t_ns = t
-        if not 0.0 < dt < 0.1:
-            return
-        r_f, r_o = geo.quat_to_matrix(q_f), geo.quat_to_matrix(q_o)
-        d = math.atan2(r_o[1, 0], r_o[0, 0]) - math.atan2(r_f[1, 0], r_f[0, 0])
-        f = r_f @ (r_mount @ np.asarray(s.acc_mps2, dtype=float))
-        c, sn = math.cos(d), math.sin(d)
-        self._v += dt * np.array([c * f[0] - sn * f[1], sn * f[0] + c * f[1]])
-
-    def add_fix(self, f: GnssFix, yaw_rate_radps: float) -> None:
-        if not (math.isfinite(f.speed_mps) and math.isfinite(f.course_deg)) or self._t_ns is None:
-            self._fixes = []  # a gap: windows do not span it
-            return
-        c = math.radians(f.course_deg)
-        self._fixes.append((float(self._v[0]), float(self._v[1]), f.speed_mps * math.sin(c), f.speed_mps * math.cos(c),
-                            abs(float(yaw_rate_radps))))
-        if len(self._fixes) <= DECL_WINDOW_FIXES:
-            return
-        a, b = self._fixes[0], self._fixes[-1]
-        del self._fixes[0]
-        if max(a[4], b[4]) > math.radians(DECL_MAX_RATE_DPS):
-            return
-        dvi = np.array([b[0] - a[0], b[1] - a[1]])
-        dvg = np.array([b[2] - a[2], b[3] - a[3]])
-        if float(np.hypot(*dvg)) < DECL_MIN_DV_MPS:
-            return
-        cr, dt_ = float(dvi[0] * dvg[1] - dvi[1] * dvg[0]), float(dvi @ dvg)
-        self.cross += cr
-        self.dot += dt_
-        self._parts.append((cr, dt_))
-
-    def heading_error_deg(self) -> tuple[float, float] | None:
-        """(the output's heading error, ENU yaw, degrees: the site's declination minus the
-        configured one, plus the unit's and the walls'; its 1-sigma), None before
-        ``DECL_MIN_WINDOWS`` windows. The rotation from the IMU's increments to the GNSS's is
-        minus the output's error. 1-sigma by a 5-block jackknife (the windows overlap)."""
-        n = len(self._parts)
-        if n < DECL_MIN_WINDOWS:
-            return None
-        err = -math.atan2(self.cross, self.dot)
-        parts = np.array(self._parts)
-        blocks = np.array_split(np.arange(n), 5)
-        loo = np.array([-math.atan2(self.cross - parts[b, 0].sum(), self.dot - parts[b, 1].sum()) for b in blocks])
-        sd = math.sqrt(4.0 / 5.0 * float(np.sum((loo - loo.mean()) ** 2)))
-        return math.degrees(err), math.degrees(sd)
-
-
-class SelfTests:
+class SelfTests(LeverArmChecks):
     """The four tests on ``[mounts]``. ``loc`` gives the gravity expected at rest (nominal
     without it) and the standstill rule's limits; ``lever_arm_filter`` makes the shadow filter
     of the lever-arm test (without it the test judges by the main filter's innovations alone)."""
@@ -709,125 +479,7 @@ class SelfTests:
         sr = self._tilt_shadow.roll_error_deg()
         return "lever_arm" if tilt_is_lever_arm(pitch, pitch_sd, sp[0], sp[1], roll, None if sr is None else sr[0]) else "bracket"
 
-    def _lever_from_tilt(self, f: GnssFix, pitch: float, roll: float | None, out: list) -> None:
-        """The main filter's tilt is the lever arm's: the lever-arm test fails with the shadow's estimate."""
-        lev, sd = self._shadow.lever_arm_estimate()
-        sd = np.asarray(sd[:2], dtype=float)
-        g = self.mounts.gnss
-        d = lev[:2] - np.array([g.x_m, g.y_m])
-        sp = self._tilt_shadow.pitch_error_deg()
-        tilt = f"pitched {pitch:+.1f}°" + ("" if roll is None else f", rolled {roll:+.1f}°")
-        fix = (f"set [mounts.gnss] x_m = {lev[0]:.2f}, y_m = {lev[1]:.2f} (estimated ± {np.max(sd):.2f} m while driving), "
-               "or run `symeterd calibrate` on a recorded drive for the centimetres")
-        self._set("lever_arm", False, f.t_ns, f"The antenna lever arm is {float(np.hypot(*d)):.2f} m off the filter's estimate: "
-                  f"with [mounts.gnss] as configured the filter is {tilt} against the tractor's motion, with the estimated "
-                  f"lever arm {sp[0]:+.1f}°: the antenna lever arm is wrong, not the IMU bracket.", fix, out,
-                  difference_m=round(float(np.hypot(*d)), 3), estimate_m=[round(float(x), 3) for x in lev],
-                  estimate_std_m=[round(float(x), 3) for x in sd], filter_pitch_error_deg=round(pitch, 2),
-                  lever_estimated=True)
-        self._res["imu_tilt"]["message"] = ("Waiting: the lever_arm check fails (a wrong lever arm tilts the filter); "
-                                            "the tilt is measured once that is fixed.")
-
     # ---------------------------------------------------------------- lever arm
-
-    def _lever_config(self, t: int, out: list) -> None:
-        self._lever_config_checked = True
-        g = self.mounts.gnss
-        dist = math.sqrt(g.x_m ** 2 + g.y_m ** 2 + g.z_m ** 2)
-        if g.z_m <= 0.3 or dist > 8.0:
-            self._set("lever_arm", False, t, f"The antenna lever arm ({g.x_m:g}, {g.y_m:g}, {g.z_m:g}) m is implausible "
-                      "(below the cab or far from the rear axle).",
-                      "measure the antenna from the rear-axle centre on the ground and set [mounts.gnss] x_m, y_m, z_m", out)
-
-    def _shadow_lever(self, f: GnssFix, out: list) -> None:
-        sh = self._shadow
-        if sh is None or not sh.initialised:
-            return
-        lev, sd = sh.lever_arm_estimate()
-        sd = np.asarray(sd[:2], dtype=float)  # horizontal: the height is hardly observable
-        if self._moving_s < 20.0:
-            return
-        if self._moving_s > LEVER_GIVE_UP_S:
-            self._shadow = None
-            return
-        g = self.mounts.gnss
-        cfg = np.array([g.x_m, g.y_m])
-        d = lev[:2] - cfg
-        seen = sd <= LEVER_DECIDE_STD_M
-        tol = np.maximum(LEVER_TOL_M, 4.0 * sd)
-        wrong = seen & (np.abs(d) > tol)
-        nis = self._mean_nis()
-        data = {"estimate_m": [round(float(x), 3) for x in lev], "estimate_std_m": [round(float(x), 3) for x in sd],
-                "mean_nis": nis}
-        if wrong.any() and not self._tilt_measured_for(wrong, d):
-            self._res["lever_arm"]["message"] = ("Waiting for the IMU tilt check: a tilted bracket also moves the estimated "
-                                                 "lever arm (by its tilt × the antenna's height).")
-            return
-        if wrong.any():
-            dist = float(np.linalg.norm(d[seen]))
-            new = np.where(seen, lev[:2], cfg)
-            unseen = [n for n, ok in zip(("x_m", "y_m"), seen) if not ok]
-            fix = (f"set [mounts.gnss] x_m = {new[0]:.2f}, y_m = {new[1]:.2f} (estimated ± {np.max(sd[seen]):.2f} m"
-                   + (f"; {', '.join(unseen)} not verified without a turn" if unseen else "") + "), or run "
-                   "`symeterd calibrate` on a recorded drive")
-            self._set("lever_arm", False, f.t_ns, f"The antenna lever arm is {dist:.2f} m off the filter's estimate while "
-                      "driving: [mounts.gnss] is wrong (or the IMU mount).", fix, out, difference_m=round(dist, 3), **data,
-                      lever_estimated=True)
-        elif seen.all():
-            if not self._filter_healthy():
-                return  # never OK while the main filter rejects fixes (its own verdict in _innovations)
-            dist = float(np.hypot(*d))
-            self._set("lever_arm", True, f.t_ns, f"The antenna lever arm agrees with the filter's estimate within {dist * 100:.0f} cm "
-                      f"(± {np.hypot(*sd) * 100:.0f} cm): lever arm plausible.", "", out, difference_m=round(dist, 3), **data)
-        elif self._moving_s > LEVER_UNVERIFIED_S:
-            ok = [n for n, s_ in zip(("x_m (forward)", "y_m (sideways)"), seen) if s_]
-            bad = [n for n, s_ in zip(("x_m (forward)", "y_m (sideways)"), seen) if not s_]
-            self._warn("lever_arm", f.t_ns, ("The antenna's " + " and ".join(ok) + " agrees with [mounts.gnss]. ") if ok else "",
-                       f"The antenna's {' and '.join(bad)} cannot be verified without a turn: drive a turn (an S-bend "
-                       "or a circle on the apron) to check it.", out)
-
-    def _lever_refine(self, f: GnssFix, out: list) -> None:
-        """The lever-arm test failed on the main filter's innovations ("rejects 26 % of the fixes":
-        the IMU mount or the lever arm): once the shadow filter puts the antenna well away from
-        [mounts.gnss] (beyond ``LEVER_TILT_M``, which no bracket tilt makes, and 4σ) the failure
-        names the lever arm and its estimate."""
-        sh = self._shadow
-        if sh is None or not sh.initialised or self._moving_s < 20.0:
-            return
-        lev, sd = sh.lever_arm_estimate()
-        sd = np.asarray(sd[:2], dtype=float)
-        g = self.mounts.gnss
-        d = lev[:2] - np.array([g.x_m, g.y_m])
-        if not np.any((np.abs(d) > np.maximum(LEVER_TILT_M, 4.0 * sd)) & (sd <= 2.5 * LEVER_DECIDE_STD_M)):
-            return
-        dist = float(np.hypot(*d))
-        self._set("lever_arm", False, f.t_ns, f"The main filter rejects GNSS fixes and the antenna lever arm is {dist:.2f} m "
-                  "off the filter's estimate while driving: [mounts.gnss] is wrong.",
-                  f"set [mounts.gnss] x_m = {lev[0]:.2f}, y_m = {lev[1]:.2f} (estimated ± {np.max(sd):.2f} m), or run "
-                  "`symeterd calibrate` on a recorded drive for the centimetres", out, difference_m=round(dist, 3),
-                  estimate_m=[round(float(x), 3) for x in lev], estimate_std_m=[round(float(x), 3) for x in sd],
-                  lever_estimated=True)
-
-    def _tilt_measured_for(self, wrong: np.ndarray, d: np.ndarray) -> bool:
-        """Whether a lever-arm difference may fail now: beyond ``LEVER_TILT_M`` at once; below it only
-        once the tilt about that axis is measured within tolerance (x: the pitch, y: the roll)."""
-        if np.all(np.abs(d[wrong]) >= LEVER_TILT_M):
-            return True
-        if self._res["imu_tilt"]["state"] == "pass":
-            return True
-        if self._res["imu_tilt"]["state"] == "fail":
-            return False
-        # the pitch is measured within 20 s of driving (wait for it); the roll needs a turn, as the
-        # sideways lever arm does: only a roll measured beyond tolerance holds the y axis back
-        p = self._tilt.pitch_error_deg()
-        r = self._tilt.roll_error_deg()
-        ok_x = p is not None and abs(p[0]) <= TILT_TOL_DEG
-        ok_y = r is None or abs(r[0]) <= TILT_TOL_DEG
-        return all(ok for ok, w, di in zip((ok_x, ok_y), wrong, d) if w and abs(di) < LEVER_TILT_M)
-
-    def _mean_nis(self) -> float | None:
-        nis = self._nis_last
-        return None if nis is None else round(nis, 2)
 
     def _innovations(self, f: GnssFix, est: MainFilter | None, out: list) -> None:
         frac, n, div = self._rejected()
