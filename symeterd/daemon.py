@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from . import __version__, fleet, geo
+from . import fleet, geo
 from .button import Button
 from .config import Config
 from .drivers.gnss import GnssDriver
@@ -43,7 +43,7 @@ from .preflight import bind_web_socket, check_data_dir, open_recorder, open_stor
 from .sdnotify import Notifier
 from .resume import Checkpointer, DaemonMapping, MapperCall
 from .session import SessionController
-from .status import event_status, pose_status, utc_of, volume_detail
+from .status import daemon_status
 from .store.db import Store
 from .timebase import Clock, MonotonicClock
 from .workers import DropOldestQueue, QueueOverflowWatch, StoreThread, Worker, every, supervise
@@ -251,38 +251,7 @@ class Daemon:
                 "imu": self.imu.status(), "gnss": self.gnss.status()}
 
     def status(self) -> dict:
-        snap = self.map_snapshot()
-        silo = self.cfg.silo
-        loc_status = self.localizer.status()
-        return {
-            "version": __version__,
-            "button": self.button.status(),
-            "silo": {"id": self.session.silo_id, "name": silo.name, "length_m": silo.length_m, "width_m": silo.width_m,
-                     "wall_height_m": silo.wall_height_m, "wall_thickness_m": silo.wall_thickness_m},
-            "session": self.session.session_status(),
-            "sensors": self.sensor_status(),
-            "pose": pose_status(snap.pose, self.grid, attitude=True) if snap is not None and snap.pose is not None else None,
-            "volume": volume_detail(snap, silo.density_kg_m3) if snap is not None else None,
-            "corrections": self.rtcm_relay.status() if self.rtcm_relay is not None else None,
-            "queues": {"localization": self.loc_queue.stats(), "mapping": self.map_queue.stats()},
-            "workers": {w.name: {"errors": w.errors, "alive": w.is_alive()} for w in self.workers},
-            "counts": dict(self.counts),
-            "mapper": dict(self.mapper.counters) if snap is not None else {},
-            "events": [event_status(e, utc_of(self.clock, e.t_ns)) for e in list(self.events)[-20:]],
-            "view3d_url": self.view3d.url_path if self.view3d is not None else None,
-            "localization": {k: v for k, v in loc_status.items() if k != "selftests"},
-            "selftests": loc_status.get("selftests", []) + self.mapper.selftests(),
-            "mount_gate": self.mapper.gate.status(),
-            "compaction": self.session.compaction_status(snap),
-            "alerts": self.session.alert_status(snap),
-            "inputs": self.session.inputs_status(),
-            "settings": self.session.settings_status(),
-            "storage": self.session.storage.status(),
-            "memory": self.memory.status(),
-            # the session's time (the daemon's clock; virtual in a demo) and the newest data in the
-            # map: what a power cut's lost map work is measured in (bench/powercut.py)
-            "clock": {"now_s": self.clock.now_ns() * 1e-9, "map_newest_s": self.mapper._newest_ns * 1e-9},
-        }
+        return daemon_status(self)
 
     # -------------------------------------------------------------- pipeline flow control
 

@@ -11,6 +11,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 
+from . import __version__
 from .geo import SiloGrid, quat_to_euler
 from .messages import Event, FixType, MapSnapshot, Pose, VolumeEstimate
 from .pipeline.density import mass_t
@@ -82,8 +83,45 @@ def event_status(event: Event, t_utc: str) -> dict:
             "message": event.message}
 
 
-__all__ = ["event_status", "pose_status", "session_compaction_status", "session_inputs_status", "utc_of",
-           "volume_detail", "volume_status"]
+def daemon_status(d) -> dict:
+    """The daemon's whole status (``Daemon.status``, api.DashboardState): the sensors, the
+    pipeline, the session and the appliance, read from the daemon ``d``'s parts."""
+    snap = d.map_snapshot()
+    silo = d.cfg.silo
+    loc_status = d.localizer.status()
+    return {
+        "version": __version__,
+        "button": d.button.status(),
+        "silo": {"id": d.session.silo_id, "name": silo.name, "length_m": silo.length_m, "width_m": silo.width_m,
+                 "wall_height_m": silo.wall_height_m, "wall_thickness_m": silo.wall_thickness_m},
+        "session": d.session.session_status(),
+        "sensors": d.sensor_status(),
+        "pose": pose_status(snap.pose, d.grid, attitude=True) if snap is not None and snap.pose is not None else None,
+        "volume": volume_detail(snap, silo.density_kg_m3) if snap is not None else None,
+        "corrections": d.rtcm_relay.status() if d.rtcm_relay is not None else None,
+        "queues": {"localization": d.loc_queue.stats(), "mapping": d.map_queue.stats()},
+        "workers": {w.name: {"errors": w.errors, "alive": w.is_alive()} for w in d.workers},
+        "counts": dict(d.counts),
+        "mapper": dict(d.mapper.counters) if snap is not None else {},
+        "events": [event_status(e, utc_of(d.clock, e.t_ns)) for e in list(d.events)[-20:]],
+        "view3d_url": d.view3d.url_path if d.view3d is not None else None,
+        "localization": {k: v for k, v in loc_status.items() if k != "selftests"},
+        "selftests": loc_status.get("selftests", []) + d.mapper.selftests(),
+        "mount_gate": d.mapper.gate.status(),
+        "compaction": d.session.compaction_status(snap),
+        "alerts": d.session.alert_status(snap),
+        "inputs": d.session.inputs_status(),
+        "settings": d.session.settings_status(),
+        "storage": d.session.storage.status(),
+        "memory": d.memory.status(),
+        # the session's time (the daemon's clock; virtual in a demo) and the newest data in the
+        # map: what a power cut's lost map work is measured in (bench/powercut.py)
+        "clock": {"now_s": d.clock.now_ns() * 1e-9, "map_newest_s": d.mapper._newest_ns * 1e-9},
+    }
+
+
+__all__ = ["daemon_status", "event_status", "pose_status", "session_compaction_status", "session_inputs_status",
+           "utc_of", "volume_detail", "volume_status"]
 
 
 def session_compaction_status(session, snap: MapSnapshot | None) -> dict | None:

@@ -397,40 +397,7 @@ class Mapper:
         The mapper's own layers are published as :class:`~symeterd.layers.TiledLayer`: only
         the tiles changed since the last snapshot are copied, the others shared with it. The
         volume and the compaction state read the grid's state in place (this thread)."""
-        self._convert(self._late_events)  # their events come out of the next update()/flush()
-        live = self.elevation.live_layers()  # flushes the queued scans
-        self._sync_grid_counters()
-        h, var, last_seen = live["height_m"], live["variance_m2"], live["last_seen_ns"]
-        n_fused = max(self.counters["scans_fused"], 1)
-        common = float(np.sqrt(self._pose_var_sum / n_fused))
-        vol = self._volume.update(h, var, self.floor.z, self.elevation.dirty_tiles, common)
-        vol_session = None
-        if self._session_lower is not None:  # = volume_between(h, P, base, grid, floor), per tile
-            dirty = np.ones_like(self.elevation.dirty_tiles) if self._session_all_dirty else self.elevation.dirty_tiles
-            vol_session = self._session_volume.update(h, var, self._session_lower, dirty)
-            self._session_all_dirty = False
-        dirty = self.elevation.dirty_tiles.copy()  # the compaction state steps only these tiles
-        self.elevation.dirty_tiles[:] = False
-        self.compaction.on_surface(h, self._newest_ns, dirty_tiles=dirty)
-        comp = self.compaction.arrays()  # read-only, shared while unchanged
-        summary = self.compaction.snapshot_summary(self._newest_ns, last_seen)
-        if self.guide is not None:  # the next lane and the cue, on this (the mapping) thread
-            summary = dataclasses.replace(summary, guidance=self.guide.update(
-                self._newest_ns, pose_in_silo(self.poses.latest(), self.grid), comp["layer_passes"], comp["advice"], h,
-                self._floor32, self.compaction.session_t0_ns))
-        self._seq += 1
-        changed = self.elevation.take_changed_tiles()
-        for name, a in live.items():
-            self._publish(name, a, changed)
-        self._publish("passes", self.passes.passes, self._passes_changed)
-        self._passes_changed = np.zeros_like(self._passes_changed)
-        layers = MapLayers({**self._published, "floor_m": self._floor32, **comp})
-        return MapSnapshot(
-            t_ns=self._newest_ns, seq=self._seq, grid=self.grid, layers=layers, volume=vol, pose=self.poses.latest(),
-            scans=self.counters["scans_fused"], points=self.counters["points_fused"], compaction=summary,
-            floor_source=self.floor.source, volume_session=vol_session,
-            scans_refused=self.counters["scans_refused_pose"],
-        )
+        return _snapshot(self)
 
     def _publish(self, name: str, source: np.ndarray, changed_tiles: np.ndarray) -> None:
         """The next published version of a layer: its changed tiles copied, the rest shared."""
@@ -494,6 +461,43 @@ CHECKPOINT_QUANTUM = {
 #: layers are written at every checkpoint: the map work a cut loses stays <= checkpoint_s.
 CHECKPOINT_SLOW_S = {name: 30.0 for name in ("elevation._zmin", "elevation._zmax", "elevation._var",
                                              "elevation._count", "elevation._last")}
+
+
+def _snapshot(m: Mapper) -> MapSnapshot:
+    m._convert(m._late_events)  # their events come out of the next update()/flush()
+    live = m.elevation.live_layers()  # flushes the queued scans
+    m._sync_grid_counters()
+    h, var, last_seen = live["height_m"], live["variance_m2"], live["last_seen_ns"]
+    n_fused = max(m.counters["scans_fused"], 1)
+    common = float(np.sqrt(m._pose_var_sum / n_fused))
+    vol = m._volume.update(h, var, m.floor.z, m.elevation.dirty_tiles, common)
+    vol_session = None
+    if m._session_lower is not None:  # = volume_between(h, P, base, grid, floor), per tile
+        dirty = np.ones_like(m.elevation.dirty_tiles) if m._session_all_dirty else m.elevation.dirty_tiles
+        vol_session = m._session_volume.update(h, var, m._session_lower, dirty)
+        m._session_all_dirty = False
+    dirty = m.elevation.dirty_tiles.copy()  # the compaction state steps only these tiles
+    m.elevation.dirty_tiles[:] = False
+    m.compaction.on_surface(h, m._newest_ns, dirty_tiles=dirty)
+    comp = m.compaction.arrays()  # read-only, shared while unchanged
+    summary = m.compaction.snapshot_summary(m._newest_ns, last_seen)
+    if m.guide is not None:  # the next lane and the cue, on this (the mapping) thread
+        summary = dataclasses.replace(summary, guidance=m.guide.update(
+            m._newest_ns, pose_in_silo(m.poses.latest(), m.grid), comp["layer_passes"], comp["advice"], h,
+            m._floor32, m.compaction.session_t0_ns))
+    m._seq += 1
+    changed = m.elevation.take_changed_tiles()
+    for name, a in live.items():
+        m._publish(name, a, changed)
+    m._publish("passes", m.passes.passes, m._passes_changed)
+    m._passes_changed = np.zeros_like(m._passes_changed)
+    layers = MapLayers({**m._published, "floor_m": m._floor32, **comp})
+    return MapSnapshot(
+        t_ns=m._newest_ns, seq=m._seq, grid=m.grid, layers=layers, volume=vol, pose=m.poses.latest(),
+        scans=m.counters["scans_fused"], points=m.counters["points_fused"], compaction=summary,
+        floor_source=m.floor.source, volume_session=vol_session,
+        scans_refused=m.counters["scans_refused_pose"],
+    )
 
 
 def _checkpoint_state(m: Mapper) -> dict:
