@@ -6,7 +6,10 @@ driver glances at the lightbar before setting off: the lane's line ``v_m``, its 
 and the direction. He drives forwards up the silo and reverses down it (the tractor keeps
 facing the back wall, as in the scripted plan), moving over to a new lane's line within the
 first metres of the run; reversing, he goes ``RUN_OUT_M`` past the lane's start onto the
-apron, where the change of lane begins. With no lane in the cue he waits where he is.
+apron, where the change of lane begins. With no map yet (``no_map``: the start-up mount
+checks hold the scans until he has driven straight for a few seconds, and the tablet says so)
+he drives straight up and back along the line he stands on, as a driver starts packing; with a
+map but no lane in the cue (all done) he waits where he is.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ from .tractor import Leg
 RUN_OUT_M = 2.0
 #: the run over which he moves to a new lane's line: at least this, and 4 m per metre across
 MIN_SHIFT_RUN_M = 6.0
+#: with no map yet, the driver's first runs go this far up from where he started and back
+FIRST_RUN_M = 12.0
 #: lines nearer than this to the tractor's own position count as the same line
 SAME_LINE_M = 0.05
 
@@ -33,8 +38,10 @@ class CuePlan:
     :class:`~symeterd.pipeline.guidance.LaneGuide`, or None); ``attach(tractor)`` gives him
     his own position. ``u_start``/``v_start``: where the tractor stands at the start."""
 
-    def __init__(self, speed_mps: float, *, u_start_m: float = -2.0, v_start_m: float = 0.0, cue: Cue | None = None):
+    def __init__(self, speed_mps: float, *, u_start_m: float = -2.0, v_start_m: float = 0.0, cue: Cue | None = None,
+                 first_run_m: float = FIRST_RUN_M):
         self.speed = float(speed_mps)
+        self.first_run_m = float(first_run_m)
         self.u_start, self.v_start = float(u_start_m), float(v_start_m)
         self.cue: Cue = cue or (lambda: None)
         self._tractor = None
@@ -60,6 +67,12 @@ class CuePlan:
         u, v = self._where()
         cue = self.cue() or {}
         lane = cue.get("lane")
+        if cue.get("state", "no_map") == "no_map":
+            # no map yet: up the line he stands on, then back to where he started
+            far = self.u_start + self.first_run_m
+            d = 1 if u < 0.5 * (self.u_start + far) else -1
+            self.legs_driven += 1
+            return Leg(np.array([(u, v), (far if d > 0 else self.u_start, v)]), d, self.speed)
         if lane is None or cue.get("state") != "lane":
             return Leg(np.array([(u, v), (u + 1e-3, v)]), 1, 0.0)  # no lane: wait (a pause, then read again)
         d = 1 if int(cue.get("direction_sign", 1)) > 0 else -1

@@ -23,7 +23,9 @@ from tests.hil.test_fleet_mosquitto import USERS, Broker
 
 pytestmark = [pytest.mark.e2e, pytest.mark.hil, pytest.mark.timeout(600)]
 
-SIM_S = 8.0  # simulated seconds each tractor packs (live pacing), then the daemons serve on (--hold)
+# simulated seconds each tractor packs (live pacing), then the daemons serve on (--hold): the
+# scans wait for the start-up heading check (passed 7–12 s into a correct installation)
+SIM_S = 20.0
 
 
 class Relay:
