@@ -5,7 +5,7 @@ the port: :class:`GnssDriver` reads the receiver (SerialStream), emits fixes and
 (fix changes, disconnects, stalls), reopens with the shared back-off
 (:mod:`symeterd.drivers._policy`) and relays RTCM corrections to the receiver
 (:meth:`GnssDriver.write_rtcm`). It closes an epoch once the line has been quiet for half an
-epoch period (the hold; see the codec's "Epoch assembly").
+epoch period (the hold, at most 0.1 s; see the codec's "Epoch assembly").
 """
 
 from __future__ import annotations

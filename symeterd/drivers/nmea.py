@@ -17,7 +17,7 @@ lidar and :mod:`mt` for the IMU; the transport is :mod:`symeterd.drivers.gnss`.
   RMC), so sentences are grouped by their UTC time field: an epoch is **closed when a timed
   sentence with a different UTC time arrives** (the next epoch started), or by
   :meth:`EpochAssembler.flush` — the driver calls it once the line has been quiet for a
-  short hold (half an epoch period). Untimed sentences (VTG, HDT, THS, GSA) join the epoch
+  short hold (half an epoch period, at most 0.1 s: ``drivers/gnss.py`` HOLD_MAX_S). Untimed sentences (VTG, HDT, THS, GSA) join the epoch
   that is open when they arrive (VTG only right after the sentence it always follows). Fix
   type comes from GGA quality only (never from RMC's mode letter: the Trimble capture keeps
   ``D`` while GGA says RTK fixed); a fix from fewer than ``min_sats_used`` satellites is no
