@@ -274,8 +274,8 @@ class Recorder:
                 if self._part_due():
                     self._roll()
             except Exception as exc:  # ENOSPC, EIO, ...: reported by the next add()
-                self.error = exc
                 self._release()  # now: freeing space must free this recording's too
+                self.error = exc  # published after the release: whoever sees the error finds the file closed
 
     def close(self) -> None:
         """Write what is buffered, the summary, and close the file (blocks until written)."""

@@ -203,6 +203,8 @@ async def test_two_tractors_a_broker_restart_and_a_late_joiner(broker, tmp_path)
         assert c.link.fleet.view()["passes"][1, 1] == 7 and c.link.members.by_name["t1"].state == "active"
         for t in (a, b2, c):
             assert t.link.counts["bad_payload"] == 0 and t.link.fleet.refused == 0
+        # t3's heartbeat reaches t1 on its own round (catching up did not need it)
+        await until(lambda: "t3" in a.link.members.by_name, "t1 hears the late joiner")
         assert a.link.members.by_name["t3"].state == "active"
         await c.stop()
         await until(lambda: a.link.members.by_name["t3"].state == "offline", "t3 signed off")
