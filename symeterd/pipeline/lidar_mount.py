@@ -57,7 +57,7 @@ from ..config import MountConfig, TractorConfig
 from ..messages import Event, FixType, LidarScan, Pose, Severity
 from .lidar_overlap import WINDOW_S as OVERLAP_WINDOW_S
 from .lidar_overlap import OverlapSamples, fit_overlap
-from .lidar_walls import WallSamples, fit_walls, MIN_ABOVE_TRACTOR_M
+from .lidar_walls import MAX_POSE_YAW_STD_DEG, MIN_ABOVE_TRACTOR_M, WallSamples, fit_walls
 from .pose_history import PoseHistory
 
 CELL_M = 0.2  # contact-height map cell: a tyre track is 0.65 m wide
@@ -262,7 +262,11 @@ class LidarMountCheck:
         p_V, p_S, t, R = p_V[g], p_S[g], t[g], smp.rotation[g]
         J = np.einsum("nj,njk->nk", R[:, 2, :], mount_jacobian(self.mount, p_V))  # site-z rows
         inner = self._inner(p_S[:, :2]) if self._inner is not None else np.ones(len(p_S), bool)
-        if np.any(inner) and (self._offered - 1) % SCAN_EVERY == 0:  # every scan adds next to nothing (lidar_overlap.py)
+        # the same ground from two places: only from poses whose heading is known (as the walls'):
+        # a standing start's magnetic heading, a few degrees off, turns the scan line on the heap
+        # and read as a lidar roll of 1.7° on a correct installation (bench/installations.py)
+        heading_known = float(np.max(smp.att_std_rad[g, 2])) <= math.radians(MAX_POSE_YAW_STD_DEG)
+        if heading_known and np.any(inner) and (self._offered - 1) % SCAN_EVERY == 0:  # every scan adds next to nothing (lidar_overlap.py)
             self.overlap.add_scan(int(scan.t_ns), p_S[inner], J[inner], p_V[inner, 1], float(np.median(smp.pos_std_m[g, 2])))
         track = np.abs(np.abs(p_V[:, 1]) - self._half_track) < TRACK_BAND_M
         if np.count_nonzero(track) < 2 * MIN_POINTS:
