@@ -33,6 +33,8 @@ import math
 
 import numpy as np
 
+from .robust_fit import huber_fit
+
 CELL_M = 0.2  # the cells compared (texture and slope inside a cell read as a difference)
 #: a cell's reading counts when its median return is this near the cell's centre: forwards the
 #: scan line first touches a cell's near edge, in reverse its far edge, and on the heap's 1:4
@@ -187,16 +189,7 @@ def fit_overlap(J: np.ndarray, r: np.ndarray, correlated: float = CORRELATED_SAM
     J = np.asarray(J, dtype=float)[:, :2]
     r = np.asarray(r, dtype=float)
     P = np.diag(1.0 / np.radians([PRIOR_PITCH_DEG, PRIOR_ROLL_DEG]) ** 2)
-    w = np.ones(r.size)
-    s2 = HUBER_M ** 2
-    for _ in range(6):  # iteratively reweighted (Huber)
-        A = (J * w[:, None]).T @ J
-        x = np.linalg.solve(A / s2 + P, (J * w[:, None]).T @ r / s2)
-        e = r - J @ x
-        s2 = max(float(np.sum(w * e * e) / max(np.sum(w), 1.0)), (HUBER_M / 3) ** 2)
-        a = np.abs(e) / (1.5 * math.sqrt(s2))
-        w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
-    cov = np.linalg.inv(A / s2 / correlated + P)
+    x, cov, s2 = huber_fit(J, r, P, HUBER_M, HUBER_M / 3, correlated)
     if blocks is not None and len(blocks[1]) and np.all(blocks[1] > 0):
         Jb, sb = blocks  # one height error per block, common to its samples
         cov = cov + np.linalg.inv((Jb / sb[:, None] ** 2).T @ Jb + P)

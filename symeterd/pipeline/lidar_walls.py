@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from .robust_fit import huber_fit
+
 FACE_BAND_M = 0.3  # returns this near a side wall's inner face are of the face
 MIN_ABOVE_FLOOR_M = 0.4  # and this far above the floor, and above the tractor's ground plane
 MIN_ABOVE_TRACTOR_M = 0.3  # (the forage heaped at the wall's foot is not the face)
@@ -115,16 +117,7 @@ def fit_walls(J: np.ndarray, r: np.ndarray, correlated: float = CORRELATED_SAMPL
     J = np.asarray(J, dtype=float)
     r = np.asarray(r, dtype=float)
     P = np.diag([1.0 / math.radians(PRIOR_YAW_DEG) ** 2, 1.0 / PRIOR_OFFSET_M ** 2])
-    w = np.ones(r.size)
-    s2 = HUBER_M ** 2
-    for _ in range(6):  # iteratively reweighted (Huber)
-        A = (J * w[:, None]).T @ J
-        x = np.linalg.solve(A / s2 + P, (J * w[:, None]).T @ r / s2)
-        e = r - J @ x
-        s2 = max(float(np.sum(w * e * e) / max(np.sum(w), 1.0)), (HUBER_M / 4) ** 2)
-        a = np.abs(e) / (1.5 * math.sqrt(s2))
-        w = np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12))
-    cov = np.linalg.inv(A / s2 / correlated + P)
+    x, cov, s2 = huber_fit(J, r, P, HUBER_M, HUBER_M / 4, correlated)
     sd = np.sqrt(np.diag(cov))
     sd[0] = math.hypot(sd[0], pose_yaw_std_rad)
     return {"x": x, "sd": sd, "n": int(r.size), "rms_m": math.sqrt(s2)}
