@@ -92,13 +92,13 @@ class _MemoryTransport(asyncio.Transport):
         return 0, 0
 
     def set_write_buffer_limits(self, high=None, low=None) -> None:
-        pass
+        """Nothing is buffered (every write is taken at once): there is no limit to set."""
 
     def pause_reading(self) -> None:
-        pass  # the replay writes one recorded chunk and waits until the driver has read it
+        """Nothing to hold back: the replay writes one recorded chunk and waits until the driver has read it."""
 
     def resume_reading(self) -> None:
-        pass
+        """Reading is never paused (see :meth:`pause_reading`)."""
 
     def is_reading(self) -> bool:
         return not self._closing
